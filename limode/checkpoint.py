@@ -1,0 +1,112 @@
+"""Checkpoints: weights as safetensors, everything needed to rebuild the policy as JSON.
+
+    DIR/model.safetensors   the state dict
+    DIR/config.json         {"policy": PolicyConfig, "obs_shapes", "action_dim", "lang_dim",
+                             "adapters": null | {"kind": "limoeam"|"tasklora", "n_experts", ...},
+                             "benchmark", "tasks", ...}
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from pathlib import Path
+
+from safetensors.torch import load_file, save_file
+
+from limode.config import LifelongExpertConfig, _from_dict, PolicyConfig
+from limode.policy.model import Policy
+from limode.utils import atomic_path, write_json_atomic
+
+
+def save_checkpoint(policy: Policy, directory: Path, adapters: dict | None = None, **meta) -> Path:
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous().clone() for k, v in policy.state_dict().items()}
+    tmp = atomic_path(directory / "model.safetensors")
+    try:
+        save_file(state, str(tmp))
+        os.replace(tmp, directory / "model.safetensors")
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    spec = {"policy": dataclasses.asdict(policy.cfg), "obs_shapes": {k: list(v) for k, v in policy.obs_shapes.items()},
+            "action_dim": policy.action_dim, "lang_dim": policy.lang_dim, "adapters": adapters, **meta}
+    write_json_atomic(directory / "config.json", spec)
+    return directory
+
+
+def read_spec(directory: Path) -> dict:
+    path = Path(directory) / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: a checkpoint directory holds config.json and model.safetensors")
+    try:
+        spec = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    for key in ("policy", "obs_shapes", "action_dim", "lang_dim"):
+        if key not in spec:
+            raise ValueError(f"{path}: missing key {key!r}")
+    return spec
+
+
+def build_policy(spec: dict, source: str = "config") -> Policy:
+    try:
+        cfg = _from_dict(PolicyConfig, spec["policy"])
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{source}: bad 'policy' section ({e})") from None
+    policy = Policy(cfg, {k: tuple(v) for k, v in spec["obs_shapes"].items()}, spec["action_dim"], spec["lang_dim"])
+    ad = spec.get("adapters")
+    if ad:
+        from limode.moe import LiMoEAM, TaskLoRA, attach, banks
+
+        if ad["kind"] == "limoeam":
+            e = LifelongExpertConfig(rank=ad["rank"], top_k=ad["top_k"], shared_expert=ad.get("shared_expert", False))
+            attach(policy.transformer, lambda lin: LiMoEAM(lin, e.rank, e.top_k, shared_expert=e.shared_expert),
+                   tuple(ad["targets"]))
+            layers = banks(policy, LiMoEAM)
+        elif ad["kind"] == "tasklora":
+            attach(policy.transformer, lambda lin: TaskLoRA(lin, ad["rank"]), tuple(ad["targets"]))
+            layers = banks(policy, TaskLoRA)
+        else:
+            raise ValueError(f"{source}: unknown adapters.kind {ad['kind']!r} (expected limoeam or tasklora)")
+        for b in layers:
+            for _ in range(ad["n_experts"]):
+                b.add_expert()
+    return policy
+
+
+def load_checkpoint(directory: Path, expect: dict | None = None) -> tuple[Policy, dict]:
+    """Rebuild and load a policy. `expect` (obs_shapes/action_dim/lang_dim) guards against
+    loading a checkpoint made for another configuration."""
+    directory = Path(directory)
+    spec = read_spec(directory)
+    if expect:
+        for key, want in expect.items():
+            have = spec.get(key)
+            if key == "obs_shapes":
+                have = {k: tuple(v) for k, v in (have or {}).items()}
+                want = {k: tuple(v) for k, v in want.items()}
+            if have != want:
+                raise ValueError(f"{directory / 'config.json'}: {key} is {have}, but this run expects {want}")
+    policy = build_policy(spec, str(directory / "config.json"))
+    weights = directory / "model.safetensors"
+    if not weights.exists():
+        raise FileNotFoundError(f"{weights} not found")
+    try:
+        state = load_file(str(weights))
+    except Exception as e:  # safetensors raises its own error types on corrupt files
+        raise ValueError(f"{weights}: unreadable safetensors file ({e})") from None
+    missing, unexpected = policy.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ValueError(f"{weights} does not match {directory / 'config.json'}: missing keys {missing[:5]}, "
+                         f"unexpected keys {unexpected[:5]}")
+    return policy, spec
+
+
+def copy_checkpoint(src: Path, dst: Path) -> None:
+    dst = Path(dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ("model.safetensors", "config.json"):
+        shutil.copy2(Path(src) / name, dst / name)

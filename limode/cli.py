@@ -1,0 +1,259 @@
+"""Command line: `limode run | demos | pretrain | lifelong | eval`.
+
+Every command starts from a preset (`--preset`, default `quick`) and maps its flags onto the
+RunConfig fields; `--set section.field=value` reaches any other field (e.g. the ablations:
+`--set dymoes.routing=top_k`, `--set experts.frozen_router=true`).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from limode.config import PRESETS, RunConfig, get_preset
+
+
+def _csv(s: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in s.split(",") if x.strip())
+
+
+def _ints(s: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in _csv(s))
+
+
+def apply_set(cfg: RunConfig, assignment: str) -> None:
+    """Apply `section.field=value` (value parsed as JSON when possible, else kept as text)."""
+    if "=" not in assignment:
+        raise ValueError(f"--set expects section.field=value, got {assignment!r}")
+    path, raw = assignment.split("=", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    obj, parts = cfg, path.split(".")
+    for p in parts[:-1]:
+        if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
+            raise ValueError(f"--set {path}: {p!r} is not a config section")
+        obj = getattr(obj, p)
+    field = parts[-1]
+    if not dataclasses.is_dataclass(obj) or field not in {f.name for f in dataclasses.fields(obj)}:
+        raise ValueError(f"--set {path}: unknown field {field!r} in {type(obj).__name__}")
+    if isinstance(value, list):
+        value = tuple(value)
+    setattr(obj, field, value)
+    obj.__post_init__() if hasattr(obj, "__post_init__") else None
+
+
+def add_common(p: argparse.ArgumentParser, eval_episodes: bool = True) -> None:
+    p.add_argument("--preset", default="quick", choices=sorted(PRESETS),
+                   help="named configuration to start from (default: quick)")
+    p.add_argument("--data-dir", help="folder of demo hdf5 files (default: $LIMODE_CACHE/demos/<benchmark>)")
+    p.add_argument("--obs-mode", choices=("state", "image"), help="observations: state vectors or camera images")
+    if eval_episodes:
+        p.add_argument("--episodes", type=int, help="evaluation episodes per task")
+    p.add_argument("--workers", type=int, help="parallel rollout / demo worker processes")
+    p.add_argument("--threads", type=int, help="torch threads in the main process")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override any config field, e.g. dymoes.routing=top_k, lifelong.epochs=4")
+
+
+def build_config(args) -> RunConfig:
+    cfg = get_preset(args.preset)
+    if getattr(args, "data_dir", None):
+        cfg.data.data_dir = args.data_dir
+    if getattr(args, "obs_mode", None):
+        cfg.policy.obs_mode = args.obs_mode
+    if getattr(args, "episodes", None) and args.cmd != "demos":
+        cfg.eval.episodes = args.episodes
+    if getattr(args, "workers", None):
+        cfg.eval.workers = args.workers
+    if getattr(args, "threads", None):
+        cfg.threads = args.threads
+    if getattr(args, "methods", None):
+        cfg.methods = _csv(args.methods)
+    if getattr(args, "seeds", None):
+        cfg.seeds = _ints(args.seeds)
+    for s in getattr(args, "set", []):
+        apply_set(cfg, s)
+    cfg.__post_init__()
+    return cfg
+
+
+# ---------------------------------------------------------------------------- commands
+def cmd_run(args) -> None:
+    from limode.trainer import format_table, run
+
+    cfg = build_config(args)
+    out = Path(args.out or f"runs/{cfg.name}")
+    results = run(cfg, out)
+    print(format_table(results))
+    print(f"wall time {results['wall_s']:.0f} s; results in {out / 'results.json'}")
+
+
+def cmd_demos(args) -> None:
+    import time
+
+    from limode.benchmarks import get_benchmark
+    from limode.data.demos import ensure_demos
+
+    cfg = build_config(args)
+    bench = get_benchmark(args.benchmark)
+    tasks = _csv(args.tasks) if args.tasks else bench.split(args.split)
+    for t in tasks:
+        bench.check_task(t)
+    t0 = time.time()
+    rows = []
+    paths = ensure_demos(bench.name, tasks, args.n, args.out or cfg.data.data_dir, cfg.policy.obs_mode,
+                         cfg.policy.image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append)
+    for r in sorted(rows, key=lambda r: r["task"]):
+        print(f"{r['task']:<28} kept {r['kept']:>3}/{r['attempts']:<3} expert success {r['success_rate']:.2f}  "
+              f"steps {r['steps']}")
+    print(f"{len(paths)} demo files ready in {Path(next(iter(paths.values()))).parent} ({time.time() - t0:.0f} s)")
+
+
+def cmd_pretrain(args) -> None:
+    from limode.benchmarks import get_benchmark
+    from limode.trainer import prepare_demos, pretrain
+
+    cfg = build_config(args)
+    if args.tasks:
+        cfg.base_tasks = _csv(args.tasks)
+    import torch
+
+    torch.set_num_threads(cfg.threads)
+    bench = get_benchmark(cfg.benchmark)
+    demos = prepare_demos(cfg, bench, cfg.base_tasks)
+    ckpt = pretrain(cfg, bench, args.backbone, args.seed, demos, Path(args.out or f"runs/{cfg.name}"))
+    print(f"pre-trained {args.backbone} backbone on {len(demos)} tasks: {ckpt}")
+
+
+def cmd_lifelong(args) -> None:
+    import torch
+
+    from limode.benchmarks import get_benchmark
+    from limode.eval.rollout import Evaluator
+    from limode.trainer import aggregate, format_table, lifelong, prepare_demos
+    from limode.utils import write_json_atomic
+
+    cfg = build_config(args)
+    if args.tasks:
+        cfg.lifelong_tasks = _csv(args.tasks)
+    torch.set_num_threads(cfg.threads)
+    bench = get_benchmark(cfg.benchmark)
+    demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+    out = Path(args.out or f"runs/{cfg.name}-lifelong")
+    ev = Evaluator(bench, cfg.eval.episodes, cfg.eval.max_steps, cfg.eval.workers, cfg.policy.obs_mode,
+                   cfg.policy.image_size)
+    try:
+        rec = lifelong(cfg, bench, args.method, args.seed, Path(args.checkpoint), demos, ev, out)
+    finally:
+        ev.close()
+    results = {"benchmark": cfg.benchmark, "preset": cfg.name, "seeds": [args.seed],
+               "methods": {args.method: aggregate([rec], [args.seed])}}
+    write_json_atomic(out / "results.json", results)
+    print(format_table(results))
+    print(f"results in {out / 'results.json'}; final checkpoint in {out / args.method / f'seed{args.seed}'}")
+
+
+def cmd_eval(args) -> None:
+    import numpy as np
+    import torch
+
+    from limode.benchmarks import get_benchmark
+    from limode.checkpoint import load_checkpoint
+    from limode.eval.rollout import Evaluator
+    from limode.moe import TaskLoRA, banks
+    from limode.policy.language import task_embeddings
+
+    cfg = build_config(args)
+    torch.set_num_threads(cfg.threads)
+    policy, spec = load_checkpoint(Path(args.checkpoint))
+    bench = get_benchmark(spec.get("benchmark", cfg.benchmark))
+    tasks = _csv(args.tasks) if args.tasks else tuple(spec.get("tasks", ()))
+    if not tasks:
+        raise ValueError("no tasks: pass --tasks (the checkpoint's config.json names none)")
+    lang = task_embeddings(bench, tasks, policy.cfg.language)
+    ev = Evaluator(bench, cfg.eval.episodes, args.max_steps or cfg.eval.max_steps, cfg.eval.workers,
+                   policy.cfg.obs_mode, policy.cfg.image_size)
+    lora = banks(policy, TaskLoRA)
+    ckpt_tasks = list(spec.get("tasks", ()))
+    rows = {}
+    try:
+        for t, l in zip(tasks, lang):
+            if lora:  # TAIL needs the oracle task id: the task's position in the checkpoint's sequence
+                if t not in ckpt_tasks:
+                    raise ValueError(f"TAIL checkpoint has no adapter for task {t!r}; it learned {ckpt_tasks}")
+                for b in lora:
+                    b.active = ckpt_tasks.index(t)
+            rows[t] = ev.evaluate(policy, t, l)
+            print(f"{t:<28} success {rows[t]:.2f}")
+    finally:
+        ev.close()
+    print(f"mean success {np.mean(list(rows.values())):.3f} over {len(rows)} tasks, {cfg.eval.episodes} episodes each")
+    if args.json:
+        from limode.utils import write_json_atomic
+
+        write_json_atomic(Path(args.json), {"checkpoint": str(args.checkpoint), "success": rows})
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="limode", description="LiMoDE: lifelong robot manipulation with a "
+                                 "mixture of dynamic experts (pre-training with DyMoES, lifelong learning with LiMoEAM).")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("run", help="the whole pipeline: demos, pre-training, lifelong learning for every method, "
+                       "metrics table, results.json and heatmaps")
+    add_common(p)
+    p.add_argument("--out", help="run directory (default: runs/<preset>)")
+    p.add_argument("--methods", help="comma-separated methods (limode, seqft, er, tail, multitask)")
+    p.add_argument("--seeds", help="comma-separated seeds")
+    p.set_defaults(fn=cmd_run)
+
+    p = sub.add_parser("demos", help="generate scripted-expert demonstrations (hdf5, one file per task; resumable)")
+    add_common(p, eval_episodes=False)
+    p.add_argument("--benchmark", default="metaworld", help="benchmark name (default: metaworld)")
+    p.add_argument("--tasks", help="comma-separated task names (default: the --split)")
+    p.add_argument("--split", default="cw10", help="task split when --tasks is absent: cw10, base or mt50")
+    p.add_argument("--episodes", type=int, default=20, dest="n", help="successful demos per task (default 20)")
+    p.add_argument("--out", help="output folder (default: the cache or --data-dir)")
+    p.set_defaults(fn=cmd_demos)
+
+    p = sub.add_parser("pretrain", help="stage 1: multi-task pre-training on the base tasks")
+    add_common(p)
+    p.add_argument("--backbone", default="dymoes", choices=("dymoes", "dense"),
+                   help="dymoes (LiMoDE) or dense (the baselines' backbone)")
+    p.add_argument("--tasks", help="comma-separated base tasks (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="run directory; the checkpoint goes to OUT/pretrain/<backbone>-seed<seed>")
+    p.set_defaults(fn=cmd_pretrain)
+
+    p = sub.add_parser("lifelong", help="stage 2: one method over the lifelong task sequence from a checkpoint")
+    add_common(p)
+    p.add_argument("--checkpoint", required=True, help="pre-trained checkpoint directory (from `limode pretrain`)")
+    p.add_argument("--method", default="limode", help="limode, seqft, er, tail or multitask")
+    p.add_argument("--tasks", help="comma-separated lifelong tasks in order (default: the preset's)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="run directory (default: runs/<preset>-lifelong)")
+    p.set_defaults(fn=cmd_lifelong)
+
+    p = sub.add_parser("eval", help="roll out a checkpoint on held-out layouts")
+    add_common(p)
+    p.add_argument("--checkpoint", required=True, help="checkpoint directory (config.json + model.safetensors)")
+    p.add_argument("--tasks", help="comma-separated tasks (default: those the checkpoint learned)")
+    p.add_argument("--max-steps", type=int, help="step cap per episode")
+    p.add_argument("--json", help="also write the success rates to this JSON file")
+    p.set_defaults(fn=cmd_eval)
+
+    args = ap.parse_args(argv)
+    try:
+        args.fn(args)
+    except (ValueError, FileNotFoundError, IndexError) as e:
+        print(f"limode {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

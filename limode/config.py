@@ -1,0 +1,302 @@
+"""Typed configuration for every stage, and the named presets.
+
+One dataclass per concern; `RunConfig` composes them. Presets are functions returning a
+`RunConfig`, so a preset is ordinary, inspectable Python. The CLI maps its flags onto these
+fields and nothing else (see `limode.cli`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+
+@dataclass
+class DyMoESConfig:
+    """Dynamic Mixture of Experts Structure (paper Sec. III-A).
+
+    Fields:
+        ranks: ranks r_i of the low-rank experts (paper: 2^{i+1} = 4, 8, 16, 32). Homogeneous-rank
+            ablations: (8, 8, 8, 8) or (16, 16, 16, 16).
+        routing: "top_any" (paper: sign(sigma(s) - (1 - sigma(M))), straight-through), "top_k"
+            (fixed top-k ablation) or "gumbel" (Gumbel-sigmoid ablation).
+        top_k: k for routing="top_k".
+        threshold: "dynamics" (M = MLP(f_o - f_{o-T}), the paper) or "shared" (one learned
+            constant M, the "Shared M" ablation).
+        token_wise: False routes once per sequence (mean token): the "Shared MoE" ablation.
+        rdr_weight: weight of the router-decorrelation regulariser (paper: plain sum, 1.0; 0 = off).
+        gumbel_tau: temperature of the Gumbel-sigmoid ablation.
+    """
+
+    ranks: tuple[int, ...] = (4, 8, 16, 32)
+    routing: str = "top_any"
+    top_k: int = 2
+    threshold: str = "dynamics"
+    token_wise: bool = True
+    rdr_weight: float = 1.0
+    gumbel_tau: float = 1.0
+
+    def __post_init__(self):
+        self.ranks = tuple(int(r) for r in self.ranks)
+        if not self.ranks or min(self.ranks) < 1:
+            raise ValueError(f"DyMoESConfig.ranks must be positive ints, got {self.ranks}")
+        _check_choice("DyMoESConfig.routing", self.routing, ("top_any", "top_k", "gumbel"))
+        _check_choice("DyMoESConfig.threshold", self.threshold, ("dynamics", "shared"))
+        if not 1 <= self.top_k <= len(self.ranks):
+            raise ValueError(f"DyMoESConfig.top_k must be in [1, {len(self.ranks)}], got {self.top_k}")
+
+
+@dataclass
+class PolicyConfig:
+    """TAIL/LIBERO-style transformer policy.
+
+    Fields:
+        obs_mode: "state" (proprio + object state vectors) or "image" (camera images + proprio).
+        embed_dim: token width C.
+        n_layers / n_heads: temporal transformer depth and heads.
+        history: history window T (paper: 10).
+        dropout: dropout inside the transformer.
+        language: "minilm" (all-MiniLM-L6-v2 sentence embeddings, cached) or "onehot" (tests).
+        image_size: side of the square camera images in image mode.
+        gmm_modes / gmm_min_std: GMM head (paper/TAIL: 5 modes, min std 1e-4).
+        moe: DyMoES in every other block; None gives the dense backbone.
+    """
+
+    obs_mode: str = "state"
+    embed_dim: int = 128
+    n_layers: int = 4
+    n_heads: int = 4
+    history: int = 10
+    dropout: float = 0.1
+    language: str = "minilm"
+    image_size: int = 64
+    gmm_modes: int = 5
+    gmm_min_std: float = 1e-4
+    moe: DyMoESConfig | None = None
+
+    def __post_init__(self):
+        _check_choice("PolicyConfig.obs_mode", self.obs_mode, ("state", "image"))
+        _check_choice("PolicyConfig.language", self.language, ("minilm", "onehot"))
+        if self.embed_dim % self.n_heads:
+            raise ValueError(f"PolicyConfig.embed_dim ({self.embed_dim}) must divide by n_heads ({self.n_heads})")
+        if self.history < 1:
+            raise ValueError(f"PolicyConfig.history must be >= 1, got {self.history}")
+        if isinstance(self.moe, dict):
+            self.moe = DyMoESConfig(**self.moe)
+
+
+@dataclass
+class LifelongExpertConfig:
+    """Stage-2 adapters: LiMoEAM experts (paper Sec. III-B) and TAIL's task LoRA.
+
+    Fields:
+        rank: rank of each lifelong expert / task LoRA.
+        top_k: k of C(x) = softmax(TopK(W^T x)) (paper: 2).
+        frozen_router: ablation, router queries receive no gradient.
+        shared_expert: ablation, one expert shared by all tasks (coefficient 1, no router).
+        replay: coefficient replay (L_RS) on or off.
+        replay_tokens: router inputs stored per layer per task for coefficient replay.
+        replay_weight: weight of L_RS.
+        replay_epochs: router-only replay epochs after each task (paper: 10).
+        targets: which linear layers of the temporal transformer get adapters: names among
+            "qkv", "proj" (attention) and "fc1", "fc2" (FFN / base expert).
+    """
+
+    rank: int = 8
+    top_k: int = 2
+    frozen_router: bool = False
+    shared_expert: bool = False
+    replay: bool = True
+    replay_tokens: int = 256
+    replay_weight: float = 1.0
+    replay_epochs: int = 10
+    targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2")
+
+    def __post_init__(self):
+        self.targets = tuple(self.targets)
+        bad = set(self.targets) - {"qkv", "proj", "fc1", "fc2"}
+        if bad:
+            raise ValueError(f"LifelongExpertConfig.targets: unknown {sorted(bad)}; expected qkv, proj, fc1, fc2")
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation of one stage (paper stage 2: AdamW 1e-4, batch 32, 10 epochs, eval every 2)."""
+
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    grad_clip: float = 100.0
+    eval_every: int = 2
+    max_steps_per_epoch: int | None = None  # cap on batches per epoch (None = full pass)
+
+
+@dataclass
+class DataConfig:
+    """Demonstrations.
+
+    Fields:
+        demos_per_task: successful scripted-expert episodes kept per task.
+        data_dir: where demo hdf5 files are cached (None: <cache>/demos/<benchmark>).
+        extra_steps: steps recorded after the first success (the policy must learn to hold).
+    """
+
+    demos_per_task: int = 20
+    data_dir: str | None = None
+    extra_steps: int = 5
+
+
+@dataclass
+class EvalConfig:
+    """Rollout evaluation on held-out seeded layouts.
+
+    Fields:
+        episodes: episodes per task per evaluation.
+        max_steps: step cap per episode (None: the benchmark's own cap for the task).
+        workers: parallel worker processes.
+    """
+
+    episodes: int = 10
+    max_steps: int | None = None
+    workers: int = 2
+
+
+@dataclass
+class RunConfig:
+    """A whole experiment: pre-training, then the lifelong sequence for each method and seed."""
+
+    name: str = "custom"
+    benchmark: str = "metaworld"
+    base_tasks: tuple[str, ...] = ()
+    lifelong_tasks: tuple[str, ...] = ()
+    methods: tuple[str, ...] = ("limode", "seqft", "er", "tail")
+    seeds: tuple[int, ...] = (0,)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    dymoes: DyMoESConfig = field(default_factory=DyMoESConfig)
+    experts: LifelongExpertConfig = field(default_factory=LifelongExpertConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    pretrain: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20, lr=1e-3, eval_every=0))
+    lifelong: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    er_memories_per_task: int = 1000  # stored sequences per old task for ER (LIBERO default)
+    threads: int = 2
+
+    def __post_init__(self):
+        self.base_tasks = tuple(self.base_tasks)
+        self.lifelong_tasks = tuple(self.lifelong_tasks)
+        self.methods = tuple(self.methods)
+        self.seeds = tuple(int(s) for s in self.seeds)
+        if not self.seeds:
+            raise ValueError("RunConfig.seeds must name at least one seed")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
+        return _from_dict(cls, d)
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]):
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+
+
+def _from_dict(cls, d: dict[str, Any]):
+    """Rebuild a (nested) config dataclass from `asdict` output, rejecting unknown keys."""
+    if not isinstance(d, dict):
+        raise ValueError(f"expected a mapping for {cls.__name__}, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(fields)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
+    kwargs = {}
+    hints = {"policy": PolicyConfig, "dymoes": DyMoESConfig, "experts": LifelongExpertConfig,
+             "data": DataConfig, "pretrain": TrainConfig, "lifelong": TrainConfig, "eval": EvalConfig,
+             "moe": DyMoESConfig}
+    for k, v in d.items():
+        if k in hints and isinstance(v, dict):
+            v = _from_dict(hints[k], v)
+        kwargs[k] = v
+    return cls(**kwargs)
+
+
+def policy_from_json(text: str) -> PolicyConfig:
+    return _from_dict(PolicyConfig, json.loads(text))
+
+
+# --------------------------------------------------------------------------- presets
+
+PRESETS: dict[str, Callable[[], RunConfig]] = {}
+
+
+def preset(fn: Callable[[], RunConfig]) -> Callable[[], RunConfig]:
+    PRESETS[fn.__name__.replace("_", "-")] = fn
+    return fn
+
+
+def get_preset(name: str) -> RunConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
+    return PRESETS[name]()
+
+
+@preset
+def smoke() -> RunConfig:
+    """Tiny end-to-end check (tests, CI): 2 base tasks, 2 lifelong tasks, all methods."""
+    from limode.benchmarks.metaworld import CW10
+
+    return RunConfig(
+        name="smoke",
+        base_tasks=("reach-v3", "drawer-close-v3"),
+        lifelong_tasks=CW10[:2],
+        methods=("limode", "seqft", "er", "tail", "multitask"),
+        policy=PolicyConfig(embed_dim=32, n_layers=2, n_heads=2, history=4, language="onehot"),
+        experts=LifelongExpertConfig(rank=4, replay_tokens=32, replay_epochs=2),
+        data=DataConfig(demos_per_task=3),
+        pretrain=TrainConfig(epochs=2, lr=1e-3, eval_every=0, max_steps_per_epoch=10),
+        lifelong=TrainConfig(epochs=2, lr=1e-3, eval_every=1, max_steps_per_epoch=5),
+        eval=EvalConfig(episodes=2, max_steps=40, workers=2),
+        er_memories_per_task=64,
+    )
+
+
+@preset
+def quick() -> RunConfig:
+    """Default of `limode run`: a subset of the base tasks, the first 5 CW10 tasks (~20 min)."""
+    from limode.benchmarks.metaworld import BASE_TASKS, CW10
+
+    return RunConfig(
+        name="quick",
+        base_tasks=BASE_TASKS[::4],
+        lifelong_tasks=CW10[:5],
+        methods=("limode", "seqft", "er", "tail"),
+        policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10),
+        data=DataConfig(demos_per_task=20),
+        pretrain=TrainConfig(epochs=6, lr=1e-3, eval_every=0),
+        lifelong=TrainConfig(epochs=6, lr=1e-3, eval_every=2),
+        eval=EvalConfig(episodes=10, max_steps=200, workers=2),
+        experts=LifelongExpertConfig(replay_epochs=10),
+        er_memories_per_task=1000,
+    )
+
+
+@preset
+def cw10() -> RunConfig:
+    """The full protocol: 40 base tasks, the 10 CW10 tasks, 3 seeds, all methods."""
+    from limode.benchmarks.metaworld import BASE_TASKS, CW10
+
+    return RunConfig(
+        name="cw10",
+        base_tasks=BASE_TASKS,
+        lifelong_tasks=CW10,
+        methods=("limode", "seqft", "er", "tail", "multitask"),
+        seeds=(0, 1, 2),
+        policy=PolicyConfig(embed_dim=128, n_layers=4, n_heads=4, history=10),
+        data=DataConfig(demos_per_task=50),
+        pretrain=TrainConfig(epochs=30, lr=1e-3, eval_every=0),
+        lifelong=TrainConfig(epochs=10, lr=1e-3, eval_every=2),
+        eval=EvalConfig(episodes=20, max_steps=None, workers=2),
+    )

@@ -1,0 +1,116 @@
+"""Demonstrations in the LIBERO / robomimic hdf5 layout.
+
+    data/                      attrs: instruction, task, benchmark, problem_info (JSON, LIBERO style)
+      demo_0/obs/<key>         (L, *shape) per observation key
+      demo_0/actions           (L, A)
+      demo_1/ ...
+
+The same reader opens official LIBERO files (their instruction lives in `problem_info`).
+Files are written to a temporary sibling and renamed, so a crash never leaves a half file.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from limode.utils import atomic_path
+
+
+@dataclass
+class Episode:
+    obs: dict[str, np.ndarray]  # key -> (L, *shape)
+    actions: np.ndarray  # (L, A)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class Demos:
+    task: str
+    instruction: str
+    episodes: list[Episode]
+
+
+def write_demos(path: Path, demos: Demos, benchmark: str) -> None:
+    path = Path(path)
+    tmp = atomic_path(path)
+    try:
+        with h5py.File(tmp, "w") as f:
+            g = f.create_group("data")
+            g.attrs["instruction"] = demos.instruction
+            g.attrs["task"] = demos.task
+            g.attrs["benchmark"] = benchmark
+            g.attrs["problem_info"] = json.dumps({"language_instruction": demos.instruction})
+            total = 0
+            for i, ep in enumerate(demos.episodes):
+                d = g.create_group(f"demo_{i}")
+                d.attrs["num_samples"] = len(ep)
+                for k, v in ep.obs.items():
+                    d.create_dataset(f"obs/{k}", data=v, compression="gzip" if v.dtype == np.uint8 else None)
+                d.create_dataset("actions", data=ep.actions.astype(np.float32))
+                total += len(ep)
+            g.attrs["total"] = total
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def read_demos(path: Path, obs_keys: dict[str, tuple[int, ...]] | None = None, action_dim: int | None = None) -> Demos:
+    """Read a demo file, checking keys and shapes; errors name the file, the key and what was expected."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"demonstration file {path} does not exist (generate it with `limode demos`)")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path}: not a readable hdf5 file ({e})") from None
+    with f:
+        if "data" not in f:
+            raise ValueError(f"{path}: missing group 'data' (expected the LIBERO/robomimic layout data/demo_i/...)")
+        g = f["data"]
+        instruction = g.attrs.get("instruction")
+        if instruction is None and "problem_info" in g.attrs:
+            instruction = json.loads(g.attrs["problem_info"]).get("language_instruction")
+        if instruction is None:
+            raise ValueError(f"{path}: data has no 'instruction' or 'problem_info' attribute")
+        names = sorted((k for k in g if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
+        if not names:
+            raise ValueError(f"{path}: 'data' holds no demo_i groups")
+        episodes = []
+        for name in names:
+            d = g[name]
+            if "actions" not in d or "obs" not in d:
+                raise ValueError(f"{path}: data/{name} lacks 'actions' or 'obs'")
+            actions = d["actions"][()]
+            if actions.ndim != 2 or (action_dim is not None and actions.shape[1] != action_dim):
+                raise ValueError(f"{path}: data/{name}/actions has shape {actions.shape}; expected (L, {action_dim})")
+            keys = obs_keys or {k: None for k in d["obs"]}
+            obs = {}
+            for k, shape in keys.items():
+                if k not in d["obs"]:
+                    raise ValueError(f"{path}: data/{name}/obs/{k} missing; file has {sorted(d['obs'])}")
+                v = d["obs"][k][()]
+                if shape is not None and tuple(v.shape[1:]) != tuple(shape):
+                    raise ValueError(f"{path}: data/{name}/obs/{k} has per-step shape {v.shape[1:]}; expected {tuple(shape)}")
+                if len(v) != len(actions):
+                    raise ValueError(f"{path}: data/{name}/obs/{k} has {len(v)} steps but actions have {len(actions)}")
+                obs[k] = v
+            episodes.append(Episode(obs, actions.astype(np.float32)))
+        task = str(g.attrs.get("task", path.stem))
+    return Demos(task=task, instruction=str(instruction), episodes=episodes)
+
+
+def count_demos(path: Path) -> int:
+    """Number of demos in a readable file, 0 when absent or unreadable (used to resume)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return sum(1 for k in f["data"] if k.startswith("demo_"))
+    except (OSError, KeyError):
+        return 0

@@ -1,0 +1,110 @@
+"""Rollout evaluation in parallel worker processes.
+
+A persistent pool of `spawn`ed workers (one torch thread each) lives for the whole run. Each
+evaluation ships the policy (pickled, CPU) and a chunk of held-out seeds to every worker; a
+worker steps its envs in lock-step and runs one batched policy forward per step for all its
+envs. Envs are cached per worker, so each is built once per run.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import io
+import multiprocessing as mp
+
+import numpy as np
+import torch
+
+_ENVS: dict = {}
+
+
+def _init_worker():
+    torch.set_num_threads(1)
+    import warnings
+
+    warnings.filterwarnings("ignore")
+
+
+def _envs(benchmark_name, task, n, obs_mode, image_size):
+    from limode.benchmarks import get_benchmark
+
+    key = (benchmark_name, task, obs_mode, image_size)
+    lst = _ENVS.setdefault(key, [])
+    while len(lst) < n:
+        lst.append(get_benchmark(benchmark_name).make_env(task, obs_mode, image_size))
+    return lst[:n]
+
+
+def run_episodes(policy, benchmark_name: str, task: str, seeds: list[int], lang: np.ndarray, max_steps: int,
+                 obs_mode: str = "state", image_size: int = 64) -> list[bool]:
+    """Run len(seeds) episodes of `task` in lock-step with one batched forward per step."""
+    policy.eval()
+    envs = _envs(benchmark_name, task, len(seeds), obs_mode, image_size)
+    T = policy.cfg.history
+    keys = list(policy.obs_shapes)
+    first = [env.reset(s) for env, s in zip(envs, seeds)]
+    hist = {k: np.repeat(np.stack([o[k] for o in first])[:, None], T, axis=1) for k in keys}  # (n, T, ...)
+    done = np.zeros(len(envs), dtype=bool)
+    success = np.zeros(len(envs), dtype=bool)
+    lang_t = torch.as_tensor(lang, dtype=torch.float32)[None]
+    for _ in range(max_steps):
+        act_idx = np.flatnonzero(~done)
+        if act_idx.size == 0:
+            break
+        obs = {k: torch.from_numpy(hist[k][act_idx]) for k in keys}
+        actions = policy.select_action(obs, lang_t.expand(len(act_idx), -1)).numpy()
+        for a, i in zip(actions, act_idx):
+            o, ok = envs[i].step(a)
+            for k in keys:  # slide the history window
+                hist[k][i, :-1] = hist[k][i, 1:]
+                hist[k][i, -1] = o[k]
+            if ok:
+                success[i] = done[i] = True
+    return success.tolist()
+
+
+def _worker_job(blob: bytes, benchmark_name, task, seeds, lang, max_steps, obs_mode, image_size):
+    policy = torch.load(io.BytesIO(blob), weights_only=False)
+    return run_episodes(policy, benchmark_name, task, seeds, lang, max_steps, obs_mode, image_size)
+
+
+class Evaluator:
+    """evaluate(policy, task, lang) -> success rate over `episodes` held-out layouts."""
+
+    def __init__(self, benchmark, episodes: int, max_steps: int | None, workers: int, obs_mode: str,
+                 image_size: int):
+        self.bench, self.episodes, self.workers = benchmark, episodes, max(1, workers)
+        self.max_steps = max_steps or benchmark.max_episode_steps
+        self.obs_mode, self.image_size = obs_mode, image_size
+        self._pool = None
+
+    def _get_pool(self):
+        if self._pool is None and self.workers > 1:
+            self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                                initializer=_init_worker)
+        return self._pool
+
+    def evaluate(self, policy, task: str, lang: np.ndarray) -> float:
+        seeds = [self.bench.eval_seed(task, i) for i in range(self.episodes)]
+        was_training = policy.training
+        policy.eval()
+        pool = self._get_pool()
+        try:
+            if pool is None:
+                results = run_episodes(policy, self.bench.name, task, seeds, lang, self.max_steps,
+                                       self.obs_mode, self.image_size)
+            else:
+                buf = io.BytesIO()
+                torch.save(policy, buf)
+                blob = buf.getvalue()
+                chunks = [c.tolist() for c in np.array_split(seeds, self.workers) if len(c)]
+                futs = [pool.submit(_worker_job, blob, self.bench.name, task, c, lang, self.max_steps,
+                                    self.obs_mode, self.image_size) for c in chunks]
+                results = [r for f in futs for r in f.result()]
+        finally:
+            policy.train(was_training)
+        return float(np.mean(results))
+
+    def close(self):
+        if self._pool is not None:
+            self._pool.shutdown(cancel_futures=True)
+            self._pool = None

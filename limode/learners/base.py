@@ -1,0 +1,82 @@
+"""The learner protocol (LIBERO's lifelong loop): start_task / observe / end_task.
+
+A learner owns a policy and its optimiser. The shared trainer (`limode.trainer`) calls:
+    data = learner.training_data(k, demos, lang, ...)   which demonstrations task k trains on
+    learner.start_task(k)                                 grow/freeze parameters, new optimiser
+    learner.observe(batch)                                one optimisation step
+    learner.end_task(k, data)                             memories, replay
+    learner.policy_for_task(j)                            the policy to evaluate on task j
+The base class is sequential full fine-tuning; other learners override only what differs.
+"""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from limode.config import RunConfig
+from limode.data.dataset import WindowDataset
+
+
+class Learner:
+    name = "base"
+    backbone = "dense"  # which pre-trained backbone the learner starts from: "dense" or "dymoes"
+
+    def __init__(self, policy, cfg: RunConfig):
+        self.policy, self.cfg = policy, cfg
+        self.train_cfg = cfg.lifelong
+        self.opt: torch.optim.Optimizer | None = None
+        self.task = -1
+
+    # ---------------------------------------------------------------- hooks
+    def training_data(self, k: int, demos: list, lang: np.ndarray, history: int, keys: list[str]) -> WindowDataset:
+        return WindowDataset([demos[k]], lang[k:k + 1], history, keys)
+
+    def start_task(self, k: int) -> None:
+        self.task = k
+        self.opt = self.make_optimizer()
+
+    def make_optimizer(self):
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        return torch.optim.AdamW(params, lr=self.train_cfg.lr, weight_decay=self.train_cfg.weight_decay, fused=True)
+
+    def loss(self, batch) -> tuple[torch.Tensor, dict]:
+        return self.policy(batch)
+
+    def observe(self, batch) -> dict:
+        self.policy.train()
+        loss, info = self.loss(batch)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], self.train_cfg.grad_clip)
+        self.opt.step()
+        info["loss"] = float(loss.detach())
+        return info
+
+    def end_task(self, k: int, data: WindowDataset) -> None:
+        pass
+
+    def policy_for_task(self, j: int):
+        return self.policy
+
+    # ---------------------------------------------------------------- bookkeeping
+    def snapshot(self):
+        return copy.deepcopy(self.policy.state_dict())
+
+    def restore(self, snap) -> None:
+        self.policy.load_state_dict(snap)
+
+    def trainable_params(self) -> int:
+        """Parameters trained during the lifelong stage (all tasks together)."""
+        return sum(p.numel() for p in self.policy.parameters())
+
+    def total_params(self) -> int:
+        return sum(p.numel() for p in self.policy.parameters())
+
+    def replay_bytes_per_task(self) -> list[int]:
+        return []
+
+    def adapter_spec(self) -> dict | None:
+        """How to rebuild the adapted policy from a checkpoint (None: plain policy)."""
+        return None

@@ -1,0 +1,53 @@
+"""ER (LIBERO-style experience replay): stored sequences of old tasks mixed into every batch."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from limode.learners import register
+from limode.learners.base import Learner
+
+
+def _cat(a, b):
+    if isinstance(a, dict):
+        return {k: _cat(a[k], b[k]) for k in a}
+    return torch.cat([a, b])
+
+
+def _index(batch, idx):
+    if isinstance(batch, dict):
+        return {k: _index(v, idx) for k, v in batch.items()}
+    return batch[idx]
+
+
+def _nbytes(batch) -> int:
+    if isinstance(batch, dict):
+        return sum(_nbytes(v) for v in batch.values())
+    return batch.numel() * batch.element_size()
+
+
+@register("er")
+class ER(Learner):
+    name = "er"
+
+    def __init__(self, policy, cfg):
+        super().__init__(policy, cfg)
+        self.memory = None  # one batch dict holding every stored window
+        self.bytes_per_task: list[int] = []
+        self.rng = np.random.default_rng(cfg.seeds[0] + 1)
+
+    def loss(self, batch):
+        if self.memory is not None:
+            n = len(batch["actions"])
+            idx = torch.from_numpy(self.rng.integers(0, len(self.memory["actions"]), n))
+            batch = _cat(batch, _index(self.memory, idx))  # current + equally many replayed windows
+        return self.policy(batch)
+
+    def end_task(self, k, data):
+        n = min(self.cfg.er_memories_per_task, len(data))
+        stored = data.batch(self.rng.choice(len(data), n, replace=False))
+        self.bytes_per_task.append(_nbytes(stored))
+        self.memory = stored if self.memory is None else _cat(self.memory, stored)
+
+    def replay_bytes_per_task(self):
+        return list(self.bytes_per_task)

@@ -1,0 +1,34 @@
+"""TAIL: a task-specific LoRA per task on the frozen backbone; the oracle task id picks it at evaluation."""
+from limode.learners import register
+from limode.learners.base import Learner
+from limode.moe import TaskLoRA, attach, banks
+
+
+@register("tail")
+class TAIL(Learner):
+    name = "tail"
+
+    def __init__(self, policy, cfg):
+        super().__init__(policy, cfg)
+        for p in policy.parameters():
+            p.requires_grad_(False)
+        attach(policy.transformer, lambda lin: TaskLoRA(lin, cfg.experts.rank), cfg.experts.targets)
+        self.banks = banks(policy, TaskLoRA)
+
+    def start_task(self, k):
+        for b in self.banks:
+            b.add_expert()
+            b.active = k
+        super().start_task(k)
+
+    def policy_for_task(self, j):
+        for b in self.banks:
+            b.active = j  # oracle task identifier
+        return self.policy
+
+    def trainable_params(self):
+        return sum(p.numel() for b in self.banks for p in list(b.A) + list(b.B))
+
+    def adapter_spec(self):
+        return {"kind": "tasklora", "n_experts": self.banks[0].n_experts, "rank": self.cfg.experts.rank,
+                "targets": list(self.cfg.experts.targets)}

@@ -1,0 +1,144 @@
+"""DyMoES: Dynamic Mixture of Experts Structure (paper Sec. III-A, Eq. 3).
+
+    DyMoES(x) = E_B(x) + sum_{i: g_i(x) > 0} a_i(x) * dE_{r_i}(x)
+
+E_B is the shared base expert (the block's FFN), dE_{r_i}(x) = B_i A_i x are low-rank experts of
+heterogeneous ranks r_i. The router scores s = cos(x, W_router) and the visual-dynamics threshold
+M = MLP(f_o - f_{o-T}) give the activation g = sign(sigma(s) - (1 - sigma(M))) ("top-any": any
+number K in [0, N_E] of experts per token).
+
+Our exact reading of the paper (the paper leaves three things open):
+* a_i = Softmax(g_i) over the active set. g is +1 on every active expert, so in the forward pass
+  a_i = 1/K for the K active experts (the softmax of equal logits). We keep this literal reading
+  rather than substituting the scores s: the paper writes the softmax of g, not of s.
+* The straight-through rule "copy the gradient of g to sigma(s) - (1 - sigma(M))" is applied as
+  g = h + (sign(h) - h).detach() with h the pre-sign score; the expert weight is then
+  w_i = (1 + g_i) / 2 / max(K, 1), which equals a_i on active experts and 0 on inactive ones in
+  the forward pass, while every expert passes d(loss)/d(w_i) back to h, hence to W_router and to
+  the threshold MLP. K is a count and carries no gradient. All experts are computed anyway (see
+  below), so inactive experts' gradients cost nothing extra.
+* M is one scalar per token (the threshold of the token's timestep, shared by its experts):
+  "a larger learned temporal-difference score decreases *the* activation threshold".
+* f_{o-T}: the token's timestep is compared with the oldest frame of the history window
+  (window length T); for the newest step, which is the executed action, that is the full window.
+
+Experts are evaluated without a loop over experts: one concatenated A of shape (C, sum r) and B
+of shape (sum r, C); the per-expert weight is broadcast onto its rank slice. A layer therefore
+costs the same two thin matmuls whatever K is.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from limode.config import DyMoESConfig
+
+
+def lowrank_mix(x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, weights: torch.Tensor,
+                slice_index: torch.Tensor) -> torch.Tensor:
+    """sum_i weights_i * B_i A_i x for experts stored as concatenated rank slices.
+
+    x: (N, C_in); A: (C_in, R) with R = sum of ranks; B: (R, C_out);
+    weights: (N, E) per-expert coefficients; slice_index: (R,) long, expert id of each rank column.
+    """
+    z = x @ A  # (N, R)
+    z = z * weights.index_select(-1, slice_index)  # (N, R): each rank column scaled by its expert's weight
+    return z @ B  # (N, C_out)
+
+
+class FFN(nn.Module):
+    """The dense transformer FFN; also DyMoES's shared base expert E_B."""
+
+    def __init__(self, dim: int, hidden: int, dropout: float = 0.0):
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, dyn: torch.Tensor | None = None) -> torch.Tensor:
+        return self.drop(self.fc2(F.gelu(self.fc1(x))))
+
+
+class DyMoES(nn.Module):
+    """Drop-in replacement for a transformer FFN.
+
+    forward(x, dyn): x (B, L, C) tokens, dyn (B, L, C) visual temporal difference f_o - f_{o-T} of
+    each token's timestep (None: zeros, i.e. no motion). Routing statistics of the last forward
+    are kept in `self.last_stats` (K per token, threshold M, pre-sign scores) for tests and plots.
+    """
+
+    def __init__(self, dim: int, hidden: int, cfg: DyMoESConfig | None = None, dropout: float = 0.0):
+        super().__init__()
+        self.cfg = cfg = cfg or DyMoESConfig()
+        self.base = FFN(dim, hidden, dropout)  # E_B
+        self.n_experts = len(cfg.ranks)
+        R = sum(cfg.ranks)
+        self.A = nn.Parameter(torch.empty(dim, R))
+        self.B = nn.Parameter(torch.zeros(R, dim))  # LoRA-style: experts start as zero maps
+        nn.init.kaiming_uniform_(self.A.T, a=5 ** 0.5)
+        self.register_buffer("slice_index", torch.repeat_interleave(
+            torch.arange(self.n_experts), torch.tensor(cfg.ranks)), persistent=False)
+        self.router = nn.Parameter(torch.randn(dim, self.n_experts) / dim ** 0.5)  # W_router (C, N_E)
+        if cfg.threshold == "dynamics":
+            self.threshold = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 1))
+        else:  # "Shared M": one learned constant
+            self.threshold_const = nn.Parameter(torch.zeros(1))
+        self.last_stats: dict[str, torch.Tensor] = {}
+
+    # ------------------------------------------------------------------ routing
+    def _threshold(self, dyn: torch.Tensor) -> torch.Tensor:
+        if self.cfg.threshold == "dynamics":
+            return self.threshold(dyn)  # (N, 1)
+        return self.threshold_const.expand(dyn.shape[0], 1)
+
+    def route(self, x: torch.Tensor, dyn: torch.Tensor) -> torch.Tensor:
+        """Per-expert weights (N, E) for tokens x (N, C) with dynamics features dyn (N, C)."""
+        s = F.normalize(x, dim=-1) @ F.normalize(self.router, dim=0)  # (N, E) cosine scores
+        M = self._threshold(dyn)  # (N, 1)
+        h = torch.sigmoid(s) - (1.0 - torch.sigmoid(M))  # (N, E) pre-sign score
+        routing = self.cfg.routing
+        if routing == "top_any":
+            g = h + (torch.sign(h) - h).detach()  # sign forward, identity backward (paper)
+            m = (1.0 + g) / 2.0  # 0/1 activation with the straight-through gradient
+        elif routing == "gumbel":
+            logits = h * 8.0  # h lies in (-1, 1); scale to a useful logit range
+            if self.training:
+                u = torch.rand_like(logits).clamp_(1e-6, 1 - 1e-6)
+                logits = logits + torch.log(u) - torch.log1p(-u)  # logistic = difference of Gumbels
+            soft = torch.sigmoid(logits / self.cfg.gumbel_tau)
+            m = soft + ((soft > 0.5).float() - soft).detach()
+        else:  # "top_k": fixed number of experts, softmax over the selected scores
+            idx = h.topk(self.cfg.top_k, dim=-1).indices
+            mask = torch.zeros_like(h).scatter_(-1, idx, 1.0)
+            w = torch.softmax(h.masked_fill(mask == 0, float("-inf")), dim=-1)
+            self._stats(h, M, mask)
+            return w
+        K = m.detach().sum(-1, keepdim=True)  # (N, 1) number of active experts
+        w = m / K.clamp(min=1.0)  # a_i = 1/K on the active set (softmax of equal g's)
+        self._stats(h, M, m.detach())
+        return w
+
+    def _stats(self, h, M, mask):
+        self.last_stats = {"K": mask.sum(-1), "M": M.detach().squeeze(-1), "scores": h.detach(),
+                           "active": mask}
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, x: torch.Tensor, dyn: torch.Tensor | None = None) -> torch.Tensor:
+        Bsz, L, C = x.shape
+        if dyn is None:
+            dyn = torch.zeros_like(x)
+        xf, df = x.reshape(-1, C), dyn.reshape(-1, C)  # (N, C), N = B*L
+        if self.cfg.token_wise:
+            w = self.route(xf, df)  # (N, E)
+        else:  # "Shared MoE": one combination per sequence, from the mean token
+            w = self.route(x.mean(1), dyn.mean(1))  # (B, E)
+            w = w.repeat_interleave(L, dim=0)  # (N, E)
+        out = self.base.fc2(F.gelu(self.base.fc1(xf))) + lowrank_mix(xf, self.A, self.B, w, self.slice_index)
+        return self.base.drop(out).reshape(Bsz, L, C)
+
+    def rdr_loss(self) -> torch.Tensor:
+        """L_RDR = 1/2 ||W^T W - I||_F^2 on the gating network (paper Eq. 4)."""
+        W = self.router
+        eye = torch.eye(W.shape[1], device=W.device, dtype=W.dtype)
+        return 0.5 * ((W.T @ W - eye) ** 2).sum()

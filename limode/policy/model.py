@@ -1,0 +1,120 @@
+"""The TAIL/LIBERO-style policy, top to bottom.
+
+Per timestep t of the history window the policy builds `n_tok` tokens:
+    [action query, language, visual_1 .. visual_V, proprio]
+where visual tokens come from camera images (ConvEncoder) or, in state mode, from the object-state
+vector (StateEncoder); both are FiLM-conditioned on the instruction embedding. A block-causal
+transformer mixes them over time; the output at the action-query token of each timestep feeds the
+GMM head. DyMoES layers receive the visual temporal difference of each timestep (mean visual
+token at t minus the one at the window's oldest step).
+
+Batch contract (what `limode.data` yields and what rollouts build):
+    obs:     {key: (B, T, *shape)}  float state vectors, uint8 images (H, W, 3)
+    lang:    (B, D_lang)            instruction embedding
+    actions: (B, T, A)              in [-1, 1]           (training only)
+    valid:   (B, T) bool            False on start-of-episode padding (training only)
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from limode.config import PolicyConfig
+from limode.policy.encoders import ConvEncoder, StateEncoder
+from limode.policy.gmm import GMMHead
+from limode.policy.transformer import TemporalTransformer
+
+PROPRIO = "proprio"
+
+
+class Policy(nn.Module):
+    def __init__(self, cfg: PolicyConfig, obs_shapes: dict[str, tuple[int, ...]], action_dim: int, lang_dim: int):
+        super().__init__()
+        if PROPRIO not in obs_shapes:
+            raise ValueError(f"obs_shapes must contain {PROPRIO!r}, got keys {sorted(obs_shapes)}")
+        self.cfg, self.action_dim, self.lang_dim = cfg, action_dim, lang_dim
+        self.obs_shapes = {k: tuple(v) for k, v in obs_shapes.items()}
+        C = cfg.embed_dim
+        self.visual_keys = sorted(k for k in obs_shapes if k != PROPRIO)
+        if not self.visual_keys:
+            raise ValueError("the policy needs at least one visual/object observation besides proprio")
+        enc = {}
+        for k in self.visual_keys:
+            shape = self.obs_shapes[k]
+            enc[k] = ConvEncoder(C, lang_dim) if len(shape) == 3 else StateEncoder(shape[0], C, lang_dim)
+        enc[PROPRIO] = StateEncoder(self.obs_shapes[PROPRIO][0], C)
+        self.encoders = nn.ModuleDict(enc)
+        self.lang_proj = nn.Linear(lang_dim, C)
+        self.action_query = nn.Parameter(torch.zeros(C))
+        self.n_tok = 3 + len(self.visual_keys)
+        self.transformer = TemporalTransformer(C, cfg.n_layers, cfg.n_heads, cfg.history, self.n_tok,
+                                               cfg.dropout, cfg.moe)
+        self.head = GMMHead(C, action_dim, cfg.gmm_modes, cfg.gmm_min_std)
+        # state normaliser, fitted on the pre-training data and saved inside the policy
+        for k, shape in self.obs_shapes.items():
+            if len(shape) == 1:
+                self.register_buffer(f"mean_{k}", torch.zeros(shape))
+                self.register_buffer(f"std_{k}", torch.ones(shape))
+
+    # ------------------------------------------------------------------ normaliser
+    def set_normalizer(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
+        for k, (mean, std) in stats.items():
+            getattr(self, f"mean_{k}").copy_(torch.as_tensor(mean))
+            getattr(self, f"std_{k}").copy_(torch.as_tensor(std).clamp(min=1e-3))
+
+    def check_obs(self, obs: dict[str, torch.Tensor]) -> None:
+        for k, shape in self.obs_shapes.items():
+            if k not in obs:
+                raise ValueError(f"observation key {k!r} missing; the policy expects {sorted(self.obs_shapes)}")
+            if tuple(obs[k].shape[2:]) != shape:
+                raise ValueError(f"observation {k!r} has shape {tuple(obs[k].shape[2:])} per step; "
+                                 f"the policy expects {shape}")
+
+    # ------------------------------------------------------------------ model
+    def encode(self, obs: dict[str, torch.Tensor], lang: torch.Tensor):
+        """-> tokens (B, T, n_tok, C), dyn (B, T, C)."""
+        B, T = obs[PROPRIO].shape[:2]
+        lang_bt = lang.repeat_interleave(T, dim=0)  # (B*T, D)
+
+        def run(k):
+            x = obs[k].reshape(B * T, *self.obs_shapes[k])
+            if len(self.obs_shapes[k]) == 1:
+                x = (x.float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}")
+            return self.encoders[k](x, lang_bt).reshape(B, T, -1)  # (B, T, C)
+
+        visual = torch.stack([run(k) for k in self.visual_keys], dim=2)  # (B, T, V, C)
+        C = visual.shape[-1]
+        tokens = torch.cat([
+            self.action_query.expand(B, T, 1, C),
+            self.lang_proj(lang).view(B, 1, 1, C).expand(B, T, 1, C),
+            visual,
+            run(PROPRIO).unsqueeze(2),
+        ], dim=2)  # (B, T, n_tok, C)
+        f = visual.mean(2)  # (B, T, C) visual token per timestep
+        dyn = f - f[:, :1]  # f_o - f_{o-T}: difference to the oldest step of the window
+        return tokens, dyn
+
+    def distribution(self, obs, lang):
+        tokens, dyn = self.encode(obs, lang)
+        h = self.transformer(tokens, dyn)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
+        return self.head(h)
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """Behaviour-cloning NLL over valid timesteps -> (loss, info)."""
+        means, stds, logits = self.distribution(batch["obs"], batch["lang"])
+        logp = GMMHead.log_prob(means, stds, logits, batch["actions"])  # (B, T)
+        valid = batch["valid"].float()
+        nll = -(logp * valid).sum() / valid.sum().clamp(min=1.0)
+        return nll, {"nll": float(nll.detach())}
+
+    @torch.no_grad()
+    def select_action(self, obs: dict[str, torch.Tensor], lang: torch.Tensor) -> torch.Tensor:
+        """Action for the newest step of each window: obs {key: (B, T, ...)}, lang (B, D) -> (B, A)."""
+        means, stds, logits = self.distribution(obs, lang)
+        return GMMHead.mode_action(means[:, -1], stds[:, -1], logits[:, -1])
+
+    def rdr_loss(self) -> torch.Tensor:
+        layers = self.transformer.moe_layers()
+        if not layers:
+            return self.action_query.new_zeros(())
+        return torch.stack([m.rdr_loss() for m in layers]).sum()

@@ -1,0 +1,213 @@
+"""The stages, each its own function: demos -> pre-training -> lifelong loop -> results.
+
+`run(cfg, out)` is `limode run`: for every seed it pre-trains the backbones the methods need
+(dense for the baselines, DyMoES for LiMoDE), runs LIBERO's lifelong protocol per method and
+writes `results.json` (atomically) plus a success-matrix heatmap per method.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from limode.benchmarks import get_benchmark
+from limode.checkpoint import load_checkpoint, save_checkpoint
+from limode.config import RunConfig
+from limode.data import WindowDataset, ensure_demos, load_task_demos
+from limode.eval.metrics import lifelong_metrics
+from limode.eval.rollout import Evaluator
+from limode.learners import get_learner
+from limode.policy.language import lang_dim, task_embeddings
+from limode.policy.model import Policy
+from limode.utils import seed_everything, write_json_atomic
+
+
+def log(msg: str) -> None:
+    tqdm.write(msg)
+
+
+# ------------------------------------------------------------------------------ data
+def prepare_demos(cfg: RunConfig, bench, tasks) -> dict:
+    for t in tasks:
+        bench.check_task(t)
+    p = cfg.policy
+    bar = tqdm(total=len(tasks), desc="demos", unit="task")
+
+    def done(info):
+        bar.update(1)
+        bar.set_postfix_str(f"{info['task']} {info['kept']}/{info['attempts']}")
+
+    paths = ensure_demos(bench.name, tasks, cfg.data.demos_per_task, cfg.data.data_dir, p.obs_mode, p.image_size,
+                         cfg.data.extra_steps, cfg.eval.workers, progress=done)
+    bar.update(len(tasks) - bar.n)
+    bar.close()
+    return load_task_demos(paths, bench.obs_shapes(p.obs_mode, p.image_size), bench.action_dim,
+                           cfg.data.demos_per_task)
+
+
+def make_policy(cfg: RunConfig, bench, backbone: str) -> Policy:
+    pcfg = dataclasses.replace(cfg.policy, moe=cfg.dymoes if backbone == "dymoes" else None)
+    return Policy(pcfg, bench.obs_shapes(pcfg.obs_mode, pcfg.image_size), bench.action_dim,
+                  lang_dim(pcfg.language, bench))
+
+
+# ------------------------------------------------------------------------------ stage 1
+def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_dir: Path) -> Path:
+    """Multi-task pre-training on the base tasks with L_BC + lambda * sum L_RDR; returns the checkpoint dir."""
+    seed_everything(seed)
+    policy = make_policy(cfg, bench, backbone)
+    tasks = list(demos)
+    lang = task_embeddings(bench, tasks, cfg.policy.language)
+    data = WindowDataset([demos[t] for t in tasks], lang, cfg.policy.history, list(policy.obs_shapes))
+    policy.set_normalizer({k: (torch.as_tensor(m), torch.as_tensor(s)) for k, (m, s) in data.normalizer().items()})
+    tc = cfg.pretrain
+    opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
+    steps_per_epoch = min(len(data) // tc.batch_size or 1, tc.max_steps_per_epoch or 1 << 30)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, tc.epochs * steps_per_epoch))
+    rng = np.random.default_rng(seed)
+    rdr_w = cfg.dymoes.rdr_weight if backbone == "dymoes" else 0.0
+    policy.train()
+    bar = tqdm(total=tc.epochs * steps_per_epoch, desc=f"pretrain {backbone} seed{seed}", unit="step")
+    for epoch in range(tc.epochs):
+        for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
+            nll, info = policy(batch)
+            loss = nll + rdr_w * policy.rdr_loss() if rdr_w else nll
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
+            opt.step()
+            sched.step()
+            bar.update(1)
+            bar.set_postfix(nll=f"{info['nll']:.3f}", epoch=epoch + 1)
+    bar.close()
+    ckpt = out_dir / "pretrain" / f"{backbone}-seed{seed}"
+    save_checkpoint(policy, ckpt, benchmark=bench.name, tasks=tasks, stage="pretrain", backbone=backbone)
+    return ckpt
+
+
+# ------------------------------------------------------------------------------ stage 2
+def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, demos: dict, evaluator: Evaluator,
+             out_dir: Path | None = None) -> dict:
+    """LIBERO's lifelong protocol for one method and seed; returns its result record."""
+    t0 = time.time()
+    seed_everything(seed)
+    learner_cls = get_learner(method)
+    policy, _ = load_checkpoint(pretrained)
+    learner = learner_cls(policy, cfg)
+    tasks = list(demos)
+    lang = task_embeddings(bench, tasks, cfg.policy.language)
+    demo_list = [demos[t] for t in tasks]
+    tc = cfg.lifelong
+    K = len(tasks)
+    S = [[None] * K for _ in range(K)]
+    curves = []
+    rng = np.random.default_rng(seed)
+    keys = list(policy.obs_shapes)
+    for k, task in enumerate(tasks):
+        data = learner.training_data(k, demo_list, lang, cfg.policy.history, keys)
+        learner.start_task(k)
+        evals = sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
+        curve = [evaluator.evaluate(learner.policy_for_task(k), task, lang[k])]  # epoch 0
+        best, snap = curve[0], learner.snapshot()
+        bar = tqdm(range(1, tc.epochs + 1), desc=f"{method} s{seed} task {k + 1}/{K} {task}", unit="ep")
+        for epoch in bar:
+            for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
+                info = learner.observe(batch)
+            if epoch in evals:
+                sr = evaluator.evaluate(learner.policy_for_task(k), task, lang[k])
+                curve.append(sr)
+                if sr >= best:  # keep the best checkpoint; on ties the later (more trained) one
+                    best, snap = sr, learner.snapshot()
+            bar.set_postfix(loss=f"{info['loss']:.3f}", sr=f"{curve[-1]:.2f}")
+        bar.close()
+        learner.restore(snap)
+        learner.end_task(k, data)
+        for j in range(k + 1):
+            S[k][j] = evaluator.evaluate(learner.policy_for_task(j), tasks[j], lang[j])
+        curves.append(curve)
+        log(f"[{method} seed {seed}] after task {k + 1}/{K} ({task}): curve {np.round(curve, 2).tolist()}, "
+            f"row {np.round(S[k][:k + 1], 2).tolist()}")
+    if out_dir is not None:
+        save_checkpoint(learner.policy, out_dir / method / f"seed{seed}", learner.adapter_spec(),
+                        benchmark=bench.name, tasks=tasks, stage="lifelong", method=method)
+    return {
+        "tasks": tasks,
+        "success_matrix": S,
+        "curves": curves,
+        "metrics": lifelong_metrics(S, curves),
+        "trainable_params": learner.trainable_params(),
+        "total_params": learner.total_params(),
+        "replay_bytes_per_task": learner.replay_bytes_per_task(),
+        "wall_s": round(time.time() - t0, 1),
+    }
+
+
+# ------------------------------------------------------------------------------ everything
+def aggregate(per_seed: list[dict], seeds) -> dict:
+    """One method's record: seed 0's layout when one seed, means (and stds) over seeds otherwise."""
+    first = per_seed[0]
+    rec = {k: first[k] for k in ("tasks", "trainable_params", "total_params", "replay_bytes_per_task")}
+    if len(per_seed) == 1:
+        rec.update(success_matrix=first["success_matrix"], curves=first["curves"], metrics=first["metrics"])
+    else:
+        K = len(first["tasks"])
+        rec["success_matrix"] = [[float(np.mean([r["success_matrix"][k][j] for r in per_seed])) if j <= k else None
+                                  for j in range(K)] for k in range(K)]
+        rec["curves"] = [np.mean([r["curves"][k] for r in per_seed], axis=0).tolist() for k in range(K)]
+        rec["metrics"] = {m: float(np.mean([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
+        rec["metrics_std"] = {m: float(np.std([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
+    rec["per_seed"] = [dict(seed=s, **{k: r[k] for k in ("success_matrix", "curves", "metrics", "wall_s")})
+                       for s, r in zip(seeds, per_seed)]
+    return rec
+
+
+def run(cfg: RunConfig, out: Path) -> dict:
+    out = Path(out)
+    torch.set_num_threads(cfg.threads)
+    bench = get_benchmark(cfg.benchmark)
+    for m in cfg.methods:
+        get_learner(m)  # fail fast on an unknown method name
+    t0 = time.time()
+    base = prepare_demos(cfg, bench, cfg.base_tasks)
+    life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+    evaluator = Evaluator(bench, cfg.eval.episodes, cfg.eval.max_steps, cfg.eval.workers, cfg.policy.obs_mode,
+                          cfg.policy.image_size)
+    per_method: dict[str, list] = {m: [] for m in cfg.methods}
+    try:
+        for seed in cfg.seeds:
+            ckpts = {}
+            for backbone in sorted({get_learner(m).backbone for m in cfg.methods}):
+                ckpts[backbone] = pretrain(cfg, bench, backbone, seed, base, out)
+            for m in cfg.methods:
+                per_method[m].append(lifelong(cfg, bench, m, seed, ckpts[get_learner(m).backbone], life, evaluator, out))
+    finally:
+        evaluator.close()
+    results = {
+        "benchmark": cfg.benchmark,
+        "preset": cfg.name,
+        "seeds": list(cfg.seeds),
+        "methods": {m: aggregate(r, cfg.seeds) for m, r in per_method.items()},
+        "wall_s": round(time.time() - t0, 1),
+        "config": cfg.to_dict(),
+    }
+    from limode.eval.plots import success_heatmap
+
+    for m, rec in results["methods"].items():
+        success_heatmap(rec["success_matrix"], rec["tasks"], f"{m} ({cfg.name})", out / f"heatmap_{m}.png")
+    write_json_atomic(out / "results.json", results)
+    return results
+
+
+def format_table(results: dict) -> str:
+    rows = [f"{'method':<10} {'FWT':>7} {'NBT':>7} {'AUC':>7} {'trainable':>10} {'replay/task':>12}"]
+    for m, rec in results["methods"].items():
+        mt, sd = rec["metrics"], rec.get("metrics_std")
+        fmt = (lambda k: f"{mt[k]:.3f}") if sd is None else (lambda k: f"{mt[k]:.2f}±{sd[k]:.2f}")
+        rb = rec["replay_bytes_per_task"]
+        replay = f"{np.mean(rb) / 2**20:.2f} MB" if rb else "-"
+        rows.append(f"{m:<10} {fmt('fwt'):>7} {fmt('nbt'):>7} {fmt('auc'):>7} {rec['trainable_params']:>10,} {replay:>12}")
+    return "\n".join(rows)
