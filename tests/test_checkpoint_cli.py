@@ -1,0 +1,87 @@
+"""Checkpoints, bad input and the `smoke` preset end to end, through the real CLI."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from limode.checkpoint import load_checkpoint, save_checkpoint
+from limode.cli import main
+from limode.config import DyMoESConfig, PolicyConfig, RunConfig
+from limode.learners import get_learner
+from limode.metrics import lifelong_metrics
+from limode.policy import Policy
+
+SHAPES = {"proprio": (4,), "object": (35,)}
+
+
+def _obs():
+    torch.manual_seed(1)
+    return {k: torch.randn(2, 3, *s) for k, s in SHAPES.items()}, torch.eye(3)[:2]
+
+
+def test_checkpoint_round_trip_with_lifelong_experts(tmp_path):
+    pcfg = PolicyConfig(embed_dim=16, n_layers=2, n_heads=2, history=3, language="onehot", moe=DyMoESConfig())
+    learner = get_learner("limode")(Policy(pcfg, SHAPES, 4, 3), RunConfig(policy=pcfg))
+    for k in range(3):
+        learner.start_task(k)
+    for b in learner.banks:
+        for B in b.B:
+            torch.nn.init.normal_(B)
+    learner.policy.eval()
+    save_checkpoint(learner.policy, tmp_path / "ck", learner.adapter_spec(), tasks=["a", "b", "c"])
+    policy, spec = load_checkpoint(tmp_path / "ck")
+    obs, lang = _obs()
+    torch.testing.assert_close(policy.select_action(obs, lang), learner.policy.select_action(obs, lang))
+    assert spec["adapters"]["n_experts"] == 3
+    with pytest.raises(ValueError, match="obs_shapes"):
+        load_checkpoint(tmp_path / "ck", expect={"obs_shapes": {"proprio": (4,), "object": (30,)}})
+    (tmp_path / "ck" / "model.safetensors").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="model.safetensors"):
+        load_checkpoint(tmp_path / "ck")
+
+
+def test_checkpoint_from_another_config_is_refused(tmp_path):
+    a = Policy(PolicyConfig(embed_dim=16, n_layers=2, n_heads=2, history=3, language="onehot"), SHAPES, 4, 3)
+    save_checkpoint(a, tmp_path / "ck")
+    spec = json.loads((tmp_path / "ck" / "config.json").read_text())
+    spec["policy"]["embed_dim"] = 32
+    (tmp_path / "ck" / "config.json").write_text(json.dumps(spec))
+    with pytest.raises(ValueError, match="does not match"):
+        load_checkpoint(tmp_path / "ck")
+
+
+def test_cli_rejects_bad_names(tmp_path, capsys):
+    assert main(["run", "--preset", "smoke", "--methods", "limode,ewc", "--out", str(tmp_path / "r")]) == 2
+    assert "unknown method 'ewc'" in capsys.readouterr().err
+    assert main(["demos", "--tasks", "push-v2", "--out", str(tmp_path / "d")]) == 2
+    assert "unknown Meta-World task 'push-v2'" in capsys.readouterr().err
+    assert main(["run", "--preset", "smoke", "--set", "dymoes.routing=nope", "--out", str(tmp_path / "r")]) == 2
+    assert not (tmp_path / "r").exists()  # nothing written on bad input
+
+
+def test_smoke_run_end_to_end(tmp_path, capsys):
+    out = tmp_path / "smoke"
+    assert main(["run", "--preset", "smoke", "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "FWT" in table and "limode" in table
+    res = json.loads((out / "results.json").read_text())
+    assert res["benchmark"] == "metaworld" and res["preset"] == "smoke" and res["seeds"] == [0]
+    assert set(res["methods"]) == {"limode", "seqft", "er", "tail", "multitask"}
+    for name, rec in res["methods"].items():
+        S = rec["success_matrix"]
+        assert len(S) == 2 and S[0][1] is None and S[1][0] is not None
+        assert len(rec["curves"]) == 2 and len(rec["curves"][0]) == 3  # epoch 0, 1, 2
+        assert rec["metrics"] == lifelong_metrics(S, rec["curves"])
+        assert (out / f"heatmap_{name}.png").read_bytes()[:4] == b"\x89PNG"
+        assert rec["trainable_params"] <= rec["total_params"]
+    assert len(res["methods"]["limode"]["replay_bytes_per_task"]) == 2
+    assert res["methods"]["tail"]["trainable_params"] < res["methods"]["seqft"]["trainable_params"]
+    # the stage commands work on the run's own checkpoints
+    ck = out / "limode" / "seed0"
+    assert main(["eval", "--checkpoint", str(ck), "--preset", "smoke", "--episodes", "2",
+                 "--json", str(tmp_path / "ev.json")]) == 0
+    ev = json.loads((tmp_path / "ev.json").read_text())
+    assert set(ev["success"]) == set(res["methods"]["limode"]["tasks"])
+    assert all(0.0 <= v <= 1.0 for v in ev["success"].values())
+    assert not list(out.rglob(".*tmp"))

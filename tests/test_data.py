@@ -1,0 +1,61 @@
+import h5py
+import numpy as np
+import pytest
+
+from limode.data import Demos, Episode, WindowDataset, read_demos, write_demos
+
+
+def _demos(n=2, L=6):
+    rng = np.random.default_rng(0)
+    eps = [Episode({"proprio": rng.normal(size=(L + i, 4)).astype(np.float32),
+                    "object": rng.normal(size=(L + i, 35)).astype(np.float32)},
+                   rng.uniform(-1, 1, size=(L + i, 4)).astype(np.float32)) for i in range(n)]
+    return Demos("push-v3", "push the puck to the goal", eps)
+
+
+SHAPES = {"proprio": (4,), "object": (35,)}
+
+
+def test_hdf5_round_trip_in_libero_layout(tmp_path):
+    p = tmp_path / "push-v3.hdf5"
+    d = _demos()
+    write_demos(p, d, "metaworld")
+    with h5py.File(p) as f:  # the robomimic / LIBERO layout
+        assert f["data/demo_1/obs/object"].shape == (7, 35)
+        assert f["data/demo_0/actions"].shape == (6, 4)
+        assert "language_instruction" in f["data"].attrs["problem_info"]
+    back = read_demos(p, SHAPES, 4)
+    assert back.instruction == d.instruction and back.task == "push-v3"
+    for a, b in zip(d.episodes, back.episodes):
+        np.testing.assert_array_equal(a.actions, b.actions)
+        np.testing.assert_array_equal(a.obs["object"], b.obs["object"])
+    assert not list(tmp_path.glob(".*tmp"))  # nothing half-written left behind
+
+
+def test_bad_demo_files_give_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.hdf5"):
+        read_demos(tmp_path / "missing.hdf5")
+    bad = tmp_path / "corrupt.hdf5"
+    bad.write_bytes(b"not an hdf5 file at all")
+    with pytest.raises(ValueError, match="corrupt.hdf5"):
+        read_demos(bad)
+    p = tmp_path / "ok.hdf5"
+    write_demos(p, _demos(), "metaworld")
+    with pytest.raises(ValueError, match=r"obs/corner_rgb missing"):
+        read_demos(p, {"proprio": (4,), "corner_rgb": (64, 64, 3)})
+    with pytest.raises(ValueError, match=r"obs/object has per-step shape \(35,\); expected \(30,\)"):
+        read_demos(p, {"proprio": (4,), "object": (30,)})
+    with pytest.raises(ValueError, match=r"actions has shape \(6, 4\); expected \(L, 7\)"):
+        read_demos(p, SHAPES, 7)
+
+
+def test_windows_pad_with_the_first_frame_and_mark_it_invalid():
+    d = _demos(n=2, L=3)  # episodes of 3 and 4 steps
+    ds = WindowDataset([d], np.ones((1, 5), np.float32), history=4, obs_keys=["proprio", "object"])
+    assert len(ds) == 7
+    b = ds.batch(np.array([0, 2, 6]))
+    assert b["obs"]["proprio"].shape == (3, 4, 4) and b["lang"].shape == (3, 5)
+    assert b["valid"].tolist() == [[False, False, False, True], [False, True, True, True], [True] * 4]
+    ep0 = d.episodes[0].obs["proprio"]
+    np.testing.assert_array_equal(b["obs"]["proprio"][1].numpy(), ep0[[0, 0, 1, 2]])
+    np.testing.assert_array_equal(b["actions"][2].numpy(), d.episodes[1].actions)  # never crosses episodes

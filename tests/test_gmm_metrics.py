@@ -1,0 +1,39 @@
+import pytest
+import torch
+import torch.distributions as D
+
+from limode.metrics import lifelong_metrics
+from limode.policy import GMMHead
+
+
+def test_gmm_log_prob_matches_torch_distributions():
+    torch.manual_seed(0)
+    head = GMMHead(16, 4, modes=5, min_std=1e-4)
+    h, a = torch.randn(7, 3, 16), torch.rand(7, 3, 4) * 2 - 1
+    means, stds, logits = head(h)
+    ref = D.MixtureSameFamily(D.Categorical(logits=logits), D.Independent(D.Normal(means, stds), 1)).log_prob(a)
+    torch.testing.assert_close(GMMHead.log_prob(means, stds, logits, a), ref, rtol=1e-5, atol=1e-5)
+    assert means.abs().max() < 1 and stds.min() >= 1e-4
+
+
+def test_mode_action_is_mean_of_heaviest_component():
+    means = torch.tensor([[[0.1, 0.2], [0.5, -0.5], [0.9, 0.9]]])
+    logits = torch.tensor([[0.0, 3.0, 1.0]])
+    torch.testing.assert_close(GMMHead.mode_action(means, torch.ones_like(means), logits), torch.tensor([[0.5, -0.5]]))
+
+
+def test_lifelong_metrics_hand_computed():
+    S = [[0.8, None, None], [0.6, 0.9, None], [0.4, 0.7, 1.0]]
+    curves = [[0.2, 0.8, 0.6], [0.0, 0.9, 0.5], [0.5, 1.0, 1.0]]
+    m = lifelong_metrics(S, curves)
+    # held curves: [.2,.8,.8] [0,.9,.9] [.5,1,1] -> means .6 .6 .8333
+    assert m["fwt"] == pytest.approx((0.6 + 0.6 + 5 / 6) / 3)
+    # NBT: task0 mean(.8-.6, .8-.4)=.3, task1 .9-.7=.2, task2 0
+    assert m["nbt"] == pytest.approx(0.5 / 3)
+    # AUC: (.6+.6+.4)/3, (.6+.7)/2, .8333/1
+    assert m["auc"] == pytest.approx((1.6 / 3 + 0.65 + 5 / 6) / 3)
+
+
+def test_lifelong_metrics_rejects_incomplete_matrix():
+    with pytest.raises(ValueError, match=r"success_matrix\[1\]\[0\]"):
+        lifelong_metrics([[1.0, None], [None, 1.0]], [[1.0], [1.0]])

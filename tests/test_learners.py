@@ -1,0 +1,107 @@
+"""Every registered learner meets the same contract on a real policy and real demo windows."""
+import numpy as np
+import pytest
+import torch
+
+from limode.config import DyMoESConfig, LifelongExpertConfig, PolicyConfig, RunConfig, TrainConfig
+from limode.data import Demos, Episode, WindowDataset
+from limode.learners import available, get_learner
+from limode.moe import LiMoEAM, TaskLoRA, banks
+from limode.policy import Policy
+
+SHAPES = {"proprio": (4,), "object": (35,)}
+
+
+def demos(seed):
+    rng = np.random.default_rng(seed)
+    eps = [Episode({k: rng.normal(size=(12, *s)).astype(np.float32) for k, s in SHAPES.items()},
+                   np.tanh(rng.normal(size=(12, 4))).astype(np.float32)) for _ in range(3)]
+    return Demos(f"task{seed}", f"do task {seed}", eps)
+
+
+def cfg():
+    return RunConfig(policy=PolicyConfig(embed_dim=16, n_layers=2, n_heads=2, history=3, language="onehot"),
+                     experts=LifelongExpertConfig(rank=2, replay_tokens=16, replay_epochs=2),
+                     lifelong=TrainConfig(epochs=1, lr=1e-2), er_memories_per_task=8)
+
+
+def make(name):
+    c = cfg()
+    cls = get_learner(name)
+    pcfg = c.policy if cls.backbone == "dense" else PolicyConfig(**{**c.policy.__dict__, "moe": DyMoESConfig()})
+    torch.manual_seed(0)
+    return cls(Policy(pcfg, SHAPES, 4, 3), c), c
+
+
+def test_registry_lists_all_methods():
+    assert set(available()) >= {"seqft", "er", "tail", "limode", "multitask"}
+    with pytest.raises(ValueError, match="unknown method 'ewc'"):
+        get_learner("ewc")
+
+
+@pytest.mark.parametrize("name", ["seqft", "er", "tail", "limode", "multitask"])
+def test_learner_contract(name):
+    learner, c = make(name)
+    ds = [demos(i) for i in range(2)]
+    lang = np.eye(3, dtype=np.float32)[:2]
+    frozen_before = {k: v.clone() for k, v in learner.policy.state_dict().items()}
+    for k in range(2):
+        data = learner.training_data(k, ds, lang, c.policy.history, list(SHAPES))
+        assert isinstance(data, WindowDataset)
+        learner.start_task(k)
+        rng = np.random.default_rng(0)
+        losses = [learner.observe(b)["loss"] for _ in range(3) for b in data.epoch(8, rng)]
+        assert np.isfinite(losses).all()
+        learner.end_task(k, data)
+        pol = learner.policy_for_task(0)
+        obs = {key: torch.zeros(1, 3, *s) for key, s in SHAPES.items()}
+        assert pol.select_action(obs, torch.as_tensor(lang[:1])).shape == (1, 4)
+    assert 0 < learner.trainable_params() <= learner.total_params()
+    if name in ("tail", "limode"):  # adapters only: every pre-trained weight is unchanged
+        state = learner.policy.state_dict()
+        for key, old in frozen_before.items():
+            new_key = key if key in state else key.replace(".weight", ".base.weight").replace(".bias", ".base.bias")
+            torch.testing.assert_close(state[new_key], old, msg=f"{name} changed pre-trained weight {key}")
+        kind = TaskLoRA if name == "tail" else LiMoEAM
+        assert all(b.n_experts == 2 for b in banks(learner.policy, kind))
+        assert learner.trainable_params() < learner.total_params() / 2
+    if name in ("er", "limode"):
+        rb = learner.replay_bytes_per_task()
+        assert len(rb) == 2 and all(b > 0 for b in rb)
+
+
+def test_multitask_trains_on_the_union():
+    learner, c = make("multitask")
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    assert len(learner.training_data(2, ds, lang, 3, list(SHAPES))) == 3 * 3 * 12
+    assert len(get_learner("seqft")(learner.policy, c).training_data(2, ds, lang, 3, list(SHAPES))) == 3 * 12
+
+
+def test_limode_replay_epochs_pull_the_router_back_on_old_tasks():
+    learner, c = make("limode")
+    c.experts.replay_epochs = 20
+    ds = [demos(i) for i in range(2)]
+    lang = np.eye(3, dtype=np.float32)[:2]
+
+    def drift_on_task0():  # L_RS restricted to the memory of task 0
+        total = 0.0
+        for b in learner.banks:
+            e, c_old = b.memory[0]
+            total += 0.5 * ((b.coefficients(e.float())[:, :1] - c_old.float()) ** 2).sum(-1).mean().item()
+        return total
+
+    for k in range(2):
+        data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+        learner.start_task(k)
+        for b in data.epoch(8, np.random.default_rng(k)):
+            info = learner.observe(b)
+        if k == 1:
+            assert "l_rs" in info  # the replay term is part of the task-2 loss
+            with torch.no_grad():  # make the router drift on task 0's inputs
+                for b in learner.banks:
+                    b.queries[1].add_(b.memory[0][0].float().mean(0) * 0.5)
+            before = drift_on_task0()
+        learner.end_task(k, data)
+    assert before > 0.05
+    assert drift_on_task0() < 0.5 * before

@@ -1,0 +1,65 @@
+"""Real Meta-World: env adapter, seeded layouts, scripted demonstrations."""
+import numpy as np
+import pytest
+
+from limode.benchmarks import get_benchmark
+from limode.benchmarks.metaworld import BASE_TASKS, CW10, MT50
+from limode.data.demos import record_task
+from limode.data.hdf5 import read_demos
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return get_benchmark("metaworld")
+
+
+def test_splits(bench):
+    assert len(MT50) == 50 and len(CW10) == 10 and len(BASE_TASKS) == 40
+    assert not set(CW10) & set(BASE_TASKS)
+    assert all(bench.instruction(t) for t in MT50)
+    with pytest.raises(ValueError, match="did you mean push-v3"):
+        bench.check_task("push-v2")
+
+
+def test_seeded_layouts_are_reproducible_and_fresh(bench):
+    env = bench.make_env("push-v3")
+    a = env.reset(bench.eval_seed("push-v3", 0))
+    b = env.reset(bench.eval_seed("push-v3", 1))
+    c = env.reset(bench.eval_seed("push-v3", 0))
+    assert a["proprio"].shape == (4,) and a["object"].shape == (35,)
+    np.testing.assert_array_equal(a["object"], c["object"])
+    assert not np.array_equal(a["object"], b["object"])
+    obs, success = env.step(np.zeros(4))
+    assert isinstance(success, bool) and obs["object"].dtype == np.float32
+    assert bench.demo_seed("push-v3", 5) != bench.eval_seed("push-v3", 5)
+
+
+def test_expert_demos_are_successful_fresh_layouts(bench, tmp_path):
+    p = tmp_path / "reach.hdf5"
+    info = record_task("metaworld", "reach-v3", 3, str(p), extra_steps=2)
+    assert info["kept"] == 3
+    d = read_demos(p, bench.obs_shapes("state"), 4)
+    assert d.instruction == bench.instruction("reach-v3") and len(d.episodes) == 3
+    starts = [ep.obs["object"][0] for ep in d.episodes]
+    assert len({s.tobytes() for s in starts}) == 3  # every demo its own layout
+    env = bench.make_env("reach-v3")
+    evals = [env.reset(bench.eval_seed("reach-v3", i))["object"] for i in range(5)]
+    assert not any(np.array_equal(s, e) for s in starts for e in evals)
+    # replaying the recorded actions from the same seed reproduces success
+    env.reset(bench.demo_seed("reach-v3", 0))
+    ok = False
+    for a in d.episodes[0].actions:
+        _, ok = env.step(a)
+        if ok:
+            break
+    assert ok
+
+
+def test_image_observations_are_upright_uint8(bench):
+    env = bench.make_env("push-v3", obs_mode="image", image_size=48)
+    obs = env.reset(bench.eval_seed("push-v3", 0))
+    img = obs["corner_rgb"]
+    assert img.shape == (48, 48, 3) and img.dtype == np.uint8
+    assert img.std() > 5  # a real rendering, not a blank frame
+    # upright (the raw corner camera renders upside down): light backdrop on top, dark table below
+    assert img[:6].mean() > img[-6:].mean() + 10
