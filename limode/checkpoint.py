@@ -98,11 +98,15 @@ def load_checkpoint(directory: Path, expect: dict | None = None) -> tuple[Policy
         state = load_file(str(weights))
     except Exception as e:  # safetensors raises its own error types on corrupt files
         raise ValueError(f"{weights}: unreadable safetensors file ({e})") from None
-    missing, unexpected = policy.load_state_dict(state, strict=False)
+    try:
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+    except RuntimeError as e:  # shape mismatches
+        first = str(e).split("\n\t")[1] if "\n\t" in str(e) else str(e)
+        raise ValueError(f"{weights} does not match {directory / 'config.json'}: {first.strip()}") from None
     if missing or unexpected:
         raise ValueError(f"{weights} does not match {directory / 'config.json'}: missing keys {missing[:5]}, "
                          f"unexpected keys {unexpected[:5]}")
-    return policy, spec
+    return policy.eval(), spec
 
 
 def copy_checkpoint(src: Path, dst: Path) -> None:

@@ -154,12 +154,15 @@ class EvalConfig:
 
     Fields:
         episodes: episodes per task per evaluation.
-        max_steps: step cap per episode (None: the benchmark's own cap for the task).
+        max_steps: step cap per episode (None: the benchmark's own cap, 500 on Meta-World).
+        max_steps_factor: if set, a task's cap is this factor times its mean demo length (at most
+            max_steps), like LIBERO's per-suite caps set from demo lengths.
         workers: parallel worker processes.
     """
 
     episodes: int = 10
     max_steps: int | None = None
+    max_steps_factor: float | None = None
     workers: int = 2
 
 
@@ -273,11 +276,12 @@ def quick() -> RunConfig:
         base_tasks=BASE_TASKS[::4],
         lifelong_tasks=CW10[:5],
         methods=("limode", "seqft", "er", "tail"),
-        policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10),
+        # dropout off: on 2 CPU cores its masks cost ~25% of a training step
+        policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0),
         data=DataConfig(demos_per_task=20),
-        pretrain=TrainConfig(epochs=6, lr=1e-3, eval_every=0),
+        pretrain=TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=250),
         lifelong=TrainConfig(epochs=6, lr=1e-3, eval_every=2),
-        eval=EvalConfig(episodes=10, max_steps=200, workers=2),
+        eval=EvalConfig(episodes=10, max_steps=500, max_steps_factor=2.0, workers=2),
         experts=LifelongExpertConfig(replay_epochs=10),
         er_memories_per_task=1000,
     )

@@ -90,6 +90,14 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
 
 
 # ------------------------------------------------------------------------------ stage 2
+def episode_caps(cfg: RunConfig, demo_list) -> list[int | None]:
+    """Per-task step caps: `max_steps_factor` x mean demo length, or the evaluator's own cap."""
+    f = cfg.eval.max_steps_factor
+    if not f:
+        return [None] * len(demo_list)
+    return [int(np.ceil(f * np.mean([len(e) for e in d.episodes]))) for d in demo_list]
+
+
 def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, demos: dict, evaluator: Evaluator,
              out_dir: Path | None = None) -> dict:
     """LIBERO's lifelong protocol for one method and seed; returns its result record."""
@@ -107,18 +115,23 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     curves = []
     rng = np.random.default_rng(seed)
     keys = list(policy.obs_shapes)
+    caps = episode_caps(cfg, demo_list)
+
+    def evaluate(j: int) -> float:
+        return evaluator.evaluate(learner.policy_for_task(j), tasks[j], lang[j], caps[j])
+
     for k, task in enumerate(tasks):
         data = learner.training_data(k, demo_list, lang, cfg.policy.history, keys)
         learner.start_task(k)
         evals = sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
-        curve = [evaluator.evaluate(learner.policy_for_task(k), task, lang[k])]  # epoch 0
+        curve = [evaluate(k)]  # epoch 0
         best, snap = curve[0], learner.snapshot()
         bar = tqdm(range(1, tc.epochs + 1), desc=f"{method} s{seed} task {k + 1}/{K} {task}", unit="ep")
         for epoch in bar:
             for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
                 info = learner.observe(batch)
             if epoch in evals:
-                sr = evaluator.evaluate(learner.policy_for_task(k), task, lang[k])
+                sr = evaluate(k)
                 curve.append(sr)
                 if sr >= best:  # keep the best checkpoint; on ties the later (more trained) one
                     best, snap = sr, learner.snapshot()
@@ -127,7 +140,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         learner.restore(snap)
         learner.end_task(k, data)
         for j in range(k + 1):
-            S[k][j] = evaluator.evaluate(learner.policy_for_task(j), tasks[j], lang[j])
+            S[k][j] = evaluate(j)
         curves.append(curve)
         log(f"[{method} seed {seed}] after task {k + 1}/{K} ({task}): curve {np.round(curve, 2).tolist()}, "
             f"row {np.round(S[k][:k + 1], 2).tolist()}")

@@ -83,21 +83,22 @@ class Evaluator:
                                                 initializer=_init_worker)
         return self._pool
 
-    def evaluate(self, policy, task: str, lang: np.ndarray) -> float:
+    def evaluate(self, policy, task: str, lang: np.ndarray, max_steps: int | None = None) -> float:
         seeds = [self.bench.eval_seed(task, i) for i in range(self.episodes)]
+        max_steps = min(max_steps or self.max_steps, self.max_steps)
         was_training = policy.training
         policy.eval()
         pool = self._get_pool()
         try:
             if pool is None:
-                results = run_episodes(policy, self.bench.name, task, seeds, lang, self.max_steps,
+                results = run_episodes(policy, self.bench.name, task, seeds, lang, max_steps,
                                        self.obs_mode, self.image_size)
             else:
                 buf = io.BytesIO()
                 torch.save(policy, buf)
                 blob = buf.getvalue()
                 chunks = [c.tolist() for c in np.array_split(seeds, self.workers) if len(c)]
-                futs = [pool.submit(_worker_job, blob, self.bench.name, task, c, lang, self.max_steps,
+                futs = [pool.submit(_worker_job, blob, self.bench.name, task, c, lang, max_steps,
                                     self.obs_mode, self.image_size) for c in chunks]
                 results = [r for f in futs for r in f.result()]
         finally:

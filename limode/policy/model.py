@@ -1,9 +1,11 @@
 """The TAIL/LIBERO-style policy, top to bottom.
 
 Per timestep t of the history window the policy builds `n_tok` tokens:
-    [action query, language, visual_1 .. visual_V, proprio]
+    [action query, visual_1 .. visual_V, proprio]
 where visual tokens come from camera images (ConvEncoder) or, in state mode, from the object-state
-vector (StateEncoder); both are FiLM-conditioned on the instruction embedding. A block-causal
+vector (StateEncoder); both are FiLM-conditioned on the instruction embedding, which is how the
+language enters (paper: "FiLM fuses vision and language tokens; the fused embedding is
+concatenated with proprioception tokens"). A block-causal
 transformer mixes them over time; the output at the action-query token of each timestep feeds the
 GMM head. DyMoES layers receive the visual temporal difference of each timestep (mean visual
 token at t minus the one at the window's oldest step).
@@ -44,9 +46,8 @@ class Policy(nn.Module):
             enc[k] = ConvEncoder(C, lang_dim) if len(shape) == 3 else StateEncoder(shape[0], C, lang_dim)
         enc[PROPRIO] = StateEncoder(self.obs_shapes[PROPRIO][0], C)
         self.encoders = nn.ModuleDict(enc)
-        self.lang_proj = nn.Linear(lang_dim, C)
         self.action_query = nn.Parameter(torch.zeros(C))
-        self.n_tok = 3 + len(self.visual_keys)
+        self.n_tok = 2 + len(self.visual_keys)
         self.transformer = TemporalTransformer(C, cfg.n_layers, cfg.n_heads, cfg.history, self.n_tok,
                                                cfg.dropout, cfg.moe)
         self.head = GMMHead(C, action_dim, cfg.gmm_modes, cfg.gmm_min_std)
@@ -86,7 +87,6 @@ class Policy(nn.Module):
         C = visual.shape[-1]
         tokens = torch.cat([
             self.action_query.expand(B, T, 1, C),
-            self.lang_proj(lang).view(B, 1, 1, C).expand(B, T, 1, C),
             visual,
             run(PROPRIO).unsqueeze(2),
         ], dim=2)  # (B, T, n_tok, C)
@@ -94,10 +94,10 @@ class Policy(nn.Module):
         dyn = f - f[:, :1]  # f_o - f_{o-T}: difference to the oldest step of the window
         return tokens, dyn
 
-    def distribution(self, obs, lang):
+    def distribution(self, obs, lang, last_only: bool = False):
         tokens, dyn = self.encode(obs, lang)
         h = self.transformer(tokens, dyn)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
-        return self.head(h)
+        return self.head(h[:, -1:] if last_only else h)
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """Behaviour-cloning NLL over valid timesteps -> (loss, info)."""
@@ -110,7 +110,7 @@ class Policy(nn.Module):
     @torch.no_grad()
     def select_action(self, obs: dict[str, torch.Tensor], lang: torch.Tensor) -> torch.Tensor:
         """Action for the newest step of each window: obs {key: (B, T, ...)}, lang (B, D) -> (B, A)."""
-        means, stds, logits = self.distribution(obs, lang)
+        means, stds, logits = self.distribution(obs, lang, last_only=True)
         return GMMHead.mode_action(means[:, -1], stds[:, -1], logits[:, -1])
 
     def rdr_loss(self) -> torch.Tensor:
