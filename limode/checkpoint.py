@@ -59,15 +59,15 @@ def build_policy(spec: dict, source: str = "config") -> Policy:
     policy = Policy(cfg, {k: tuple(v) for k, v in spec["obs_shapes"].items()}, spec["action_dim"], spec["lang_dim"])
     ad = spec.get("adapters")
     if ad:
-        from limode.moe import LiMoEAM, TaskLoRA, attach, banks
+        from limode.moe import LiMoEAM, TaskLoRA, attach_scoped, banks
 
         if ad["kind"] == "limoeam":
             e = LifelongExpertConfig(rank=ad["rank"], top_k=ad["top_k"], shared_expert=ad.get("shared_expert", False))
-            attach(policy.transformer, lambda lin: LiMoEAM(lin, e.rank, e.top_k, shared_expert=e.shared_expert),
-                   tuple(ad["targets"]))
+            attach_scoped(policy, lambda lin: LiMoEAM(lin, e.rank, e.top_k, shared_expert=e.shared_expert),
+                          ad["scopes"], ad["targets"])
             layers = banks(policy, LiMoEAM)
         elif ad["kind"] == "tasklora":
-            attach(policy.transformer, lambda lin: TaskLoRA(lin, ad["rank"]), tuple(ad["targets"]))
+            attach_scoped(policy, lambda lin: TaskLoRA(lin, ad["rank"]), ad["scopes"], ad["targets"])
             layers = banks(policy, TaskLoRA)
         else:
             raise ValueError(f"{source}: unknown adapters.kind {ad['kind']!r} (expected limoeam or tasklora)")

@@ -99,8 +99,13 @@ class LifelongExpertConfig:
         replay_tokens: router inputs stored per layer per task for coefficient replay.
         replay_weight: weight of L_RS.
         replay_epochs: router-only replay epochs after each task (paper: 10).
-        targets: which linear layers of the temporal transformer get adapters: names among
-            "qkv", "proj" (attention) and "fc1", "fc2" (FFN / base expert).
+        scopes: the policy's sub-modules that get adapters: "encoders" (observation encoders and
+            their FiLM layers: TAIL's spatial-encoder adapters), "transformer" (the temporal
+            decoder), "head" (every linear of the GMM head: without it the pre-trained head's
+            near-deterministic mixtures (std ~1e-3) give a new task NLLs of ~1e5 that features
+            alone are slow to undo).
+        targets: linear-layer names adapted inside those scopes: "qkv", "proj" (attention, FiLM),
+            "fc1", "fc2" (FFN / base expert, state encoders), "out" (image encoder projection).
     """
 
     rank: int = 8
@@ -111,13 +116,17 @@ class LifelongExpertConfig:
     replay_tokens: int = 256
     replay_weight: float = 1.0
     replay_epochs: int = 10
-    targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2")
+    scopes: tuple[str, ...] = ("encoders", "transformer", "head")
+    targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
 
     def __post_init__(self):
-        self.targets = tuple(self.targets)
-        bad = set(self.targets) - {"qkv", "proj", "fc1", "fc2"}
+        self.targets, self.scopes = tuple(self.targets), tuple(self.scopes)
+        bad = set(self.targets) - {"qkv", "proj", "fc1", "fc2", "out"}
         if bad:
-            raise ValueError(f"LifelongExpertConfig.targets: unknown {sorted(bad)}; expected qkv, proj, fc1, fc2")
+            raise ValueError(f"LifelongExpertConfig.targets: unknown {sorted(bad)}; expected qkv, proj, fc1, fc2, out")
+        bad = set(self.scopes) - {"encoders", "transformer", "head"}
+        if bad:
+            raise ValueError(f"LifelongExpertConfig.scopes: unknown {sorted(bad)}; expected encoders, transformer, head")
 
 
 @dataclass
@@ -184,6 +193,9 @@ class RunConfig:
     lifelong: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     er_memories_per_task: int = 1000  # stored sequences per old task for ER (LIBERO default)
+    # backbone the baselines start from: "dense" (the paper's TAIL-style comparison) or "dymoes"
+    # (every method on LiMoDE's pre-trained weights; one pre-training instead of two)
+    baseline_backbone: str = "dense"
     threads: int = 2
 
     def __post_init__(self):
@@ -193,6 +205,7 @@ class RunConfig:
         self.seeds = tuple(int(s) for s in self.seeds)
         if not self.seeds:
             raise ValueError("RunConfig.seeds must name at least one seed")
+        _check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes"))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -268,7 +281,10 @@ def smoke() -> RunConfig:
 
 @preset
 def quick() -> RunConfig:
-    """Default of `limode run`: a subset of the base tasks, the first 5 CW10 tasks (~20 min)."""
+    """Default of `limode run`: 10 base tasks, the first 5 CW10 tasks, 4 methods, under 20 min on
+    2 CPU cores. Reduced against the paper's protocol to fit: 300 optimisation steps per task
+    (6 epochs of at most 50 batches), evaluation every 3 epochs, and every method on the one
+    pre-trained DyMoES backbone (`cw10` keeps the paper's dense backbone for the baselines)."""
     from limode.benchmarks.metaworld import BASE_TASKS, CW10
 
     return RunConfig(
@@ -278,12 +294,13 @@ def quick() -> RunConfig:
         methods=("limode", "seqft", "er", "tail"),
         # dropout off: on 2 CPU cores its masks cost ~25% of a training step
         policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0),
-        data=DataConfig(demos_per_task=20),
+        data=DataConfig(demos_per_task=30),
         pretrain=TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=250),
-        lifelong=TrainConfig(epochs=6, lr=1e-3, eval_every=2),
+        lifelong=TrainConfig(epochs=6, lr=1e-3, eval_every=3, max_steps_per_epoch=50),
         eval=EvalConfig(episodes=10, max_steps=500, max_steps_factor=2.0, workers=2),
         experts=LifelongExpertConfig(replay_epochs=10),
         er_memories_per_task=1000,
+        baseline_backbone="dymoes",
     )
 
 
@@ -302,5 +319,5 @@ def cw10() -> RunConfig:
         data=DataConfig(demos_per_task=50),
         pretrain=TrainConfig(epochs=30, lr=1e-3, eval_every=0),
         lifelong=TrainConfig(epochs=10, lr=1e-3, eval_every=2),
-        eval=EvalConfig(episodes=20, max_steps=None, workers=2),
+        eval=EvalConfig(episodes=20, max_steps=500, max_steps_factor=2.0, workers=2),
     )

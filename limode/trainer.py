@@ -104,7 +104,10 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     t0 = time.time()
     seed_everything(seed)
     learner_cls = get_learner(method)
-    policy, _ = load_checkpoint(pretrained)
+    p = cfg.policy
+    policy, _ = load_checkpoint(pretrained, expect={  # refuse a checkpoint made for other observations
+        "obs_shapes": bench.obs_shapes(p.obs_mode, p.image_size), "action_dim": bench.action_dim,
+        "lang_dim": lang_dim(p.language, bench)})
     learner = learner_cls(policy, cfg)
     tasks = list(demos)
     lang = task_embeddings(bench, tasks, cfg.policy.language)
@@ -160,6 +163,11 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
 
 
 # ------------------------------------------------------------------------------ everything
+def backbone_of(method: str, cfg: RunConfig) -> str:
+    """LiMoDE needs its DyMoES backbone; the baselines use `cfg.baseline_backbone`."""
+    return "dymoes" if get_learner(method).backbone == "dymoes" else cfg.baseline_backbone
+
+
 def aggregate(per_seed: list[dict], seeds) -> dict:
     """One method's record: seed 0's layout when one seed, means (and stds) over seeds otherwise."""
     first = per_seed[0]
@@ -193,10 +201,10 @@ def run(cfg: RunConfig, out: Path) -> dict:
     try:
         for seed in cfg.seeds:
             ckpts = {}
-            for backbone in sorted({get_learner(m).backbone for m in cfg.methods}):
+            for backbone in sorted({backbone_of(m, cfg) for m in cfg.methods}):
                 ckpts[backbone] = pretrain(cfg, bench, backbone, seed, base, out)
             for m in cfg.methods:
-                per_method[m].append(lifelong(cfg, bench, m, seed, ckpts[get_learner(m).backbone], life, evaluator, out))
+                per_method[m].append(lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
     finally:
         evaluator.close()
     results = {

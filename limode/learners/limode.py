@@ -11,7 +11,7 @@ import torch
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import LiMoEAM, attach, banks
+from limode.moe import LiMoEAM, attach_scoped, banks
 
 
 @register("limode")
@@ -24,8 +24,8 @@ class LiMoDE(Learner):
         e = cfg.experts
         for p in policy.parameters():
             p.requires_grad_(False)  # all stage-1 weights, DyMoES included, stay frozen
-        attach(policy.transformer, lambda lin: LiMoEAM(lin, e.rank, e.top_k, e.frozen_router, e.shared_expert),
-               e.targets)
+        attach_scoped(policy, lambda lin: LiMoEAM(lin, e.rank, e.top_k, e.frozen_router, e.shared_expert),
+                      e.scopes, e.targets)
         self.banks: list[LiMoEAM] = banks(policy, LiMoEAM)
 
     def start_task(self, k):
@@ -84,4 +84,4 @@ class LiMoDE(Learner):
     def adapter_spec(self):
         e = self.cfg.experts
         return {"kind": "limoeam", "n_experts": self.banks[0].n_experts, "rank": e.rank, "top_k": e.top_k,
-                "shared_expert": e.shared_expert, "targets": list(e.targets)}
+                "shared_expert": e.shared_expert, "scopes": list(e.scopes), "targets": list(e.targets)}

@@ -1,7 +1,7 @@
 """TAIL: a task-specific LoRA per task on the frozen backbone; the oracle task id picks it at evaluation."""
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import TaskLoRA, attach, banks
+from limode.moe import TaskLoRA, attach_scoped, banks
 
 
 @register("tail")
@@ -12,7 +12,8 @@ class TAIL(Learner):
         super().__init__(policy, cfg)
         for p in policy.parameters():
             p.requires_grad_(False)
-        attach(policy.transformer, lambda lin: TaskLoRA(lin, cfg.experts.rank), cfg.experts.targets)
+        e = cfg.experts
+        attach_scoped(policy, lambda lin: TaskLoRA(lin, e.rank), e.scopes, e.targets)
         self.banks = banks(policy, TaskLoRA)
 
     def start_task(self, k):
@@ -31,4 +32,4 @@ class TAIL(Learner):
 
     def adapter_spec(self):
         return {"kind": "tasklora", "n_experts": self.banks[0].n_experts, "rank": self.cfg.experts.rank,
-                "targets": list(self.cfg.experts.targets)}
+                "scopes": list(self.cfg.experts.scopes), "targets": list(self.cfg.experts.targets)}

@@ -59,9 +59,13 @@ class Policy(nn.Module):
 
     # ------------------------------------------------------------------ normaliser
     def set_normalizer(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
+        """Fit on the pre-training data. Dimensions that never vary there (e.g. a second object
+        absent from every base task) keep unit scale: dividing by a ~0 std would blow up the
+        values a later task puts there (seen: |z| ~ 1000 on hammer's second object)."""
         for k, (mean, std) in stats.items():
+            std = torch.as_tensor(std, dtype=torch.float32)
             getattr(self, f"mean_{k}").copy_(torch.as_tensor(mean))
-            getattr(self, f"std_{k}").copy_(torch.as_tensor(std).clamp(min=1e-3))
+            getattr(self, f"std_{k}").copy_(torch.where(std < 1e-2, torch.ones_like(std), std))
 
     def check_obs(self, obs: dict[str, torch.Tensor]) -> None:
         for k, shape in self.obs_shapes.items():
