@@ -95,6 +95,9 @@ class LifelongExpertConfig:
         top_k: k of C(x) = softmax(TopK(W^T x)) (paper: 2).
         frozen_router: ablation, router queries receive no gradient.
         shared_expert: ablation, one expert shared by all tasks (coefficient 1, no router).
+        query_init: "task" (the new query points at the new task's mean router input, scaled to win
+            the top-k on most of its tokens; see LiMoEAM.init_query_from) or "random" (the paper
+            does not say how q_n is initialised).
         replay: coefficient replay (L_RS) on or off.
         replay_tokens: router inputs stored per layer per task for coefficient replay.
         replay_weight: weight of L_RS.
@@ -112,6 +115,7 @@ class LifelongExpertConfig:
     top_k: int = 2
     frozen_router: bool = False
     shared_expert: bool = False
+    query_init: str = "task"
     replay: bool = True
     replay_tokens: int = 256
     replay_weight: float = 1.0
@@ -121,6 +125,7 @@ class LifelongExpertConfig:
 
     def __post_init__(self):
         self.targets, self.scopes = tuple(self.targets), tuple(self.scopes)
+        _check_choice("LifelongExpertConfig.query_init", self.query_init, ("task", "random"))
         bad = set(self.targets) - {"qkv", "proj", "fc1", "fc2", "out"}
         if bad:
             raise ValueError(f"LifelongExpertConfig.targets: unknown {sorted(bad)}; expected qkv, proj, fc1, fc2, out")

@@ -125,7 +125,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
 
     for k, task in enumerate(tasks):
         data = learner.training_data(k, demo_list, lang, cfg.policy.history, keys)
-        learner.start_task(k)
+        learner.start_task(k, data)
         evals = sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
         curve = [evaluate(k)]  # epoch 0
         best, snap = curve[0], learner.snapshot()

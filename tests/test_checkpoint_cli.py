@@ -25,9 +25,10 @@ def test_checkpoint_round_trip_with_lifelong_experts(tmp_path):
     learner = get_learner("limode")(Policy(pcfg, SHAPES, 4, 3), RunConfig(policy=pcfg))
     for k in range(3):
         learner.start_task(k)
-    for b in learner.banks:
-        for B in b.B:
-            torch.nn.init.normal_(B)
+    with torch.no_grad():
+        for b in learner.banks:
+            b.B_old.normal_()
+            b.B_new.normal_()
     learner.policy.eval()
     save_checkpoint(learner.policy, tmp_path / "ck", learner.adapter_spec(), tasks=["a", "b", "c"])
     policy, spec = load_checkpoint(tmp_path / "ck")

@@ -48,7 +48,7 @@ def test_learner_contract(name):
     for k in range(2):
         data = learner.training_data(k, ds, lang, c.policy.history, list(SHAPES))
         assert isinstance(data, WindowDataset)
-        learner.start_task(k)
+        learner.start_task(k, data)
         rng = np.random.default_rng(0)
         losses = [learner.observe(b)["loss"] for _ in range(3) for b in data.epoch(8, rng)]
         assert np.isfinite(losses).all()
@@ -60,6 +60,8 @@ def test_learner_contract(name):
     if name in ("tail", "limode"):  # adapters only: every pre-trained weight is unchanged
         state = learner.policy.state_dict()
         for key, old in frozen_before.items():
+            if key.rsplit(".", 1)[-1] in ("A_old", "B_old", "A_new", "B_new", "router"):
+                continue  # the lifelong experts themselves
             new_key = key if key in state else key.replace(".weight", ".base.weight").replace(".bias", ".base.bias")
             torch.testing.assert_close(state[new_key], old, msg=f"{name} changed pre-trained weight {key}")
         kind = TaskLoRA if name == "tail" else LiMoEAM
@@ -93,15 +95,24 @@ def test_limode_replay_epochs_pull_the_router_back_on_old_tasks():
 
     for k in range(2):
         data = learner.training_data(k, ds, lang, 3, list(SHAPES))
-        learner.start_task(k)
+        learner.start_task(k, data)
         for b in data.epoch(8, np.random.default_rng(k)):
             info = learner.observe(b)
         if k == 1:
             assert "l_rs" in info  # the replay term is part of the task-2 loss
             with torch.no_grad():  # make the router drift on task 0's inputs
                 for b in learner.banks:
-                    b.queries[1].add_(b.memory[0][0].float().mean(0) * 0.5)
+                    b.router[:, 1].add_(b.memory[0][0].float().mean(0) * 0.5)
             before = drift_on_task0()
         learner.end_task(k, data)
     assert before > 0.05
     assert drift_on_task0() < 0.5 * before
+
+
+def test_observation_of_the_wrong_size_is_refused():
+    pol = Policy(PolicyConfig(embed_dim=16, n_layers=2, n_heads=2, history=3, language="onehot"), SHAPES, 4, 3)
+    obs = {"proprio": torch.zeros(1, 3, 4), "object": torch.zeros(1, 3, 30)}
+    with pytest.raises(ValueError, match=r"observation 'object' has shape \(30,\) per step; the policy expects \(35,\)"):
+        pol.select_action(obs, torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="observation key 'object' missing"):
+        pol.select_action({"proprio": torch.zeros(1, 3, 4)}, torch.zeros(1, 3))

@@ -1,6 +1,14 @@
+import pytest
 import torch
 
 from limode.moe import LiMoEAM, TaskLoRA
+
+
+def randomize(b):
+    """Non-zero experts (new ones start as zero maps) so their contributions are visible."""
+    with torch.no_grad():
+        b.B_old.normal_()
+        b.B_new.normal_()
 
 
 def bank(**kw):
@@ -12,9 +20,13 @@ def test_router_grows_one_query_per_task_and_old_experts_freeze():
     b = bank()
     for n in range(1, 4):
         b.add_expert()
-        assert b.n_experts == n and len(b.queries) == n
-        assert [p.requires_grad for p in b.A] == [False] * (n - 1) + [True]
-    assert all(q.requires_grad for q in b.queries)  # the router keeps learning
+        old_router = b.router.detach().clone()
+        assert b.n_experts == n and b.router.shape == (16, n)
+        assert b.A_old.shape == (16, 4 * (n - 1)) and b.A_new.shape == (16, 4)
+        trainable = {name for name, p in b.named_parameters() if p.requires_grad}
+        assert trainable == {"A_new", "B_new", "router"}  # earlier experts are buffers now
+    b.add_expert()
+    torch.testing.assert_close(b.router[:, :3], old_router)  # old queries kept, one appended
     assert not b.base.weight.requires_grad
 
 
@@ -22,11 +34,10 @@ def test_frozen_experts_receive_no_gradient():
     b = bank()
     for _ in range(3):
         b.add_expert()
-    for B in b.B:
-        torch.nn.init.normal_(B)
+    randomize(b)
     b(torch.randn(20, 16)).sum().backward()
-    assert all(p.grad is None for p in list(b.A[:2]) + list(b.B[:2]))
-    assert b.A[2].grad is not None and b.B[2].grad.abs().sum() > 0
+    assert not b.A_old.requires_grad and b.A_old.grad is None and b.B_old.grad is None
+    assert b.A_new.grad.abs().sum() > 0 and b.B_new.grad.abs().sum() > 0
     assert b.base.weight.grad is None
 
 
@@ -50,11 +61,10 @@ def test_output_is_pretrained_plus_weighted_experts():
     b = bank(top_k=2)
     for _ in range(3):
         b.add_expert()
-    for B in b.B:
-        torch.nn.init.normal_(B)
+    randomize(b)
     x = torch.randn(6, 16)
     C = b.coefficients(x)
-    ref = b.base(x) + sum(C[:, j:j + 1] * (x @ b.A[j] @ b.B[j]) for j in range(3))
+    ref = b.base(x) + sum(C[:, j:j + 1] * (x @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(3))
     torch.testing.assert_close(b(x), ref, rtol=1e-4, atol=1e-5)
 
 
@@ -66,11 +76,11 @@ def test_replay_loss_zero_when_router_unchanged_and_positive_after_drift():
     assert b.replay_loss().item() < 1e-5  # fp16 storage rounding only
     b.add_expert()  # a new query alone may already move coefficients; drift the old ones for sure
     with torch.no_grad():
-        b.queries[0].add_(torch.randn(16) * 3)
+        b.router[:, 0].add_(torch.randn(16) * 3)
     loss = b.replay_loss()
     assert loss.item() > 1e-3
     loss.backward()
-    assert b.queries[0].grad is not None
+    assert b.router.grad[:, 0].abs().sum() > 0
     assert b.memory_bytes() == [32 * 16 * 2 + 32 * 3 * 2]
 
 
@@ -78,11 +88,11 @@ def test_frozen_router_and_shared_expert_ablations():
     b = bank(frozen_router=True)
     b.add_expert()
     b.add_expert()
-    assert not any(q.requires_grad for q in b.queries)
+    assert not b.router.requires_grad
     s = bank(shared_expert=True)
     for _ in range(3):
         s.add_expert()
-    assert s.n_experts == 1 and s.A[0].requires_grad
+    assert s.n_experts == 1 and s.A_new.requires_grad and s.A_old.shape[1] == 0
     torch.testing.assert_close(s.coefficients(torch.randn(4, 16)), torch.ones(4, 1))
 
 
@@ -90,8 +100,27 @@ def test_task_lora_uses_the_oracle_task_id():
     t = TaskLoRA(torch.nn.Linear(16, 8), rank=4)
     for _ in range(3):
         t.add_expert()
-    for B in t.B:
-        torch.nn.init.normal_(B)
+    randomize(t)
     x = torch.randn(5, 16)
-    t.active = 1
-    torch.testing.assert_close(t(x), t.base(x) + x @ t.A[1] @ t.B[1], rtol=1e-4, atol=1e-5)
+    for j in range(3):
+        t.active = j
+        A, B = t.expert(j)
+        torch.testing.assert_close(t(x), t.base(x) + x @ A @ B, rtol=1e-4, atol=1e-5)
+    t.active = 3
+    with pytest.raises(IndexError, match="task id 3"):
+        t(x)
+
+
+def test_task_query_init_makes_the_new_expert_win_on_its_task():
+    b = bank(top_k=2)
+    for _ in range(3):
+        b.add_expert()
+    with torch.no_grad():
+        b.router.mul_(10)  # long-trained old queries with large logits
+    x = torch.randn(200, 16) + 2.0  # the new task's router inputs
+    b.add_expert()
+    b.init_query_from(x)
+    top1 = b.router_logits(x).argmax(-1)
+    assert (top1 == 3).float().mean() >= 0.85
+    C = b.coefficients(x)
+    assert ((C[:, 3] > 0).float().mean()) >= 0.85  # the new expert is in the top-2 mixture

@@ -2,7 +2,7 @@
 
 A learner owns a policy and its optimiser. The shared trainer (`limode.trainer`) calls:
     data = learner.training_data(k, demos, lang, ...)   which demonstrations task k trains on
-    learner.start_task(k)                                 grow/freeze parameters, new optimiser
+    learner.start_task(k, data)                           grow/freeze parameters, new optimiser
     learner.observe(batch)                                one optimisation step
     learner.end_task(k, data)                             memories, replay
     learner.policy_for_task(j)                            the policy to evaluate on task j
@@ -33,7 +33,7 @@ class Learner:
     def training_data(self, k: int, demos: list, lang: np.ndarray, history: int, keys: list[str]) -> WindowDataset:
         return WindowDataset([demos[k]], lang[k:k + 1], history, keys)
 
-    def start_task(self, k: int) -> None:
+    def start_task(self, k: int, data: WindowDataset | None = None) -> None:
         self.task = k
         self.opt = self.make_optimizer()
 

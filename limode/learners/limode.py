@@ -28,10 +28,15 @@ class LiMoDE(Learner):
                       e.scopes, e.targets)
         self.banks: list[LiMoEAM] = banks(policy, LiMoEAM)
 
-    def start_task(self, k):
+    def start_task(self, k, data=None):
         for b in self.banks:
             b.add_expert()
-        super().start_task(k)
+        self.task = k
+        if data is not None and self.cfg.experts.query_init == "task" and self.banks[0].n_experts > 1:
+            # the new experts are zero maps, so this forward sees exactly the router inputs of the old model
+            for b, e in zip(self.banks, self._capture(data)):
+                b.init_query_from(e)
+        super().start_task(k, data)
 
     def replay_loss(self) -> torch.Tensor:
         return torch.stack([b.replay_loss() for b in self.banks]).sum()
@@ -45,8 +50,8 @@ class LiMoDE(Learner):
         return loss, info
 
     @torch.no_grad()
-    def _capture(self, data):
-        """Sample router inputs of every layer on a batch of this task's windows."""
+    def _capture(self, data) -> list[torch.Tensor]:
+        """Router inputs (m, C_in) of every layer, sampled from a batch of this task's windows."""
         m = self.cfg.experts.replay_tokens
         rng = torch.Generator().manual_seed(1000 + self.task)
         idx = torch.randperm(len(data), generator=rng)[: max(1, min(len(data), 4 * m // self.policy.cfg.history + 1))]
@@ -54,20 +59,23 @@ class LiMoDE(Learner):
             b._capture = m
         self.policy.eval()
         self.policy(data.batch(idx.numpy()))
+        out = []
         for b in self.banks:
             b._capture = None
-            b.remember(b.captured)
+            out.append(b.captured)
             b.captured = None
+        return out
 
     def end_task(self, k, data):
         e = self.cfg.experts
         if not e.replay or e.shared_expert:
             return
-        self._capture(data)
-        queries = [q for b in self.banks for q in b.queries if q.requires_grad]
-        if not queries or e.replay_epochs <= 0:
+        for b, inputs in zip(self.banks, self._capture(data)):
+            b.remember(inputs)
+        routers = [b.router for b in self.banks if b.router is not None and b.router.requires_grad]
+        if not routers or e.replay_epochs <= 0:
             return
-        opt = torch.optim.AdamW(queries, lr=self.train_cfg.lr, weight_decay=0.0)
+        opt = torch.optim.AdamW(routers, lr=self.train_cfg.lr, weight_decay=0.0)
         for _ in range(e.replay_epochs):  # one replay epoch = one full pass (one batch) over the memory
             loss = self.replay_loss()
             opt.zero_grad(set_to_none=True)
@@ -75,7 +83,9 @@ class LiMoDE(Learner):
             opt.step()
 
     def trainable_params(self):
-        return sum(p.numel() for b in self.banks for p in list(b.A) + list(b.B) + list(b.queries))
+        """All lifelong experts (every task's) and the router queries."""
+        per_expert = sum(b.A_new.numel() + b.B_new.numel() for b in self.banks)
+        return per_expert * self.banks[0].n_experts + sum(b.router.numel() for b in self.banks if b.router is not None)
 
     def replay_bytes_per_task(self):
         per_layer = [b.memory_bytes() for b in self.banks]

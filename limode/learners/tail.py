@@ -16,11 +16,11 @@ class TAIL(Learner):
         attach_scoped(policy, lambda lin: TaskLoRA(lin, e.rank), e.scopes, e.targets)
         self.banks = banks(policy, TaskLoRA)
 
-    def start_task(self, k):
+    def start_task(self, k, data=None):
         for b in self.banks:
             b.add_expert()
             b.active = k
-        super().start_task(k)
+        super().start_task(k, data)
 
     def policy_for_task(self, j):
         for b in self.banks:
@@ -28,7 +28,8 @@ class TAIL(Learner):
         return self.policy
 
     def trainable_params(self):
-        return sum(p.numel() for b in self.banks for p in list(b.A) + list(b.B))
+        """Every task's LoRA."""
+        return sum(b.A_new.numel() + b.B_new.numel() for b in self.banks) * self.banks[0].n_experts
 
     def adapter_spec(self):
         return {"kind": "tasklora", "n_experts": self.banks[0].n_experts, "rank": self.cfg.experts.rank,

@@ -1,15 +1,19 @@
 """Lifelong low-rank experts on a frozen linear layer.
 
-`ExpertBank` holds the growing list of low-rank experts dE_j(x) = B_j A_j x of one linear layer
-and computes W_pre x + sum_j C_j(x) dE_j(x) in two matmuls over the concatenated experts.
-Subclasses only decide the coefficients C(x):
+`ExpertBank` holds the growing set of low-rank experts dE_j(x) = B_j A_j x of one linear layer
+and computes W_pre x + sum_j C_j(x) dE_j(x) in two matmuls. Experts of finished tasks live in one
+frozen buffer pair `A_old (C_in, (n-1) r)`, `B_old ((n-1) r, C_out)`; the current task's expert is
+the only trainable pair `A_new`, `B_new`. No Python loop over experts anywhere. Subclasses only
+decide the coefficients C(x):
 
-* `LiMoEAM` (paper Sec. III-B, Eq. 5): a router W = [q_1 ... q_n] grows by one query per task;
-  C(x) = softmax(TopK(W^T x)). "TopK retains the top-k values, setting all others to zero": a
-  zero logit would still receive softmax mass, so, as in standard top-k MoE, the others are set
-  to -inf (weight exactly 0). With fewer than k experts, all are used. Coefficient replay (Eq. 6)
-  keeps (router input, coefficients) samples per task and penalises the router's drift on them.
-* `TaskLoRA` (TAIL): one adapter per task, C = one-hot of the task id given by an oracle.
+* `LiMoEAM` (paper Sec. III-B, Eq. 5): the router W = [q_1 ... q_n] (C_in, n) grows by one query
+  per task and stays trainable; C(x) = softmax(TopK(W^T x)). "TopK retains the top-k values,
+  setting all others to zero": a zero logit would still receive softmax mass, so, as in standard
+  top-k MoE, the others are set to -inf (weight exactly 0). With fewer than k experts, all are
+  used. Coefficient replay (Eq. 6) keeps (router input, coefficients) samples per task and
+  penalises the router's drift on them.
+* `TaskLoRA` (TAIL): one adapter per task, selected by the oracle task id `active`; only that
+  expert's rank slice is computed.
 """
 from __future__ import annotations
 
@@ -28,25 +32,42 @@ class ExpertBank(nn.Module):
         for p in self.base.parameters():
             p.requires_grad_(False)  # W_pre is frozen in stage 2
         self.rank = rank
-        self.A = nn.ParameterList()
-        self.B = nn.ParameterList()
+        d_in, d_out = base.in_features, base.out_features
+        w = base.weight
+        self.register_buffer("A_old", w.new_zeros(d_in, 0))
+        self.register_buffer("B_old", w.new_zeros(0, d_out))
+        self.register_parameter("A_new", None)
+        self.register_parameter("B_new", None)
+        self.n_experts = 0
         self._capture: int | None = None  # number of router inputs to sample on the next forward
         self.captured: torch.Tensor | None = None
 
-    @property
-    def n_experts(self) -> int:
-        return len(self.A)
-
     def add_expert(self) -> None:
         """Freeze the experts learned so far and start a new trainable one."""
-        for p in list(self.A) + list(self.B):
-            p.requires_grad_(False)
+        if self.A_new is not None:
+            self.A_old = torch.cat([self.A_old, self.A_new.detach()], dim=1)
+            self.B_old = torch.cat([self.B_old, self.B_new.detach()], dim=0)
         d_in, d_out = self.base.in_features, self.base.out_features
-        ref = self.base.weight
-        A = torch.empty(d_in, self.rank, device=ref.device, dtype=ref.dtype)
+        w = self.base.weight
+        A = w.new_empty(d_in, self.rank)
         nn.init.kaiming_uniform_(A.T, a=math.sqrt(5))
-        self.A.append(nn.Parameter(A))
-        self.B.append(nn.Parameter(torch.zeros(self.rank, d_out, device=ref.device, dtype=ref.dtype)))
+        self.A_new = nn.Parameter(A)
+        self.B_new = nn.Parameter(w.new_zeros(self.rank, d_out))  # a new expert starts as the zero map
+        self.n_experts += 1
+
+    def expert(self, j: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(A_j, B_j) of expert j (the last one is the trainable pair)."""
+        if j == self.n_experts - 1:
+            return self.A_new, self.B_new
+        s = slice(j * self.rank, (j + 1) * self.rank)
+        return self.A_old[:, s], self.B_old[s]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # the frozen buffers grow with the number of experts: take their saved shapes
+        for name in ("A_old", "B_old"):
+            if prefix + name in state_dict:
+                setattr(self, name, torch.empty_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def coefficients(self, x: torch.Tensor) -> torch.Tensor:  # (N, C_in) -> (N, n_experts)
         raise NotImplementedError
@@ -60,12 +81,15 @@ class ExpertBank(nn.Module):
         if self._capture:
             idx = torch.randperm(xf.shape[0], device=xf.device)[: self._capture]
             self.captured = xf[idx].detach()
-        C = self.coefficients(xf)  # (N, n)
-        A = torch.cat(list(self.A), dim=1)  # (C_in, n*r)
-        B = torch.cat(list(self.B), dim=0)  # (n*r, C_out)
-        idx = torch.arange(C.shape[1], device=x.device).repeat_interleave(self.rank)
-        delta = lowrank_mix(xf, A, B, C, idx)
+        delta = self.mix(xf)  # (N, C_out)
         return y + delta.reshape(*shape[:-1], -1)
+
+    def mix(self, xf: torch.Tensor) -> torch.Tensor:
+        C = self.coefficients(xf)  # (N, n)
+        A = torch.cat([self.A_old, self.A_new], dim=1)  # (C_in, n*r)
+        B = torch.cat([self.B_old, self.B_new], dim=0)  # (n*r, C_out)
+        idx = torch.arange(C.shape[1], device=xf.device).repeat_interleave(self.rank)  # (n*r,)
+        return lowrank_mix(xf, A, B, C, idx)
 
 
 class LiMoEAM(ExpertBank):
@@ -77,7 +101,7 @@ class LiMoEAM(ExpertBank):
         self.top_k = top_k
         self.frozen_router = frozen_router
         self.shared_expert = shared_expert
-        self.queries = nn.ParameterList()  # q_j, each (C_in,)
+        self.register_parameter("router", None)  # W (C_in, n): column j is the query q_j
         # replay memory M: per task j, router inputs e (m, C_in) and coefficients C_j(e) (m, j), fp16
         self.memory: list[tuple[torch.Tensor, torch.Tensor]] = []
 
@@ -85,12 +109,39 @@ class LiMoEAM(ExpertBank):
         if self.shared_expert and self.n_experts == 1:
             return  # ablation: one expert keeps training across all tasks
         super().add_expert()
-        q = torch.randn(self.base.in_features, device=self.base.weight.device) / math.sqrt(self.base.in_features)
-        self.queries.append(nn.Parameter(q, requires_grad=not self.frozen_router))
+        d_in = self.base.in_features
+        q = self.base.weight.new_empty(d_in, 1).normal_(0, 1 / math.sqrt(d_in))
+        W = q if self.router is None else torch.cat([self.router.detach(), q], dim=1)
+        self.router = nn.Parameter(W, requires_grad=not self.frozen_router)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        if prefix + "router" in state_dict and self.router is not None:
+            self.router = nn.Parameter(torch.empty_like(state_dict[prefix + "router"]),
+                                       requires_grad=self.router.requires_grad)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    @torch.no_grad()
+    def init_query_from(self, x: torch.Tensor, quantile: float = 0.9) -> None:
+        """Point the newest query at the new task's router inputs x (m, C_in), scaled so that its
+        logit tops the old experts' best logit on `quantile` of those tokens. The top-2 mixture
+        then starts as "new expert + the best old one" (the paper's Fig. 5c), instead of the new
+        expert losing the top-k to older, longer-trained queries and learning from a small share."""
+        n = self.n_experts
+        if n < 2 or self.shared_expert:
+            return
+        x = x.float()
+        mu = x.mean(0)
+        mu = mu / mu.norm().clamp(min=1e-8)
+        proj = x @ mu  # (m,)
+        best_old = (x @ self.router[:, : n - 1]).max(-1).values  # (m,)
+        ok = proj > 1e-6
+        if ok.sum() == 0:
+            return
+        scale = torch.quantile(best_old[ok] / proj[ok], quantile).clamp(min=1e-3)
+        self.router[:, n - 1] = mu * scale * 1.05
 
     def router_logits(self, x: torch.Tensor) -> torch.Tensor:
-        W = torch.stack(list(self.queries), dim=1)  # (C_in, n)
-        return x @ W  # (N, n)
+        return x @ self.router  # (N, n)
 
     def coefficients(self, x: torch.Tensor) -> torch.Tensor:
         if self.shared_expert:
@@ -113,7 +164,7 @@ class LiMoEAM(ExpertBank):
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
         losses = []
-        for e, c_old in self.memory:
+        for e, c_old in self.memory:  # one small matmul per stored task, off the policy's forward
             j = c_old.shape[1]
             c_now = self.coefficients(e.float())[:, :j]  # (m, j)
             losses.append(0.5 * ((c_now - c_old.float()) ** 2).sum(-1).mean())
@@ -130,9 +181,8 @@ class TaskLoRA(ExpertBank):
         super().__init__(base, rank)
         self.active = 0
 
-    def coefficients(self, x: torch.Tensor) -> torch.Tensor:
+    def mix(self, xf: torch.Tensor) -> torch.Tensor:
         if not 0 <= self.active < self.n_experts:
             raise IndexError(f"TaskLoRA: task id {self.active} has no adapter ({self.n_experts} learned)")
-        c = x.new_zeros(x.shape[0], self.n_experts)
-        c[:, self.active] = 1.0
-        return c
+        A, B = self.expert(self.active)
+        return xf @ A @ B

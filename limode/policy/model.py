@@ -78,6 +78,7 @@ class Policy(nn.Module):
     # ------------------------------------------------------------------ model
     def encode(self, obs: dict[str, torch.Tensor], lang: torch.Tensor):
         """-> tokens (B, T, n_tok, C), dyn (B, T, C)."""
+        self.check_obs(obs)
         B, T = obs[PROPRIO].shape[:2]
         lang_bt = lang.repeat_interleave(T, dim=0)  # (B*T, D)
 
