@@ -288,7 +288,8 @@ def smoke() -> RunConfig:
 def quick() -> RunConfig:
     """Default of `limode run`: 10 base tasks, the first 5 CW10 tasks, 4 methods, under 20 min on
     2 CPU cores. Reduced against the paper's protocol to fit: 300 optimisation steps per task
-    (6 epochs of at most 50 batches), evaluation every 3 epochs, and every method on the one
+    (6 epochs of at most 50 batches), evaluation every 3 epochs with a step cap of 1.5x the
+    mean demo length, and every method on the one
     pre-trained DyMoES backbone (`cw10` keeps the paper's dense backbone for the baselines)."""
     from limode.benchmarks.metaworld import BASE_TASKS, CW10
 
@@ -302,7 +303,7 @@ def quick() -> RunConfig:
         data=DataConfig(demos_per_task=30),
         pretrain=TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=250),
         lifelong=TrainConfig(epochs=6, lr=1e-3, eval_every=3, max_steps_per_epoch=50),
-        eval=EvalConfig(episodes=10, max_steps=500, max_steps_factor=2.0, workers=2),
+        eval=EvalConfig(episodes=10, max_steps=500, max_steps_factor=1.5, workers=2),
         experts=LifelongExpertConfig(replay_epochs=10),
         er_memories_per_task=1000,
         baseline_backbone="dymoes",
