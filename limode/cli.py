@@ -144,8 +144,7 @@ def cmd_lifelong(args) -> None:
     bench = get_benchmark(cfg.benchmark)
     demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
     out = Path(args.out or f"runs/{cfg.name}-lifelong")
-    ev = Evaluator(bench, cfg.eval.episodes, cfg.eval.max_steps, cfg.eval.workers, cfg.policy.obs_mode,
-                   cfg.policy.image_size)
+    ev = Evaluator.from_config(bench, cfg)
     try:
         rec = lifelong(cfg, bench, args.method, args.seed, Path(args.checkpoint), demos, ev, out)
     finally:
@@ -175,8 +174,7 @@ def cmd_eval(args) -> None:
     if not tasks:
         raise ValueError("no tasks: pass --tasks (the checkpoint's config.json names none)")
     lang = task_embeddings(bench, tasks, policy.cfg.language)
-    ev = Evaluator(bench, cfg.eval.episodes, args.max_steps or cfg.eval.max_steps, cfg.eval.workers,
-                   policy.cfg.obs_mode, policy.cfg.image_size)
+    ev = Evaluator.from_config(bench, cfg, policy.cfg.obs_mode, policy.cfg.image_size, args.max_steps)
     lora = banks(policy, TaskLoRA)
     ckpt_tasks = list(spec.get("tasks", ()))
     rows = {}

@@ -195,8 +195,7 @@ def run(cfg: RunConfig, out: Path) -> dict:
     t0 = time.time()
     base = prepare_demos(cfg, bench, cfg.base_tasks)
     life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
-    evaluator = Evaluator(bench, cfg.eval.episodes, cfg.eval.max_steps, cfg.eval.workers, cfg.policy.obs_mode,
-                          cfg.policy.image_size)
+    evaluator = Evaluator.from_config(bench, cfg)
     per_method: dict[str, list] = {m: [] for m in cfg.methods}
     try:
         for seed in cfg.seeds:

@@ -77,6 +77,13 @@ class Evaluator:
         self.obs_mode, self.image_size = obs_mode, image_size
         self._pool = None
 
+    @classmethod
+    def from_config(cls, benchmark, cfg, obs_mode: str | None = None, image_size: int | None = None,
+                    max_steps: int | None = None) -> "Evaluator":
+        """From a RunConfig's eval and policy sections (obs mode / image size may come from a checkpoint)."""
+        return cls(benchmark, cfg.eval.episodes, max_steps or cfg.eval.max_steps, cfg.eval.workers,
+                   obs_mode or cfg.policy.obs_mode, image_size or cfg.policy.image_size)
+
     def _get_pool(self):
         if self._pool is None and self.workers > 1:
             self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
