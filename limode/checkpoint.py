@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import shutil
 from pathlib import Path
 
 from safetensors.torch import load_file, save_file
@@ -107,10 +106,3 @@ def load_checkpoint(directory: Path, expect: dict | None = None) -> tuple[Policy
         raise ValueError(f"{weights} does not match {directory / 'config.json'}: missing keys {missing[:5]}, "
                          f"unexpected keys {unexpected[:5]}")
     return policy.eval(), spec
-
-
-def copy_checkpoint(src: Path, dst: Path) -> None:
-    dst = Path(dst)
-    dst.mkdir(parents=True, exist_ok=True)
-    for name in ("model.safetensors", "config.json"):
-        shutil.copy2(Path(src) / name, dst / name)

@@ -7,7 +7,6 @@ fields and nothing else (see `limode.cli`).
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -242,10 +241,6 @@ def _from_dict(cls, d: dict[str, Any]):
             v = _from_dict(hints[k], v)
         kwargs[k] = v
     return cls(**kwargs)
-
-
-def policy_from_json(text: str) -> PolicyConfig:
-    return _from_dict(PolicyConfig, json.loads(text))
 
 
 # --------------------------------------------------------------------------- presets

@@ -7,7 +7,7 @@ import torch
 
 from limode.checkpoint import load_checkpoint, save_checkpoint
 from limode.cli import main
-from limode.config import DyMoESConfig, PolicyConfig, RunConfig
+from limode.config import DyMoESConfig, PolicyConfig, RunConfig, get_preset
 from limode.learners import get_learner
 from limode.metrics import lifelong_metrics
 from limode.policy import Policy
@@ -68,6 +68,7 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
     assert "FWT" in table and "limode" in table
     res = json.loads((out / "results.json").read_text())
     assert res["benchmark"] == "metaworld" and res["preset"] == "smoke" and res["seeds"] == [0]
+    assert RunConfig.from_dict(res["config"]) == get_preset("smoke")  # the run is reproducible from its file
     assert set(res["methods"]) == {"limode", "seqft", "er", "tail", "multitask"}
     for name, rec in res["methods"].items():
         S = rec["success_matrix"]

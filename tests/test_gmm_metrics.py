@@ -37,3 +37,22 @@ def test_lifelong_metrics_hand_computed():
 def test_lifelong_metrics_rejects_incomplete_matrix():
     with pytest.raises(ValueError, match=r"success_matrix\[1\]\[0\]"):
         lifelong_metrics([[1.0, None], [None, 1.0]], [[1.0], [1.0]])
+
+
+def test_seeds_are_aggregated_as_mean_and_std():
+    from limode.trainer import aggregate
+
+    def record(s00, s11, curve0):
+        S = [[s00, None], [0.5, s11]]
+        curves = [curve0, [0.0, s11]]
+        return {"tasks": ["a", "b"], "success_matrix": S, "curves": curves, "metrics": lifelong_metrics(S, curves),
+                "trainable_params": 10, "total_params": 20, "replay_bytes_per_task": [4, 4], "wall_s": 1.0}
+
+    runs = [record(1.0, 0.8, [0.0, 1.0]), record(0.6, 0.4, [0.2, 0.6])]
+    rec = aggregate(runs, [0, 1])
+    for m in ("fwt", "nbt", "auc"):
+        vals = [r["metrics"][m] for r in runs]
+        assert rec["metrics"][m] == pytest.approx(sum(vals) / 2)
+        assert rec["metrics_std"][m] == pytest.approx(abs(vals[0] - vals[1]) / 2)
+    assert rec["success_matrix"] == [[pytest.approx(0.8), None], [pytest.approx(0.5), pytest.approx(0.6)]]
+    assert [r["seed"] for r in rec["per_seed"]] == [0, 1]

@@ -34,7 +34,7 @@ class ER(Learner):
         super().__init__(policy, cfg)
         self.memory = None  # one batch dict holding every stored window
         self.bytes_per_task: list[int] = []
-        self.rng = np.random.default_rng(cfg.seeds[0] + 1)
+        self.rng = np.random.default_rng(torch.initial_seed() + 1)  # the run's seed (seed_everything)
 
     def loss(self, batch):
         if self.memory is not None:
