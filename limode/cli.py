@@ -196,6 +196,20 @@ def cmd_eval(args) -> None:
         write_json_atomic(Path(args.json), {"checkpoint": str(args.checkpoint), "success": rows})
 
 
+def cmd_bench(args) -> None:
+    import torch
+
+    from limode.bench import format_bench, run_bench
+    from limode.utils import write_json_atomic
+
+    torch.set_num_threads(args.threads or 2)
+    res = run_bench(args.preset, repeats=args.repeats)
+    print(format_bench(res))
+    if args.json:
+        write_json_atomic(Path(args.json), res)
+        print(f"written {args.json}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="limode", description="LiMoDE: lifelong robot manipulation with a "
                                  "mixture of dynamic experts (pre-training with DyMoES, lifelong learning with LiMoEAM).")
@@ -243,6 +257,14 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, help="step cap per episode")
     p.add_argument("--json", help="also write the success rates to this JSON file")
     p.set_defaults(fn=cmd_eval)
+
+    p = sub.add_parser("bench", help="parameters, FLOPs, latency and training-step time of TAIL, the dense "
+                       "backbone and LiMoDE (stage 1, stage 2 with 1/5/10 experts), ratios against TAIL")
+    p.add_argument("--preset", default="small", help="bench preset: small (the policy the CPU presets train)")
+    p.add_argument("--json", help="also write the results to this JSON file")
+    p.add_argument("--repeats", type=int, default=50, help="timed inference runs per model (median reported)")
+    p.add_argument("--threads", type=int, help="torch threads (default 2)")
+    p.set_defaults(fn=cmd_bench)
 
     args = ap.parse_args(argv)
     try:

@@ -1,0 +1,34 @@
+"""`limode bench`: every model measured in one run, ratios against TAIL from the same run."""
+import json
+
+from limode.cli import main
+from limode.config import LifelongExpertConfig, PolicyConfig, RunConfig
+
+
+def test_bench_small_policy_writes_ratios(tmp_path):
+    from limode.bench import run_bench
+
+    cfg = RunConfig(policy=PolicyConfig(embed_dim=32, n_layers=2, n_heads=2, history=4),
+                    experts=LifelongExpertConfig(rank=4, replay_tokens=16))
+    res = run_bench("small", repeats=3, warmup=1, cfg=cfg)
+    assert set(res["models"]) == {"dense", "tail", "limode_stage1", "limode_stage2_1", "limode_stage2_5",
+                                  "limode_stage2_10"}
+    m = res["models"]
+    assert m["tail"]["trainable_params"] < m["dense"]["trainable_params"] == m["dense"]["total_params"]
+    # the lifelong experts add parameters and FLOPs as they grow
+    assert m["limode_stage2_1"]["total_params"] < m["limode_stage2_5"]["total_params"] < m["limode_stage2_10"]["total_params"]
+    assert m["limode_stage2_1"]["flops_per_step"] < m["limode_stage2_10"]["flops_per_step"]
+    r = res["ratios_vs_tail"]
+    assert r["inference_latency"] == m["limode_stage2_10"]["latency_ms"] / m["tail"]["latency_ms"]
+    assert r["train_step"] == m["limode_stage2_10"]["train_step_ms"] / m["tail"]["train_step_ms"]
+    assert res["ratios"]["tail"]["inference_latency"] == 1.0
+    assert 0 < res["replay_mb_per_task"] < 1
+
+
+def test_bench_cli(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--repeats", "3", "--json", str(out)]) == 0
+    assert "limode_stage2_10" in capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert {"ratios_vs_tail", "replay_mb_per_task", "models"} <= set(res)
+    assert main(["bench", "--preset", "paper", "--repeats", "3"]) == 2  # not built yet: a clear error
