@@ -12,8 +12,8 @@ import time
 
 import torch
 
-from limode.config import DyMoESConfig, LifelongExpertConfig, PolicyConfig, RunConfig, get_preset
-from limode.moe import LiMoEAM, TaskLoRA, attach_scoped, banks
+from limode.config import DyMoESConfig, PolicyConfig, RunConfig, get_preset
+from limode.learners import get_learner
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 
@@ -24,31 +24,24 @@ def _policy(pcfg: PolicyConfig, shapes, moe: bool) -> Policy:
     return Policy(dataclasses.replace(pcfg, moe=DyMoESConfig() if moe else None), shapes, 4, MINILM_DIM)
 
 
-def build_models(pcfg: PolicyConfig, experts: LifelongExpertConfig, shapes) -> dict[str, tuple[Policy, list]]:
-    models = {"dense": (_policy(pcfg, shapes, False), [])}
-    tail = _policy(pcfg, shapes, False)
-    for p in tail.parameters():
-        p.requires_grad_(False)
-    tb = attach_scoped(tail, lambda lin: TaskLoRA(lin, experts.rank), experts.scopes, experts.targets)
-    for _ in range(10):
-        for b in tb:
-            b.add_expert()
-    for b in tb:
-        b.active = 9
-    models["tail"] = (tail, tb)
-    models["limode_stage1"] = (_policy(pcfg, shapes, True), [])
+def _adapted(learner_name: str, cfg: RunConfig, pol: Policy, n_tasks: int):
+    """The policy as that learner adapts it after `n_tasks` tasks: the learners' own placement."""
+    learner = get_learner(learner_name)(pol, cfg)
+    for k in range(n_tasks):
+        learner.start_task(k)
+    with torch.no_grad():  # finished experts are non-zero after training; so make them here
+        for b in learner.banks:
+            b.B_old.normal_(0, 0.02)
+    return learner.policy_for_task(n_tasks - 1), learner.banks
+
+
+def build_models(cfg: RunConfig, shapes) -> dict[str, tuple[Policy, list]]:
+    pcfg = cfg.policy
+    models = {"dense": (_policy(pcfg, shapes, False), []),
+              "tail": _adapted("tail", cfg, _policy(pcfg, shapes, False), 10),
+              "limode_stage1": (_policy(pcfg, shapes, True), [])}
     for n in (1, 5, 10):
-        pol = _policy(pcfg, shapes, True)
-        for p in pol.parameters():
-            p.requires_grad_(False)
-        lb = attach_scoped(pol, lambda lin: LiMoEAM(lin, experts.rank, experts.top_k), experts.scopes, experts.targets)
-        for _ in range(n):
-            for b in lb:
-                b.add_expert()
-        with torch.no_grad():
-            for b in lb:
-                b.B_old.normal_(0, 0.02)
-        models[f"limode_stage2_{n}"] = (pol, lb)
+        models[f"limode_stage2_{n}"] = _adapted("limode", cfg, _policy(pcfg, shapes, True), n)
     return models
 
 
@@ -103,7 +96,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
     bench = get_benchmark(cfg.benchmark)
     shapes = bench.obs_shapes(cfg.policy.obs_mode, cfg.policy.image_size)
     T = cfg.policy.history
-    models = build_models(cfg.policy, cfg.experts, shapes)
+    models = build_models(cfg, shapes)
     rows = {name: measure(pol, shapes, T, repeats, warmup) for name, (pol, _) in models.items()}
     # coefficient replay memory of one task: replay_tokens router inputs per layer, fp16
     pol, lb = models["limode_stage2_10"]
