@@ -100,17 +100,32 @@ def cmd_demos(args) -> None:
 
     cfg = build_config(args)
     bench = get_benchmark(args.benchmark)
-    tasks = _csv(args.tasks) if args.tasks else bench.split(args.split)
+    split = args.split or ("cw10" if bench.name == "metaworld" else "libero_object")
+    suite = bench.split(split)
+    tasks = tuple(suite[int(t)] if t.isdigit() else t for t in _csv(args.tasks)) if args.tasks else suite
     for t in tasks:
         bench.check_task(t)
+    # an image size given by a preset of another benchmark does not apply (LIBERO renders 128x128)
+    image_size = args.image_size or (cfg.policy.image_size if cfg.benchmark == bench.name else bench.default_image_size)
     t0 = time.time()
     rows = []
     paths = ensure_demos(bench.name, tasks, args.n, args.out or cfg.data.data_dir, cfg.policy.obs_mode,
-                         cfg.policy.image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append)
-    for r in sorted(rows, key=lambda r: r["task"]):
-        print(f"{r['task']:<28} kept {r['kept']:>3}/{r['attempts']:<3} expert success {r['success_rate']:.2f}  "
-              f"steps {r['steps']}")
-    print(f"{len(paths)} demo files ready in {Path(next(iter(paths.values()))).parent} ({time.time() - t0:.0f} s)")
+                         image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append, strict=False)
+    w = max(len(t) for t in tasks)
+    for r in sorted(rows, key=lambda r: tasks.index(r["task"])):
+        if "error" in r:
+            print(f"{r['task']:<{w}} NOT SOLVED: {r['error']}")
+        else:
+            print(f"{r['task']:<{w}} kept {r['kept']:>3}/{r['attempts']:<3} expert success {r['success_rate']:.2f}  "
+                  f"{r['steps'] / max(1, r['kept']):.0f} steps/demo  {r['seconds'] / max(1, r['attempts']):.1f} s/episode")
+    done = [r for r in rows if "error" not in r]
+    if done:
+        rate = sum(r["kept"] for r in done) / max(1, sum(r["attempts"] for r in rows))
+        print(f"expert success over the episodes run: {rate:.2f}")
+    where = Path(next(iter(paths.values()))).parent if paths else "-"
+    print(f"{len(paths)}/{len(tasks)} demo files ready in {where} ({time.time() - t0:.0f} s)")
+    if len(paths) < len(tasks):
+        raise ValueError(f"{len(tasks) - len(paths)} task(s) have no demonstrations (listed above)")
 
 
 def cmd_pretrain(args) -> None:
@@ -226,8 +241,11 @@ def main(argv=None) -> int:
     p = sub.add_parser("demos", help="generate scripted-expert demonstrations (hdf5, one file per task; resumable)")
     add_common(p, eval_episodes=False)
     p.add_argument("--benchmark", default="metaworld", help="benchmark name (default: metaworld)")
-    p.add_argument("--tasks", help="comma-separated task names (default: the --split)")
-    p.add_argument("--split", default="cw10", help="task split when --tasks is absent: cw10, base or mt50")
+    p.add_argument("--tasks", help="comma-separated task names or indices into the split (default: the whole split)")
+    p.add_argument("--split", "--suite", dest="split",
+                   help="task split: cw10 (default), base or mt50 on metaworld; libero_object (default), "
+                        "libero_spatial, libero_goal, libero_10 or libero_90 on libero")
+    p.add_argument("--image-size", type=int, help="camera image size in image mode (LIBERO default 128)")
     p.add_argument("--episodes", type=int, default=20, dest="n", help="successful demos per task (default 20)")
     p.add_argument("--out", help="output folder (default: the cache or --data-dir)")
     p.set_defaults(fn=cmd_demos)

@@ -322,3 +322,78 @@ def cw10() -> RunConfig:
         lifelong=TrainConfig(epochs=10, lr=1e-3, eval_every=2),
         eval=EvalConfig(episodes=20, max_steps=500, max_steps_factor=2.0, workers=2),
     )
+
+
+def _libero(name: str, suite: str) -> RunConfig:
+    """The paper's LIBERO protocol: pre-train on the LIBERO-90 tasks that have demonstrations,
+    then learn `suite` as a lifelong sequence (10 epochs per task, evaluation every 2, batch 32,
+    AdamW 1e-4), 20 evaluation episodes per task from the suite's fixed init states, 3 seeds.
+    State observations (the CPU default); `--obs-mode image` for agentview + eye-in-hand 128x128."""
+    from limode.benchmarks.libero import LiberoBenchmark
+
+    bench = LiberoBenchmark()
+    return RunConfig(
+        name=name,
+        benchmark="libero",
+        base_tasks=bench.split("libero_90"),
+        lifelong_tasks=bench.split(suite),
+        methods=("limode", "seqft", "er", "tail"),
+        seeds=(0, 1, 2),
+        policy=PolicyConfig(embed_dim=128, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128),
+        data=DataConfig(demos_per_task=50),
+        pretrain=TrainConfig(epochs=30, lr=1e-4, eval_every=0),
+        lifelong=TrainConfig(epochs=10, lr=1e-4, eval_every=2, batch_size=32),
+        eval=EvalConfig(episodes=20, workers=2),
+    )
+
+
+@preset
+def libero_object() -> RunConfig:
+    return _libero("libero-object", "libero_object")
+
+
+@preset
+def libero_spatial() -> RunConfig:
+    return _libero("libero-spatial", "libero_spatial")
+
+
+@preset
+def libero_goal() -> RunConfig:
+    return _libero("libero-goal", "libero_goal")
+
+
+@preset
+def libero_long() -> RunConfig:
+    return _libero("libero-long", "libero_10")
+
+
+@preset
+def libero_quick() -> RunConfig:
+    """A short LIBERO-Object run on 2 CPU cores: 6 LIBERO-90 pick-and-place tasks for
+    pre-training, the first 3 LIBERO-Object tasks, 5 demos per task (what
+    `limode demos --benchmark libero --suite libero_object --episodes 5` makes), 5 evaluation
+    episodes, a reduced step budget; every method on the DyMoES backbone, one seed."""
+    cfg = _libero("libero-quick", "libero_object")
+    cfg.base_tasks = LIBERO_QUICK_BASE
+    cfg.lifelong_tasks = cfg.lifelong_tasks[:3]
+    cfg.seeds = (0,)
+    cfg.policy = PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128)
+    cfg.data = DataConfig(demos_per_task=5)
+    cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=100)
+    cfg.lifelong = TrainConfig(epochs=6, lr=1e-3, eval_every=3, max_steps_per_epoch=30)
+    cfg.eval = EvalConfig(episodes=5, workers=2, max_steps_factor=1.5)
+    cfg.experts = LifelongExpertConfig(replay_epochs=10)
+    cfg.er_memories_per_task = 500
+    cfg.baseline_backbone = "dymoes"
+    return cfg
+
+
+# LIBERO-90 tasks of libero_quick's pre-training: single pick-and-place goals the scripted expert solves
+LIBERO_QUICK_BASE = (
+    "LIVING_ROOM_SCENE1_pick_up_the_alphabet_soup_and_put_it_in_the_basket",
+    "LIVING_ROOM_SCENE1_pick_up_the_cream_cheese_box_and_put_it_in_the_basket",
+    "LIVING_ROOM_SCENE2_pick_up_the_butter_and_put_it_in_the_basket",
+    "LIVING_ROOM_SCENE2_pick_up_the_milk_and_put_it_in_the_basket",
+    "LIVING_ROOM_SCENE2_pick_up_the_orange_juice_and_put_it_in_the_basket",
+    "LIVING_ROOM_SCENE1_pick_up_the_ketchup_and_put_it_in_the_basket",
+)

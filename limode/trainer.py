@@ -31,7 +31,10 @@ def log(msg: str) -> None:
 
 
 # ------------------------------------------------------------------------------ data
-def prepare_demos(cfg: RunConfig, bench, tasks) -> dict:
+def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True) -> dict:
+    """Demos for `tasks` (generated when absent). strict=False (pre-training) leaves out, and
+    names, the tasks the scripted expert cannot solve: the paper pre-trains on the LIBERO-90
+    tasks that have demonstrations."""
     for t in tasks:
         bench.check_task(t)
     p = cfg.policy
@@ -40,13 +43,14 @@ def prepare_demos(cfg: RunConfig, bench, tasks) -> dict:
     def done(info):
         bar.update(1)
         bar.set_postfix_str(f"{info['task']} {info['kept']}/{info['attempts']}")
+        if "error" in info:
+            log(f"no demonstrations for {info['task']}, left out: {info['error']}")
 
     paths = ensure_demos(bench.name, tasks, cfg.data.demos_per_task, cfg.data.data_dir, p.obs_mode, p.image_size,
-                         cfg.data.extra_steps, cfg.eval.workers, progress=done)
+                         cfg.data.extra_steps, cfg.eval.workers, progress=done, strict=strict)
     bar.update(len(tasks) - bar.n)
     bar.close()
-    return load_task_demos(paths, bench.obs_shapes(p.obs_mode, p.image_size), bench.action_dim,
-                           cfg.data.demos_per_task)
+    return load_task_demos(bench, paths, p.obs_mode, p.image_size, cfg.data.demos_per_task)
 
 
 def make_policy(cfg: RunConfig, bench, backbone: str) -> Policy:
@@ -193,7 +197,7 @@ def run(cfg: RunConfig, out: Path) -> dict:
     for m in cfg.methods:
         get_learner(m)  # fail fast on an unknown method name
     t0 = time.time()
-    base = prepare_demos(cfg, bench, cfg.base_tasks)
+    base = prepare_demos(cfg, bench, cfg.base_tasks, strict=False)
     life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
     evaluator = Evaluator.from_config(bench, cfg)
     per_method: dict[str, list] = {m: [] for m in cfg.methods}

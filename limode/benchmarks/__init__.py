@@ -5,6 +5,7 @@ import importlib
 
 BENCHMARKS = {
     "metaworld": "limode.benchmarks.metaworld:MetaWorldBenchmark",
+    "libero": "limode.benchmarks.libero:LiberoBenchmark",  # needs the [libero] extra
 }
 
 

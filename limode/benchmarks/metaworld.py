@@ -143,7 +143,11 @@ class MetaWorldBenchmark:
     name = "metaworld"
     tasks = MT50
     action_dim = 4
-    max_episode_steps = 500  # Meta-World's max_path_length
+    default_image_size = 64
+    light_envs = True  # ~100 MB each: rollout workers keep every task's envs
+
+    def max_steps(self, task: str) -> int:
+        return 500  # Meta-World's max_path_length
 
     def check_task(self, task: str) -> None:
         check_task(task)
@@ -163,6 +167,31 @@ class MetaWorldBenchmark:
         if obs_mode == "image":
             return {"proprio": (4,), IMAGE_KEY: (image_size, image_size, 3)}
         return shapes
+
+    def file_obs_shapes(self, obs_mode: str, image_size: int = 64) -> dict[str, tuple[int, ...]]:
+        return self.obs_shapes(obs_mode, image_size)  # files hold the policy's keys as they are
+
+    def to_policy_obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return obs
+
+    def read_demos(self, path, obs_mode: str, image_size: int):
+        from limode.data.hdf5 import read_demos
+
+        return read_demos(path, self.obs_shapes(obs_mode, image_size), self.action_dim)
+
+    def file_attrs(self, task: str) -> dict:
+        return {}
+
+    def demo_filename(self, task: str) -> str:
+        return f"{task}.hdf5"
+
+    def find_demo_file(self, data_dir, task: str):
+        from pathlib import Path
+
+        return Path(data_dir) / self.demo_filename(task)
+
+    def envs_per_worker(self, workers: int) -> int:
+        return 1 << 30  # ~100 MB per env: every episode of a worker's chunk runs in lock-step
 
     def make_env(self, task: str, obs_mode: str = "state", image_size: int = 64) -> MetaWorldEnv:
         return MetaWorldEnv(task, obs_mode, image_size)

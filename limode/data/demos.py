@@ -1,20 +1,27 @@
-"""Scripted-expert demonstrations: fresh seeded layouts, successes only, cached hdf5 per task."""
+"""Scripted-expert demonstrations: fresh seeded layouts, successes only, one hdf5 file per task.
+
+Generation is resumable (a task whose file already holds >= n demos is skipped) and runs in
+`spawn`ed worker processes (EGL and MuJoCo state do not survive a fork).
+"""
 from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing as mp
+import time
 from pathlib import Path
 
 import numpy as np
 
-from limode.data.hdf5 import Demos, Episode, count_demos, read_demos, write_demos
+from limode.data.hdf5 import Demos, Episode, count_demos, write_demos
 from limode.utils import cache_dir
 
 
-def demo_path(data_dir: str | Path | None, benchmark: str, task: str, obs_mode: str, image_size: int) -> Path:
-    root = Path(data_dir) if data_dir else cache_dir() / "demos" / benchmark
+def demo_path(data_dir: str | Path | None, bench, task: str, obs_mode: str, image_size: int) -> Path:
+    """An explicit data_dir is used as given (official datasets too); the cache splits by obs mode."""
+    if data_dir:
+        return bench.find_demo_file(Path(data_dir), task)
     sub = "state" if obs_mode == "state" else f"image{image_size}"
-    return root / sub / f"{task}.hdf5"
+    return cache_dir() / "demos" / bench.name / sub / bench.demo_filename(task)
 
 
 def record_task(benchmark_name: str, task: str, n: int, path: str, obs_mode: str = "state",
@@ -23,18 +30,22 @@ def record_task(benchmark_name: str, task: str, n: int, path: str, obs_mode: str
     from limode.benchmarks import get_benchmark
 
     bench = get_benchmark(benchmark_name)
+    t0 = time.time()
     env = bench.make_env(task, obs_mode, image_size)
     expert = bench.expert(task)
+    has_state = hasattr(env, "sim_state")
     episodes, attempts = [], 0
     while len(episodes) < n and attempts < max_attempts_factor * n:
         seed = bench.demo_seed(task, attempts)
         attempts += 1
         obs = env.reset(seed)
-        frames, actions, hold = [], [], None
-        for _ in range(bench.max_episode_steps):
+        frames, actions, states, hold = [], [], [], None
+        for _ in range(bench.max_steps(task)):
             a = expert(env)
             frames.append(obs)
             actions.append(a)
+            if has_state:
+                states.append(env.sim_state())
             obs, success = env.step(a)
             if success and hold is None:
                 hold = extra_steps
@@ -44,19 +55,28 @@ def record_task(benchmark_name: str, task: str, n: int, path: str, obs_mode: str
                 hold -= 1
         if hold is not None:  # keep successful episodes only
             stacked = {k: np.stack([f[k] for f in frames]) for k in frames[0]}
-            episodes.append(Episode(stacked, np.asarray(actions, dtype=np.float32)))
+            episodes.append(Episode(stacked, np.asarray(actions, dtype=np.float32),
+                                    np.stack(states) if has_state else None))
     env.close()
+    info = {"task": task, "kept": len(episodes), "attempts": attempts, "success_rate": len(episodes) / attempts,
+            "steps": int(sum(len(e) for e in episodes)), "seconds": round(time.time() - t0, 1)}
     if not episodes:
         raise RuntimeError(f"the scripted expert solved none of {attempts} episodes of {task}")
-    write_demos(Path(path), Demos(task, bench.instruction(task), episodes), benchmark_name)
-    return {"task": task, "kept": len(episodes), "attempts": attempts,
-            "success_rate": len(episodes) / attempts, "steps": int(sum(len(e) for e in episodes))}
+    write_demos(Path(path), Demos(task, bench.instruction(task), episodes), benchmark_name, bench.file_attrs(task))
+    return info
 
 
 def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: str = "state", image_size: int = 64,
-                 extra_steps: int = 5, workers: int = 2, progress=None) -> dict[str, Path]:
-    """Make sure a demo file with >= n episodes exists per task (resumable); returns task -> path."""
-    paths = {t: demo_path(data_dir, benchmark_name, t, obs_mode, image_size) for t in tasks}
+                 extra_steps: int = 5, workers: int = 2, progress=None, strict: bool = True) -> dict[str, Path]:
+    """Make sure a demo file with >= n episodes exists per task (resumable); returns task -> path.
+
+    strict=False reports a task the expert cannot solve through `progress` (with an "error" entry)
+    and leaves it out of the result instead of raising.
+    """
+    from limode.benchmarks import get_benchmark
+
+    bench = get_benchmark(benchmark_name)
+    paths = {t: demo_path(data_dir, bench, t, obs_mode, image_size) for t in tasks}
     todo = [t for t, p in paths.items() if count_demos(p) < n]
     if todo:
         ctx = mp.get_context("spawn")
@@ -64,16 +84,25 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
             futs = {pool.submit(record_task, benchmark_name, t, n, str(paths[t]), obs_mode, image_size, extra_steps): t
                     for t in todo}
             for fut in cf.as_completed(futs):
-                info = fut.result()
+                try:
+                    info = fut.result()
+                except (RuntimeError, NotImplementedError) as e:
+                    if strict:
+                        raise
+                    info = {"task": futs[fut], "kept": 0, "attempts": 0, "success_rate": 0.0, "steps": 0,
+                            "error": str(e)}
+                    paths.pop(futs[fut])
                 if progress is not None:
                     progress(info)
     return paths
 
 
-def load_task_demos(paths: dict[str, Path], obs_shapes: dict, action_dim: int, n: int | None = None) -> dict[str, Demos]:
+def load_task_demos(bench, paths: dict[str, Path], obs_mode: str, image_size: int,
+                    n: int | None = None) -> dict[str, Demos]:
+    """Read every task's file into the policy's observation layout (first n demos)."""
     out = {}
     for task, p in paths.items():
-        d = read_demos(p, obs_shapes, action_dim)
+        d = bench.read_demos(Path(p), obs_mode, image_size)
         if n is not None:
             d.episodes = d.episodes[:n]
         out[task] = d

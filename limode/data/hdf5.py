@@ -1,8 +1,10 @@
 """Demonstrations in the LIBERO / robomimic hdf5 layout.
 
-    data/                      attrs: instruction, task, benchmark, problem_info (JSON, LIBERO style)
+    data/                      attrs: instruction, task, benchmark, problem_info (JSON, LIBERO style),
+                               bddl_file_name (LIBERO)
       demo_0/obs/<key>         (L, *shape) per observation key
       demo_0/actions           (L, A)
+      demo_0/states            (L, S) flattened simulator states (LIBERO; optional)
       demo_1/ ...
 
 The same reader opens official LIBERO files (their instruction lives in `problem_info`).
@@ -25,6 +27,7 @@ from limode.utils import atomic_path
 class Episode:
     obs: dict[str, np.ndarray]  # key -> (L, *shape)
     actions: np.ndarray  # (L, A)
+    states: np.ndarray | None = None  # (L, S) simulator states, when the benchmark has them
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -37,7 +40,7 @@ class Demos:
     episodes: list[Episode]
 
 
-def write_demos(path: Path, demos: Demos, benchmark: str) -> None:
+def write_demos(path: Path, demos: Demos, benchmark: str, attrs: dict | None = None) -> None:
     path = Path(path)
     tmp = atomic_path(path)
     try:
@@ -47,6 +50,8 @@ def write_demos(path: Path, demos: Demos, benchmark: str) -> None:
             g.attrs["task"] = demos.task
             g.attrs["benchmark"] = benchmark
             g.attrs["problem_info"] = json.dumps({"language_instruction": demos.instruction})
+            for k, v in (attrs or {}).items():
+                g.attrs[k] = v
             total = 0
             for i, ep in enumerate(demos.episodes):
                 d = g.create_group(f"demo_{i}")
@@ -54,6 +59,8 @@ def write_demos(path: Path, demos: Demos, benchmark: str) -> None:
                 for k, v in ep.obs.items():
                     d.create_dataset(f"obs/{k}", data=v, compression="gzip" if v.dtype == np.uint8 else None)
                 d.create_dataset("actions", data=ep.actions.astype(np.float32))
+                if ep.states is not None:
+                    d.create_dataset("states", data=ep.states)
                 total += len(ep)
             g.attrs["total"] = total
         os.replace(tmp, path)
@@ -102,7 +109,8 @@ def read_demos(path: Path, obs_keys: dict[str, tuple[int, ...]] | None = None, a
                 if len(v) != len(actions):
                     raise ValueError(f"{path}: data/{name}/obs/{k} has {len(v)} steps but actions have {len(actions)}")
                 obs[k] = v
-            episodes.append(Episode(obs, actions.astype(np.float32)))
+            states = d["states"][()] if "states" in d else None
+            episodes.append(Episode(obs, actions.astype(np.float32), states))
         task = str(g.attrs.get("task", path.stem))
     return Demos(task=task, instruction=str(instruction), episodes=episodes)
 

@@ -3,7 +3,9 @@
 A persistent pool of `spawn`ed workers (one torch thread each) lives for the whole run. Each
 evaluation ships the policy (pickled, CPU) and a chunk of held-out seeds to every worker; a
 worker steps its envs in lock-step and runs one batched policy forward per step for all its
-envs. Envs are cached per worker, so each is built once per run.
+envs. Envs are cached per worker. Memory decides how many: Meta-World envs are light and cached
+for every task; a LIBERO env holds ~1.9 GB, so a worker keeps at most `envs_per_worker` envs of
+the task it is evaluating and runs a longer chunk in several lock-step rounds.
 """
 from __future__ import annotations
 
@@ -24,24 +26,39 @@ def _init_worker():
     warnings.filterwarnings("ignore")
 
 
-def _envs(benchmark_name, task, n, obs_mode, image_size):
-    from limode.benchmarks import get_benchmark
-
-    key = (benchmark_name, task, obs_mode, image_size)
+def _envs(bench, task, n, obs_mode, image_size, keep_other_tasks: bool):
+    key = (bench.name, task, obs_mode, image_size)
+    if not keep_other_tasks:  # free the other tasks' envs before building this one's
+        for k in [k for k in _ENVS if k != key]:
+            for env in _ENVS.pop(k):
+                env.close()
     lst = _ENVS.setdefault(key, [])
     while len(lst) < n:
-        lst.append(get_benchmark(benchmark_name).make_env(task, obs_mode, image_size))
+        lst.append(bench.make_env(task, obs_mode, image_size))
     return lst[:n]
 
 
 def run_episodes(policy, benchmark_name: str, task: str, seeds: list[int], lang: np.ndarray, max_steps: int,
-                 obs_mode: str = "state", image_size: int = 64) -> list[bool]:
-    """Run len(seeds) episodes of `task` in lock-step with one batched forward per step."""
+                 obs_mode: str = "state", image_size: int = 64, max_envs: int | None = None) -> list[bool]:
+    """Run len(seeds) episodes of `task`, at most `max_envs` at a time in lock-step, one batched
+    policy forward per step."""
+    from limode.benchmarks import get_benchmark
+
+    bench = get_benchmark(benchmark_name)
+    max_envs = max_envs or bench.envs_per_worker(1)
+    out = []
+    for i in range(0, len(seeds), max_envs):
+        out += _lockstep(policy, bench, task, seeds[i:i + max_envs], lang, max_steps, obs_mode, image_size,
+                         keep_other_tasks=bench.light_envs)
+    return out
+
+
+def _lockstep(policy, bench, task, seeds, lang, max_steps, obs_mode, image_size, keep_other_tasks) -> list[bool]:
     policy.eval()
-    envs = _envs(benchmark_name, task, len(seeds), obs_mode, image_size)
+    envs = _envs(bench, task, len(seeds), obs_mode, image_size, keep_other_tasks)
     T = policy.cfg.history
     keys = list(policy.obs_shapes)
-    first = [env.reset(s) for env, s in zip(envs, seeds)]
+    first = [bench.to_policy_obs(env.reset(s)) for env, s in zip(envs, seeds)]
     hist = {k: np.repeat(np.stack([o[k] for o in first])[:, None], T, axis=1) for k in keys}  # (n, T, ...)
     done = np.zeros(len(envs), dtype=bool)
     success = np.zeros(len(envs), dtype=bool)
@@ -54,6 +71,7 @@ def run_episodes(policy, benchmark_name: str, task: str, seeds: list[int], lang:
         actions = policy.select_action(obs, lang_t.expand(len(act_idx), -1)).numpy()
         for a, i in zip(actions, act_idx):
             o, ok = envs[i].step(a)
+            o = bench.to_policy_obs(o)
             for k in keys:  # slide the history window
                 hist[k][i, :-1] = hist[k][i, 1:]
                 hist[k][i, -1] = o[k]
@@ -62,9 +80,9 @@ def run_episodes(policy, benchmark_name: str, task: str, seeds: list[int], lang:
     return success.tolist()
 
 
-def _worker_job(blob: bytes, benchmark_name, task, seeds, lang, max_steps, obs_mode, image_size):
+def _worker_job(blob: bytes, benchmark_name, task, seeds, lang, max_steps, obs_mode, image_size, max_envs):
     policy = torch.load(io.BytesIO(blob), weights_only=False)
-    return run_episodes(policy, benchmark_name, task, seeds, lang, max_steps, obs_mode, image_size)
+    return run_episodes(policy, benchmark_name, task, seeds, lang, max_steps, obs_mode, image_size, max_envs)
 
 
 class Evaluator:
@@ -73,7 +91,7 @@ class Evaluator:
     def __init__(self, benchmark, episodes: int, max_steps: int | None, workers: int, obs_mode: str,
                  image_size: int):
         self.bench, self.episodes, self.workers = benchmark, episodes, max(1, workers)
-        self.max_steps = max_steps or benchmark.max_episode_steps
+        self.max_steps = max_steps  # None: the benchmark's cap per task
         self.obs_mode, self.image_size = obs_mode, image_size
         self._pool = None
 
@@ -92,21 +110,23 @@ class Evaluator:
 
     def evaluate(self, policy, task: str, lang: np.ndarray, max_steps: int | None = None) -> float:
         seeds = [self.bench.eval_seed(task, i) for i in range(self.episodes)]
-        max_steps = min(max_steps or self.max_steps, self.max_steps)
+        cap = self.max_steps or self.bench.max_steps(task)
+        max_steps = min(max_steps or cap, cap)
+        max_envs = self.bench.envs_per_worker(self.workers)
         was_training = policy.training
         policy.eval()
         pool = self._get_pool()
         try:
             if pool is None:
                 results = run_episodes(policy, self.bench.name, task, seeds, lang, max_steps,
-                                       self.obs_mode, self.image_size)
+                                       self.obs_mode, self.image_size, max_envs)
             else:
                 buf = io.BytesIO()
                 torch.save(policy, buf)
                 blob = buf.getvalue()
                 chunks = [c.tolist() for c in np.array_split(seeds, self.workers) if len(c)]
                 futs = [pool.submit(_worker_job, blob, self.bench.name, task, c, lang, max_steps,
-                                    self.obs_mode, self.image_size) for c in chunks]
+                                    self.obs_mode, self.image_size, max_envs) for c in chunks]
                 results = [r for f in futs for r in f.result()]
         finally:
             policy.train(was_training)
