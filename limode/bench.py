@@ -1,27 +1,83 @@
-"""`limode bench`: parameters, FLOPs, latency and training-step time, side by side in one run.
+"""`limode bench`: parameters, FLOPs, latency, training step and memory, side by side in one run.
 
 Models (all on the same policy config): the dense backbone, TAIL (task LoRA, 10 tasks learned,
 one active), LiMoDE after stage 1 (DyMoES), and LiMoDE in stage 2 with 1, 5 and 10 lifelong
 experts. Every ratio is against TAIL measured in the same process.
+
+A control step is what a rollout runs: the encoders on the one new frame (earlier frames' tokens
+are cached) plus the temporal transformer and head over the full window. `latency_ms` and
+`flops_per_step` measure that; `latency_full_window_ms` re-encodes all T frames (no cache).
+
+Presets:
+    small  the policy `limode run`'s quick preset trains (state observations, Meta-World sizes)
+    paper  the paper's sizes: CLIP ViT-B/32 on the static camera (LIBERO 128x128, resized to 224),
+           a 6-layer 256-wide temporal transformer, LIBERO's 7-D actions. Real CLIP weights when
+           `$LIMODE_CLIP` (or the local Hugging Face cache) has them, else a randomly initialised
+           ViT-B/32: same costs, and the output says which.
 """
 from __future__ import annotations
 
 import dataclasses
+import os
 import statistics
 import time
+from contextlib import nullcontext
 
+import numpy as np
 import torch
 
-from limode.config import DyMoESConfig, PolicyConfig, RunConfig, get_preset
+from limode.config import DyMoESConfig, LifelongExpertConfig, PolicyConfig, RunConfig, get_preset
 from limode.learners import get_learner
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 
-BENCH_PRESETS = {"small": "quick"}  # bench preset -> the run preset whose policy it measures
+BENCH_PRESETS = ("small", "paper")
+CLIP_ID = "openai/clip-vit-base-patch32"
 
 
-def _policy(pcfg: PolicyConfig, shapes, moe: bool) -> Policy:
-    return Policy(dataclasses.replace(pcfg, moe=DyMoESConfig() if moe else None), shapes, 4, MINILM_DIM)
+@dataclasses.dataclass
+class BenchSetup:
+    cfg: RunConfig
+    shapes: dict
+    action_dim: int
+    clip: str | None = None  # the CLIP weights used (paper preset)
+    clip_pretrained: bool | None = None
+
+
+def resolve_clip() -> tuple[str, bool]:
+    """Real CLIP weights if this machine has them, else the random stand-in of the same size."""
+    from limode.policy.clip import load_clip_vision
+
+    for source in filter(None, (os.environ.get("LIMODE_CLIP"), CLIP_ID)):
+        try:
+            load_clip_vision(source)
+            return source, True
+        except FileNotFoundError:
+            continue
+    return "random-B/32", False
+
+
+def setup(preset: str) -> BenchSetup:
+    if preset == "small":
+        cfg = get_preset("quick")
+        from limode.benchmarks import get_benchmark
+
+        bench = get_benchmark(cfg.benchmark)
+        return BenchSetup(cfg, bench.obs_shapes(cfg.policy.obs_mode, cfg.policy.image_size), bench.action_dim)
+    if preset == "paper":
+        clip, pretrained = resolve_clip()
+        cfg = RunConfig(
+            name="bench-paper",
+            policy=PolicyConfig(obs_mode="image", vision="clip", clip=clip, embed_dim=256, n_layers=6, n_heads=8,
+                                history=10, dropout=0.0, image_size=128, clip_blocks_adapted=4),
+            experts=LifelongExpertConfig(rank=8, top_k=2, replay_tokens=256))
+        shapes = {"proprio": (15,), "agentview_rgb": (128, 128, 3)}
+        return BenchSetup(cfg, shapes, 7, clip, pretrained)
+    raise ValueError(f"unknown bench preset {preset!r}; available: {', '.join(BENCH_PRESETS)}")
+
+
+def _policy(pcfg: PolicyConfig, shapes, action_dim: int, moe: bool) -> Policy:
+    return Policy(dataclasses.replace(pcfg, moe=DyMoESConfig() if moe else None), shapes, action_dim, MINILM_DIM)
 
 
 def _adapted(learner_name: str, cfg: RunConfig, pol: Policy, n_tasks: int):
@@ -35,90 +91,198 @@ def _adapted(learner_name: str, cfg: RunConfig, pol: Policy, n_tasks: int):
     return learner.policy_for_task(n_tasks - 1), learner.banks
 
 
-def build_models(cfg: RunConfig, shapes) -> dict[str, tuple[Policy, list]]:
-    pcfg = cfg.policy
-    models = {"dense": (_policy(pcfg, shapes, False), []),
-              "tail": _adapted("tail", cfg, _policy(pcfg, shapes, False), 10),
-              "limode_stage1": (_policy(pcfg, shapes, True), [])}
+def build_models(s: BenchSetup) -> dict[str, tuple[Policy, list]]:
+    pcfg, cfg = s.cfg.policy, s.cfg
+    models = {"dense": (_policy(pcfg, s.shapes, s.action_dim, False), []),
+              "tail": _adapted("tail", cfg, _policy(pcfg, s.shapes, s.action_dim, False), 10),
+              "limode_stage1": (_policy(pcfg, s.shapes, s.action_dim, True), [])}
     for n in (1, 5, 10):
-        models[f"limode_stage2_{n}"] = _adapted("limode", cfg, _policy(pcfg, shapes, True), n)
+        models[f"limode_stage2_{n}"] = _adapted("limode", cfg, _policy(pcfg, s.shapes, s.action_dim, True), n)
     return models
 
 
-def _batch(shapes, B: int, T: int):
-    obs = {k: torch.randn(B, T, *s) for k, s in shapes.items()}
-    return {"obs": obs, "lang": torch.randn(B, MINILM_DIM), "actions": torch.rand(B, T, 4) * 2 - 1,
-            "valid": torch.ones(B, T, dtype=torch.bool)}
+def _obs(shapes, lead: tuple[int, ...], device):
+    return {k: (torch.randint(0, 256, (*lead, *v), dtype=torch.uint8) if len(v) == 3 else torch.randn(*lead, *v)).to(device)
+            for k, v in shapes.items()}
 
 
-def _median_time(fn, repeats: int, warmup: int) -> float:
+def _median_time(fn, repeats: int, warmup: int, sync=lambda: None) -> float:
     for _ in range(warmup):
         fn()
+    sync()
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
         fn()
+        sync()
         ts.append(time.perf_counter() - t)
     return statistics.median(ts)
 
 
-def measure(pol: Policy, shapes, T: int, repeats: int, warmup: int) -> dict:
+def measure(pol: Policy, s: BenchSetup, repeats: int, warmup: int, device: str, train_batch: int,
+            compile: bool = False, amp: bool = False) -> dict:
     from torch.utils.flop_counter import FlopCounterMode
 
-    one = _batch(shapes, 1, T)
+    T = s.cfg.policy.history
+    pol.to(device)
+    cuda = device.startswith("cuda")
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if amp else nullcontext
+    lang1 = torch.randn(1, MINILM_DIM, device=device)
+    frame = _obs(s.shapes, (1,), device)
+    window_obs = _obs(s.shapes, (1, T), device)
     pol.eval()
+    with torch.no_grad():
+        window = torch.stack([pol.encode_frames(frame, lang1)] * T, dim=1)  # (1, T, n_tok, C) cached tokens
+
+    encode, act = pol.encode_frames, pol.act_from_tokens
+    if compile:
+        encode, act = torch.compile(encode), torch.compile(act)
+
+    def control_step():  # one new frame through the encoders, the window through the transformer
+        with torch.no_grad(), autocast():
+            new = encode(frame, lang1)
+            return act(torch.cat([window[:, 1:], new.unsqueeze(1)], dim=1))
+
     with FlopCounterMode(display=False) as fc:
-        pol.select_action(one["obs"], one["lang"])
-    latency = _median_time(lambda: pol.select_action(one["obs"], one["lang"]), repeats, warmup)
+        control_step()
+    with FlopCounterMode(display=False) as fc_full:
+        pol.select_action(window_obs, lang1)
+    latency = _median_time(control_step, repeats, warmup, sync)
+    with autocast():
+        full = _median_time(lambda: pol.select_action(window_obs, lang1), max(3, repeats // 10), 1, sync)
+
     pol.train()
-    batch = _batch(shapes, 32, T)
+    batch = {"obs": _obs(s.shapes, (train_batch, T), device), "lang": torch.randn(train_batch, MINILM_DIM, device=device),
+             "actions": torch.rand(train_batch, T, s.action_dim, device=device) * 2 - 1,
+             "valid": torch.ones(train_batch, T, dtype=torch.bool, device=device)}
     params = [p for p in pol.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4)
 
     def step():
-        loss, _ = pol(batch)
+        with autocast():
+            loss, _ = pol(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    train = _median_time(step, max(3, repeats // 5), 2)
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    train = _median_time(step, max(2, repeats // 5), 1, sync)
+    peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else None
+    pol.to("cpu")
     return {"trainable_params": sum(p.numel() for p in params), "total_params": sum(p.numel() for p in pol.parameters()),
-            "flops_per_step": int(fc.get_total_flops()), "latency_ms": 1e3 * latency, "train_step_ms": 1e3 * train}
+            "flops_per_step": int(fc.get_total_flops()), "flops_full_window": int(fc_full.get_total_flops()),
+            "latency_ms": 1e3 * latency, "latency_full_window_ms": 1e3 * full, "train_step_ms": 1e3 * train,
+            "train_peak_mem_mb": peak}
 
 
-def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: RunConfig | None = None) -> dict:
-    if cfg is None:
-        if preset not in BENCH_PRESETS:
-            raise ValueError(f"unknown bench preset {preset!r}; available: {', '.join(BENCH_PRESETS)}")
-        cfg = get_preset(BENCH_PRESETS[preset])
+def data_loader_throughput(s: BenchSetup, train_step_s: float, batch_size: int = 32) -> dict:
+    """WindowDataset batches per second against what a training step consumes."""
+    from limode.data import WindowDataset
+    from limode.data.hdf5 import Demos, Episode
+
+    rng = np.random.default_rng(0)
+    L, T = 150, s.cfg.policy.history
+    demos = [Demos(f"t{i}", "x", [Episode(_np_obs(s.shapes, L, rng), rng.uniform(-1, 1, (L, s.action_dim)).astype(np.float32))
+                                  for _ in range(10)]) for i in range(5)]
+    data = WindowDataset(demos, np.zeros((5, MINILM_DIM), np.float32), T, list(s.shapes))
+    n, t0 = 0, time.perf_counter()
+    for b in data.epoch(batch_size, rng, max_batches=20):
+        n += len(b["actions"])
+    rate = n / (time.perf_counter() - t0)
+    need = batch_size / train_step_s
+    return {"samples_per_s": rate, "consumed_per_s": need, "headroom": rate / need}
+
+
+def _np_obs(shapes, L, rng):
+    return {k: (rng.integers(0, 256, (L, *v), dtype=np.uint8) if len(v) == 3 else rng.standard_normal((L, *v)).astype(np.float32))
+            for k, v in shapes.items()}
+
+
+def eval_throughput(pol: Policy, workers=(1, 2, 4), episodes: int = 8, max_steps: int = 100) -> dict:
+    """Meta-World evaluation episodes per second with 1, 2, 4 rollout workers (pool start excluded)."""
     from limode.benchmarks import get_benchmark
+    from limode.eval.rollout import Evaluator
 
-    bench = get_benchmark(cfg.benchmark)
-    shapes = bench.obs_shapes(cfg.policy.obs_mode, cfg.policy.image_size)
-    T = cfg.policy.history
-    models = build_models(cfg, shapes)
-    rows = {name: measure(pol, shapes, T, repeats, warmup) for name, (pol, _) in models.items()}
+    bench = get_benchmark("metaworld")
+    lang = np.zeros(MINILM_DIM, np.float32)
+    out = {}
+    for w in workers:
+        ev = Evaluator(bench, episodes, max_steps, w, "state", 64)
+        try:
+            ev.evaluate(pol, "reach-v3", lang)  # warm: workers started, envs built
+            t0 = time.perf_counter()
+            ev.evaluate(pol, "reach-v3", lang)
+            out[str(w)] = episodes / (time.perf_counter() - t0)
+        finally:
+            ev.close()
+    return out
+
+
+def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: RunConfig | None = None,
+              device: str | None = None, train_batch: int | None = None, compile: bool = False,
+              throughput: bool | None = None, progress=None) -> dict:
+    s = setup(preset) if cfg is None else BenchSetup(cfg, _shapes_of(cfg), 4)
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    amp = device.startswith("cuda")  # bf16 autocast on a GPU
+    if train_batch is None:  # the paper's batch 32; ViT-B on 2 CPU cores: 2 (stated in the output)
+        train_batch = 2 if (preset == "paper" and device == "cpu") else 32
+    models = build_models(s)
+    rows = {}
+    for name, (pol, _) in models.items():
+        if progress:
+            progress(name)
+        rows[name] = measure(pol, s, repeats, warmup, device, train_batch, compile, amp)
     # coefficient replay memory of one task: replay_tokens router inputs per layer, fp16
     pol, lb = models["limode_stage2_10"]
     for b in lb:
-        b.remember(torch.randn(cfg.experts.replay_tokens, b.base.in_features))
+        b.remember(torch.randn(s.cfg.experts.replay_tokens, b.base.in_features))
     replay = sum(b.memory_bytes()[0] for b in lb)
     tail = rows["tail"]
     ratios = {name: {"inference_latency": r["latency_ms"] / tail["latency_ms"],
                      "train_step": r["train_step_ms"] / tail["train_step_ms"],
                      "flops": r["flops_per_step"] / tail["flops_per_step"]} for name, r in rows.items()}
-    return {"preset": preset, "device": "cpu", "threads": torch.get_num_threads(), "history": T,
-            "models": rows, "ratios": ratios,
-            "ratios_vs_tail": {k: ratios["limode_stage2_10"][k] for k in ("inference_latency", "train_step")},
-            "replay_mb_per_task": replay / 2**20}
+    res = {"preset": preset, "device": _device_name(device), "threads": torch.get_num_threads(),
+           "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
+           "clip": s.clip, "clip_pretrained": s.clip_pretrained, "models": rows, "ratios": ratios,
+           "ratios_vs_tail": {k: ratios["limode_stage2_10"][k] for k in ("inference_latency", "train_step", "flops")},
+           "replay_mb_per_task": replay / 2**20}
+    if throughput if throughput is not None else preset == "small":
+        res["data_loader"] = data_loader_throughput(s, rows["limode_stage2_10"]["train_step_ms"] / 1e3, 32)
+        res["eval_episodes_per_s"] = eval_throughput(models["limode_stage2_10"][0]) if preset == "small" else None
+    return res
+
+
+def _shapes_of(cfg: RunConfig):
+    from limode.benchmarks import get_benchmark
+
+    return get_benchmark(cfg.benchmark).obs_shapes(cfg.policy.obs_mode, cfg.policy.image_size)
+
+
+def _device_name(device: str) -> str:
+    if device.startswith("cuda"):
+        return f"cuda ({torch.cuda.get_device_name()})"
+    return f"cpu ({os.cpu_count()} cores)"
 
 
 def format_bench(res: dict) -> str:
-    lines = [f"{'model':<18} {'trainable':>10} {'total':>10} {'MFLOPs':>8} {'latency ms':>11} {'train ms':>9} "
-             f"{'lat/TAIL':>9} {'train/TAIL':>10}"]
+    head = f"bench preset {res['preset']} on {res['device']}, {res['threads']} threads, train batch {res['train_batch']}"
+    if res.get("clip"):
+        head += f"; CLIP: {res['clip']} ({'pretrained weights' if res['clip_pretrained'] else 'random init, same size'})"
+    lines = [head, f"{'model':<18} {'trainable':>11} {'total':>12} {'GFLOPs/step':>11} {'latency ms':>11} "
+                   f"{'no-cache ms':>11} {'train ms':>9} {'lat/TAIL':>9} {'train/TAIL':>10}"]
     for name, r in res["models"].items():
         q = res["ratios"][name]
-        lines.append(f"{name:<18} {r['trainable_params']:>10,} {r['total_params']:>10,} {r['flops_per_step'] / 1e6:>8.1f} "
-                     f"{r['latency_ms']:>11.2f} {r['train_step_ms']:>9.1f} {q['inference_latency']:>9.2f} {q['train_step']:>10.2f}")
+        lines.append(f"{name:<18} {r['trainable_params']:>11,} {r['total_params']:>12,} {r['flops_per_step'] / 1e9:>11.4f} "
+                     f"{r['latency_ms']:>11.2f} {r['latency_full_window_ms']:>11.2f} {r['train_step_ms']:>9.1f} "
+                     f"{q['inference_latency']:>9.2f} {q['train_step']:>10.2f}")
     lines.append(f"replay memory (LiMoDE coefficients): {res['replay_mb_per_task']:.2f} MB per task")
+    if res.get("data_loader"):
+        d = res["data_loader"]
+        lines.append(f"data loader: {d['samples_per_s']:,.0f} samples/s; LiMoDE-10 training consumes "
+                     f"{d['consumed_per_s']:,.0f}/s ({d['headroom']:.1f}x headroom)")
+    if res.get("eval_episodes_per_s"):
+        lines.append("evaluation (Meta-World reach, 100 steps): " + ", ".join(
+            f"{w} worker{'s' if w != '1' else ''} {v:.2f} episodes/s" for w, v in res["eval_episodes_per_s"].items()))
     return "\n".join(lines)

@@ -218,7 +218,9 @@ def cmd_bench(args) -> None:
     from limode.utils import write_json_atomic
 
     torch.set_num_threads(args.threads or 2)
-    res = run_bench(args.preset, repeats=args.repeats)
+    res = run_bench(args.preset, repeats=args.repeats, device=args.device, train_batch=args.train_batch,
+                    compile=args.compile, throughput=False if args.no_throughput else None,
+                    progress=lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True))
     print(format_bench(res))
     if args.json:
         write_json_atomic(Path(args.json), res)
@@ -278,10 +280,15 @@ def main(argv=None) -> int:
 
     p = sub.add_parser("bench", help="parameters, FLOPs, latency and training-step time of TAIL, the dense "
                        "backbone and LiMoDE (stage 1, stage 2 with 1/5/10 experts), ratios against TAIL")
-    p.add_argument("--preset", default="small", help="bench preset: small (the policy the CPU presets train)")
+    p.add_argument("--preset", default="small", choices=("small", "paper"),
+                   help="small: the policy the CPU presets train; paper: CLIP ViT-B/32 at the paper's sizes")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.add_argument("--repeats", type=int, default=50, help="timed inference runs per model (median reported)")
     p.add_argument("--threads", type=int, help="torch threads (default 2)")
+    p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
+    p.add_argument("--train-batch", type=int, help="training-step batch (default 32; paper preset on a CPU: 2)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the control step")
+    p.add_argument("--no-throughput", action="store_true", help="skip the data-loader and evaluation rows")
     p.set_defaults(fn=cmd_bench)
 
     args = ap.parse_args(argv)

@@ -58,6 +58,14 @@ class PolicyConfig:
         dropout: dropout inside the transformer.
         language: "minilm" (all-MiniLM-L6-v2 sentence embeddings, cached) or "onehot" (tests).
         image_size: side of the square camera images in image mode.
+        vision: image encoder in image mode: "conv" (small CNN trained from scratch, the CPU
+            default) or "clip" (CLIP ViT through transformers: the paper's backbone).
+        clip: CLIP weights for vision="clip": a local folder / cached model id, or "random-B/32",
+            "random-B/16" (same sizes, random weights) or "tiny" (tests). See limode.policy.clip.
+        clip_frozen: keep the CLIP tower frozen in pre-training (TAIL trains FiLM, the temporal
+            decoder and the head on top of CLIP).
+        clip_blocks_adapted: how many of the last CLIP layers get adapters in stage 2 (TAIL's
+            "later layers").
         gmm_modes / gmm_min_std: GMM head (paper/TAIL: 5 modes, min std 1e-4).
         moe: DyMoES in every other block; None gives the dense backbone.
     """
@@ -70,6 +78,10 @@ class PolicyConfig:
     dropout: float = 0.1
     language: str = "minilm"
     image_size: int = 64
+    vision: str = "conv"
+    clip: str = "tiny"
+    clip_frozen: bool = True
+    clip_blocks_adapted: int = 4
     gmm_modes: int = 5
     gmm_min_std: float = 1e-4
     moe: DyMoESConfig | None = None
@@ -77,6 +89,7 @@ class PolicyConfig:
     def __post_init__(self):
         _check_choice("PolicyConfig.obs_mode", self.obs_mode, ("state", "image"))
         _check_choice("PolicyConfig.language", self.language, ("minilm", "onehot"))
+        _check_choice("PolicyConfig.vision", self.vision, ("conv", "clip"))
         if self.embed_dim % self.n_heads:
             raise ValueError(f"PolicyConfig.embed_dim ({self.embed_dim}) must divide by n_heads ({self.n_heads})")
         if self.history < 1:

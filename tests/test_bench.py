@@ -10,7 +10,7 @@ def test_bench_small_policy_writes_ratios(tmp_path):
 
     cfg = RunConfig(policy=PolicyConfig(embed_dim=32, n_layers=2, n_heads=2, history=4),
                     experts=LifelongExpertConfig(rank=4, replay_tokens=16))
-    res = run_bench("small", repeats=3, warmup=1, cfg=cfg)
+    res = run_bench("small", repeats=3, warmup=1, cfg=cfg, throughput=False)
     assert set(res["models"]) == {"dense", "tail", "limode_stage1", "limode_stage2_1", "limode_stage2_5",
                                   "limode_stage2_10"}
     m = res["models"]
@@ -23,12 +23,16 @@ def test_bench_small_policy_writes_ratios(tmp_path):
     assert r["train_step"] == m["limode_stage2_10"]["train_step_ms"] / m["tail"]["train_step_ms"]
     assert res["ratios"]["tail"]["inference_latency"] == 1.0
     assert 0 < res["replay_mb_per_task"] < 1
+    # the frame cache: a control step encodes one frame, the no-cache path all T of them
+    assert m["dense"]["flops_per_step"] < m["dense"]["flops_full_window"]
 
 
 def test_bench_cli(tmp_path, capsys):
     out = tmp_path / "bench.json"
     assert main(["bench", "--repeats", "3", "--json", str(out)]) == 0
-    assert "limode_stage2_10" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "limode_stage2_10" in text and "episodes/s" in text and "samples/s" in text
     res = json.loads(out.read_text())
-    assert {"ratios_vs_tail", "replay_mb_per_task", "models"} <= set(res)
-    assert main(["bench", "--preset", "paper", "--repeats", "3"]) == 2  # not built yet: a clear error
+    assert {"ratios_vs_tail", "replay_mb_per_task", "models", "data_loader", "eval_episodes_per_s"} <= set(res)
+    assert set(res["eval_episodes_per_s"]) == {"1", "2", "4"}
+    assert all(v > 0 for v in res["eval_episodes_per_s"].values())

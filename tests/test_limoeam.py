@@ -124,3 +124,23 @@ def test_task_query_init_makes_the_new_expert_win_on_its_task():
     assert (top1 == 3).float().mean() >= 0.85
     C = b.coefficients(x)
     assert ((C[:, 3] > 0).float().mean()) >= 0.85  # the new expert is in the top-2 mixture
+
+
+def test_fused_inference_path_matches_training_path_and_follows_weight_updates():
+    """Without autograd the layer runs on cached fused weights; they must equal the per-expert
+    formula and be rebuilt when an optimiser changes a weight in place."""
+    b = bank(top_k=2)
+    for _ in range(4):
+        b.add_expert()
+    randomize(b)
+    b.eval()
+    x = torch.randn(9, 16)
+    C = b.coefficients(x)
+    ref = b.base(x) + sum(C[:, j:j + 1] * (x @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(4))
+    with torch.no_grad():
+        torch.testing.assert_close(b(x), ref, rtol=1e-4, atol=1e-5)
+        b.B_new.add_(1.0)  # in place, as AdamW's step does
+        b.router.mul_(-1.0)
+        C = b.coefficients(x)
+        ref = b.base(x) + sum(C[:, j:j + 1] * (x @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(4))
+        torch.testing.assert_close(b(x), ref, rtol=1e-4, atol=1e-5)

@@ -58,25 +58,32 @@ def _lockstep(policy, bench, task, seeds, lang, max_steps, obs_mode, image_size,
     envs = _envs(bench, task, len(seeds), obs_mode, image_size, keep_other_tasks)
     T = policy.cfg.history
     keys = list(policy.obs_shapes)
+    lang_t = torch.as_tensor(lang, dtype=torch.float32)[None]
+
+    def encode(frames: list[dict]) -> torch.Tensor:  # one encoder pass for the new frames -> (n, n_tok, C)
+        obs = {k: torch.from_numpy(np.stack([f[k] for f in frames])) for k in keys}
+        with torch.no_grad():
+            return policy.encode_frames(obs, lang_t.expand(len(frames), -1))
+
     first = [bench.to_policy_obs(env.reset(s)) for env, s in zip(envs, seeds)]
-    hist = {k: np.repeat(np.stack([o[k] for o in first])[:, None], T, axis=1) for k in keys}  # (n, T, ...)
+    policy.check_obs({k: torch.from_numpy(first[0][k])[None, None] for k in keys})  # clear error on a mismatch
+    # window of cached frame tokens; the episode start repeats the first frame, as in training
+    window = encode(first).unsqueeze(1).repeat(1, T, 1, 1)  # (n, T, n_tok, C)
     done = np.zeros(len(envs), dtype=bool)
     success = np.zeros(len(envs), dtype=bool)
-    lang_t = torch.as_tensor(lang, dtype=torch.float32)[None]
     for _ in range(max_steps):
         act_idx = np.flatnonzero(~done)
         if act_idx.size == 0:
             break
-        obs = {k: torch.from_numpy(hist[k][act_idx]) for k in keys}
-        actions = policy.select_action(obs, lang_t.expand(len(act_idx), -1)).numpy()
+        idx = torch.from_numpy(act_idx)
+        actions = policy.act_from_tokens(window[idx]).numpy()
+        frames = []
         for a, i in zip(actions, act_idx):
             o, ok = envs[i].step(a)
-            o = bench.to_policy_obs(o)
-            for k in keys:  # slide the history window
-                hist[k][i, :-1] = hist[k][i, 1:]
-                hist[k][i, -1] = o[k]
+            frames.append(bench.to_policy_obs(o))
             if ok:
                 success[i] = done[i] = True
+        window[idx] = torch.cat([window[idx, 1:], encode(frames).unsqueeze(1)], dim=1)  # slide by one frame
     return success.tolist()
 
 

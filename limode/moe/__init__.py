@@ -15,12 +15,13 @@ from limode.moe.limoeam import ExpertBank, LiMoEAM, TaskLoRA
 __all__ = ["DyMoES", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "attach_scoped", "banks"]
 
 
-def attach(root: nn.Module, factory, targets=("qkv", "proj", "fc1", "fc2")) -> list[ExpertBank]:
+def attach(root: nn.Module, factory, targets=("qkv", "proj", "fc1", "fc2"), skip=()) -> list[ExpertBank]:
     """Replace every nn.Linear named in `targets` (None: every nn.Linear) under `root` by
-    factory(linear); returns the banks."""
+    factory(linear), leaving the sub-trees in `skip` alone; returns the banks."""
+    skipped = {id(m) for s in skip for m in s.modules()}
     made = []
     for parent in list(root.modules()):
-        if isinstance(parent, ExpertBank):
+        if isinstance(parent, ExpertBank) or id(parent) in skipped:
             continue
         for name, child in list(parent.named_children()):
             if (targets is None or name in targets) and isinstance(child, nn.Linear):
@@ -32,8 +33,23 @@ def attach(root: nn.Module, factory, targets=("qkv", "proj", "fc1", "fc2")) -> l
 
 def attach_scoped(policy: nn.Module, factory, scopes, targets) -> list[ExpertBank]:
     """`attach` inside each named sub-module of `policy` ("encoders", "transformer", "head");
-    the small GMM head has every linear adapted."""
-    return [b for scope in scopes for b in attach(getattr(policy, scope), factory, None if scope == "head" else targets)]
+    the small GMM head has every linear adapted. A CLIP tower gets adapters in its last
+    `policy.cfg.clip_blocks_adapted` layers only (TAIL's placement), under the same target names."""
+    from limode.policy.clip import CLIP_TARGETS, CLIPEncoder
+
+    made = []
+    for scope in scopes:
+        root = getattr(policy, scope)
+        if scope == "head":
+            made += attach(root, factory, None)
+            continue
+        clips = [m for m in root.modules() if isinstance(m, CLIPEncoder)]
+        made += attach(root, factory, targets, skip=[c.vision for c in clips])
+        names = tuple(n for n, t in CLIP_TARGETS.items() if t in targets)
+        for c in clips:
+            for layer in c.adapted_layers(policy.cfg.clip_blocks_adapted):
+                made += attach(layer, factory, names)
+    return made
 
 
 def banks(root: nn.Module, kind=ExpertBank) -> list:

@@ -41,6 +41,10 @@ class ExpertBank(nn.Module):
         self.n_experts = 0
         self._capture: int | None = None  # number of router inputs to sample on the next forward
         self.captured: torch.Tensor | None = None
+        # derived weights, rebuilt when a weight changes: (key, A_all, B_all, slice_index) and the
+        # fused inference weights of LiMoEAM
+        self._stack_cache: tuple | None = None
+        self._cache: tuple | None = None
 
     def add_expert(self) -> None:
         """Freeze the experts learned so far and start a new trainable one."""
@@ -72,6 +76,38 @@ class ExpertBank(nn.Module):
     def coefficients(self, x: torch.Tensor) -> torch.Tensor:  # (N, C_in) -> (N, n_experts)
         raise NotImplementedError
 
+    def __getstate__(self):
+        state = super().__getstate__().copy()
+        state["_cache"] = state["_stack_cache"] = None  # derived: not shipped to rollout workers
+        return state
+
+    def _stacked(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """All experts as one A (C_in, n r), B (n r, C_out) and the expert id of each rank column.
+
+        Concatenating the frozen buffers with the trainable pair costs two copies per layer and
+        call (~20 us each on a CPU, 21 layers): without autograd (rollouts, evaluation) the result
+        is cached until a weight changes (in-place optimiser steps bump `_version`)."""
+        n = self.n_experts
+        if (torch.is_grad_enabled() and self.A_new.requires_grad) or torch.compiler.is_compiling():
+            # (a compiled graph fuses the concatenation itself; Python-side caches would break it)
+            A = torch.cat([self.A_old, self.A_new], dim=1)
+            B = torch.cat([self.B_old, self.B_new], dim=0)
+            return A, B, self._slice_index(n, A.device)
+        key = (n, self.A_old.data_ptr(), self.A_new.data_ptr(), self.A_new._version, self.B_new._version,
+               self.B_old.data_ptr())
+        if self._stack_cache is None or self._stack_cache[0] != key:
+            with torch.no_grad():
+                A = torch.cat([self.A_old, self.A_new], dim=1)
+                B = torch.cat([self.B_old, self.B_new], dim=0)
+            self._stack_cache = (key, A, B, self._slice_index(n, A.device))
+        return self._stack_cache[1], self._stack_cache[2], self._stack_cache[3]
+
+    def _slice_index(self, n: int, device) -> torch.Tensor:
+        idx = getattr(self, "_idx", None)
+        if idx is None or idx.numel() != n * self.rank or idx.device != device:
+            idx = self._idx = torch.arange(n, device=device).repeat_interleave(self.rank)  # (n*r,)
+        return idx
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = self.base(x)
         if self.n_experts == 0:
@@ -85,10 +121,10 @@ class ExpertBank(nn.Module):
         return y + delta.reshape(*shape[:-1], -1)
 
     def mix(self, xf: torch.Tensor) -> torch.Tensor:
+        if self.n_experts == 1 or getattr(self, "shared_expert", False):
+            return xf @ self.A_new @ self.B_new  # a single expert has coefficient 1: no routing to do
         C = self.coefficients(xf)  # (N, n)
-        A = torch.cat([self.A_old, self.A_new], dim=1)  # (C_in, n*r)
-        B = torch.cat([self.B_old, self.B_new], dim=0)  # (n*r, C_out)
-        idx = torch.arange(C.shape[1], device=xf.device).repeat_interleave(self.rank)  # (n*r,)
+        A, B, idx = self._stacked()  # (C_in, n*r), (n*r, C_out), (n*r,)
         return lowrank_mix(xf, A, B, C, idx)
 
 
@@ -143,15 +179,49 @@ class LiMoEAM(ExpertBank):
     def router_logits(self, x: torch.Tensor) -> torch.Tensor:
         return x @ self.router  # (N, n)
 
+    def _topk_softmax(self, logits: torch.Tensor) -> torch.Tensor:
+        k = min(self.top_k, logits.shape[1])
+        if k == logits.shape[1]:
+            return torch.softmax(logits, dim=-1)
+        vals, ids = logits.topk(k, dim=-1)  # (N, k)
+        # softmax over the kept logits, scattered into place: the others get exactly 0
+        return torch.zeros_like(logits).scatter_(-1, ids, torch.softmax(vals, dim=-1))
+
     def coefficients(self, x: torch.Tensor) -> torch.Tensor:
         if self.shared_expert:
             return x.new_ones(x.shape[0], 1)
-        logits = self.router_logits(x)  # (N, n)
-        k = min(self.top_k, logits.shape[1])
-        if k < logits.shape[1]:
-            kth = logits.topk(k, dim=-1).values[:, -1:]  # (N, 1)
-            logits = logits.masked_fill(logits < kth, float("-inf"))
-        return torch.softmax(logits, dim=-1)
+        return self._topk_softmax(self.router_logits(x))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert or self._capture:
+            return super().forward(x)
+        # inference: W_pre, all experts' A and the router in ONE matmul (weights fused and cached),
+        # so a LiMoEAM layer issues as many matmuls as a LoRA layer does
+        W, b, B = self._fused()
+        shape = x.shape
+        n, r, d_out = self.n_experts, self.rank, self.base.out_features
+        h = torch.addmm(b, x.reshape(-1, shape[-1]), W)  # (N, C_out + n r + n)
+        C = self._topk_softmax(h[:, d_out + n * r:])  # (N, n)
+        z = h[:, d_out:d_out + n * r].reshape(-1, n, r) * C.unsqueeze(-1)  # (N, n, r)
+        y = torch.addmm(h[:, :d_out], z.reshape(-1, n * r), B)
+        return y.reshape(*shape[:-1], d_out)
+
+    def _fused_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        A, B, _ = self._stacked()
+        W = torch.cat([self.base.weight.T, A, self.router], dim=1)  # (C_in, C_out + n r + n)
+        bias = self.base.bias if self.base.bias is not None else W.new_zeros(self.base.out_features)
+        return W, torch.cat([bias, W.new_zeros(W.shape[1] - bias.shape[0])]), B
+
+    def _fused(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if torch.compiler.is_compiling():
+            return self._fused_weights()  # inductor's freezing folds the concatenation into a constant
+        key = ("fused", self.n_experts, self.A_old.data_ptr(), self.A_new.data_ptr(), self.A_new._version,
+               self.B_new._version, self.router.data_ptr(), self.router._version, self.base.weight._version)
+        if self._cache is None or self._cache[0] != key:
+            with torch.no_grad():
+                W, b, B = self._fused_weights()
+            self._cache = (key, W.contiguous(), b, B.contiguous())
+        return self._cache[1], self._cache[2], self._cache[3]
 
     # ------------------------------------------------------------ coefficient replay
     @torch.no_grad()

@@ -43,7 +43,16 @@ class Policy(nn.Module):
         enc = {}
         for k in self.visual_keys:
             shape = self.obs_shapes[k]
-            enc[k] = ConvEncoder(C, lang_dim) if len(shape) == 3 else StateEncoder(shape[0], C, lang_dim)
+            if len(shape) == 1:
+                enc[k] = StateEncoder(shape[0], C, lang_dim)
+            elif cfg.vision == "clip":
+                from limode.policy.clip import CLIPEncoder
+
+                enc[k] = CLIPEncoder(C, lang_dim, cfg.clip)
+                if cfg.clip_frozen:
+                    enc[k].vision.requires_grad_(False)
+            else:
+                enc[k] = ConvEncoder(C, lang_dim)
         enc[PROPRIO] = StateEncoder(self.obs_shapes[PROPRIO][0], C)
         self.encoders = nn.ModuleDict(enc)
         self.action_query = nn.Parameter(torch.zeros(C))
@@ -76,31 +85,40 @@ class Policy(nn.Module):
                                  f"the policy expects {shape}")
 
     # ------------------------------------------------------------------ model
+    def encode_frames(self, obs: dict[str, torch.Tensor], lang: torch.Tensor) -> torch.Tensor:
+        """Per-frame tokens: obs {key: (N, *shape)}, lang (N, D) -> (N, n_tok, C).
+
+        A frame's tokens depend on that frame and the instruction only, so a rollout encodes each
+        new frame once and keeps the window's earlier tokens (`act_from_tokens`)."""
+        def run(k):
+            x = obs[k]
+            if len(self.obs_shapes[k]) == 1:
+                x = (x.float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}")
+            return self.encoders[k](x, lang)  # (N, C)
+
+        visual = torch.stack([run(k) for k in self.visual_keys], dim=1)  # (N, V, C)
+        N, _, C = visual.shape
+        return torch.cat([self.action_query.expand(N, 1, C), visual, run(PROPRIO).unsqueeze(1)], dim=1)
+
+    @staticmethod
+    def dynamics(tokens: torch.Tensor) -> torch.Tensor:
+        """f_o - f_{o-T} per timestep from the window's tokens (B, T, n_tok, C) -> (B, T, C): the mean
+        visual token at each step minus the one at the window's oldest step."""
+        f = tokens[:, :, 1:-1].mean(2)  # (B, T, C); token layout [query, visual..., proprio]
+        return f - f[:, :1]
+
     def encode(self, obs: dict[str, torch.Tensor], lang: torch.Tensor):
         """-> tokens (B, T, n_tok, C), dyn (B, T, C)."""
         self.check_obs(obs)
         B, T = obs[PROPRIO].shape[:2]
-        lang_bt = lang.repeat_interleave(T, dim=0)  # (B*T, D)
-
-        def run(k):
-            x = obs[k].reshape(B * T, *self.obs_shapes[k])
-            if len(self.obs_shapes[k]) == 1:
-                x = (x.float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}")
-            return self.encoders[k](x, lang_bt).reshape(B, T, -1)  # (B, T, C)
-
-        visual = torch.stack([run(k) for k in self.visual_keys], dim=2)  # (B, T, V, C)
-        C = visual.shape[-1]
-        tokens = torch.cat([
-            self.action_query.expand(B, T, 1, C),
-            visual,
-            run(PROPRIO).unsqueeze(2),
-        ], dim=2)  # (B, T, n_tok, C)
-        f = visual.mean(2)  # (B, T, C) visual token per timestep
-        dyn = f - f[:, :1]  # f_o - f_{o-T}: difference to the oldest step of the window
-        return tokens, dyn
+        flat = {k: obs[k].reshape(B * T, *self.obs_shapes[k]) for k in self.obs_shapes}
+        tokens = self.encode_frames(flat, lang.repeat_interleave(T, dim=0)).reshape(B, T, self.n_tok, -1)
+        return tokens, self.dynamics(tokens)
 
     def distribution(self, obs, lang, last_only: bool = False):
-        tokens, dyn = self.encode(obs, lang)
+        return self._head(*self.encode(obs, lang), last_only)
+
+    def _head(self, tokens, dyn, last_only: bool):
         h = self.transformer(tokens, dyn)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
         return self.head(h[:, -1:] if last_only else h)
 
@@ -116,6 +134,13 @@ class Policy(nn.Module):
     def select_action(self, obs: dict[str, torch.Tensor], lang: torch.Tensor) -> torch.Tensor:
         """Action for the newest step of each window: obs {key: (B, T, ...)}, lang (B, D) -> (B, A)."""
         means, stds, logits = self.distribution(obs, lang, last_only=True)
+        return GMMHead.mode_action(means[:, -1], stds[:, -1], logits[:, -1])
+
+    @torch.no_grad()
+    def act_from_tokens(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Action for the newest step from a window of cached frame tokens (B, T, n_tok, C) -> (B, A);
+        equals `select_action` on the frames those tokens came from."""
+        means, stds, logits = self._head(tokens, self.dynamics(tokens), last_only=True)
         return GMMHead.mode_action(means[:, -1], stds[:, -1], logits[:, -1])
 
     def rdr_loss(self) -> torch.Tensor:
