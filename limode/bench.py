@@ -57,7 +57,7 @@ def resolve_clip() -> tuple[str, bool]:
     return "random-B/32", False
 
 
-def setup(preset: str) -> BenchSetup:
+def setup(preset: str, clip: str | None = None) -> BenchSetup:
     if preset == "small":
         cfg = get_preset("quick")
         from limode.benchmarks import get_benchmark
@@ -65,12 +65,18 @@ def setup(preset: str) -> BenchSetup:
         bench = get_benchmark(cfg.benchmark)
         return BenchSetup(cfg, bench.obs_shapes(cfg.policy.obs_mode, cfg.policy.image_size), bench.action_dim)
     if preset == "paper":
-        clip, pretrained = resolve_clip()
+        if clip is None:
+            clip, pretrained = resolve_clip()
+        else:
+            from limode.policy.clip import load_clip_vision
+
+            pretrained = load_clip_vision(clip)[1]
         cfg = RunConfig(
             name="bench-paper",
             policy=PolicyConfig(obs_mode="image", vision="clip", clip=clip, embed_dim=256, n_layers=6, n_heads=8,
                                 history=10, dropout=0.0, image_size=128, clip_blocks_adapted=4),
-            experts=LifelongExpertConfig(rank=8, top_k=2, replay_tokens=256))
+            # 64 router inputs per layer and task: ~5 MB at these widths (256 would be ~20 MB)
+            experts=LifelongExpertConfig(rank=8, top_k=2, replay_tokens=64))
         shapes = {"proprio": (15,), "agentview_rgb": (128, 128, 3)}
         return BenchSetup(cfg, shapes, 7, clip, pretrained)
     raise ValueError(f"unknown bench preset {preset!r}; available: {', '.join(BENCH_PRESETS)}")
@@ -222,8 +228,8 @@ def eval_throughput(pol: Policy, workers=(1, 2, 4), episodes: int = 8, max_steps
 
 def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: RunConfig | None = None,
               device: str | None = None, train_batch: int | None = None, compile: bool = False,
-              throughput: bool | None = None, progress=None) -> dict:
-    s = setup(preset) if cfg is None else BenchSetup(cfg, _shapes_of(cfg), 4)
+              throughput: bool | None = None, progress=None, clip: str | None = None) -> dict:
+    s = setup(preset, clip) if cfg is None else BenchSetup(cfg, _shapes_of(cfg), 4)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     amp = device.startswith("cuda")  # bf16 autocast on a GPU
     if train_batch is None:  # the paper's batch 32; ViT-B on 2 CPU cores: 2 (stated in the output)

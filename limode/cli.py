@@ -219,7 +219,7 @@ def cmd_bench(args) -> None:
 
     torch.set_num_threads(args.threads or 2)
     res = run_bench(args.preset, repeats=args.repeats, device=args.device, train_batch=args.train_batch,
-                    compile=args.compile, throughput=False if args.no_throughput else None,
+                    compile=args.compile, throughput=False if args.no_throughput else None, clip=args.clip,
                     progress=lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True))
     print(format_bench(res))
     if args.json:
@@ -289,6 +289,8 @@ def main(argv=None) -> int:
     p.add_argument("--train-batch", type=int, help="training-step batch (default 32; paper preset on a CPU: 2)")
     p.add_argument("--compile", action="store_true", help="torch.compile the control step")
     p.add_argument("--no-throughput", action="store_true", help="skip the data-loader and evaluation rows")
+    p.add_argument("--clip", help="paper preset: CLIP weights folder, or random-B/32 / random-B/16 / tiny "
+                   "(default: $LIMODE_CLIP or the local cache's openai/clip-vit-base-patch32, else random-B/32)")
     p.set_defaults(fn=cmd_bench)
 
     args = ap.parse_args(argv)

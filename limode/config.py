@@ -393,7 +393,7 @@ def libero_quick() -> RunConfig:
     cfg.policy = PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128)
     cfg.data = DataConfig(demos_per_task=5)
     cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=100)
-    cfg.lifelong = TrainConfig(epochs=6, lr=1e-3, eval_every=3, max_steps_per_epoch=30)
+    cfg.lifelong = TrainConfig(epochs=4, lr=1e-3, eval_every=2, max_steps_per_epoch=40)
     cfg.eval = EvalConfig(episodes=5, workers=2, max_steps_factor=1.5)
     cfg.experts = LifelongExpertConfig(replay_epochs=10)
     cfg.er_memories_per_task = 500

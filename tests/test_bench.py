@@ -36,3 +36,18 @@ def test_bench_cli(tmp_path, capsys):
     assert {"ratios_vs_tail", "replay_mb_per_task", "models", "data_loader", "eval_episodes_per_s"} <= set(res)
     assert set(res["eval_episodes_per_s"]) == {"1", "2", "4"}
     assert all(v > 0 for v in res["eval_episodes_per_s"].values())
+
+
+def test_paper_preset_runs_on_a_tiny_random_clip():
+    """The paper preset's code path (CLIP tower, adapters in its last layers, image frames) on a
+    tiny CLIP; the output names the CLIP it used."""
+    from limode.bench import format_bench, run_bench
+
+    res = run_bench("paper", repeats=2, warmup=1, clip="tiny", train_batch=2)
+    assert res["clip"] == "tiny" and res["clip_pretrained"] is False
+    m = res["models"]
+    assert m["tail"]["trainable_params"] < m["limode_stage2_10"]["trainable_params"] < m["dense"]["trainable_params"]
+    # a control step encodes one frame; without the cache all 10 frames go through CLIP
+    clip_frame = m["tail"]["flops_full_window"] - m["tail"]["flops_per_step"]
+    assert clip_frame > 0
+    assert "tiny (random init" in format_bench(res)

@@ -193,6 +193,9 @@ class MetaWorldBenchmark:
     def envs_per_worker(self, workers: int) -> int:
         return 1 << 30  # ~100 MB per env: every episode of a worker's chunk runs in lock-step
 
+    def max_workers(self, wanted: int) -> int:
+        return wanted
+
     def make_env(self, task: str, obs_mode: str = "state", image_size: int = 64) -> MetaWorldEnv:
         return MetaWorldEnv(task, obs_mode, image_size)
 

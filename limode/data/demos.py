@@ -80,7 +80,8 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
     todo = [t for t, p in paths.items() if count_demos(p) < n]
     if todo:
         ctx = mp.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=ctx) as pool:
+        workers = bench.max_workers(max(1, min(workers, len(todo))))
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
             futs = {pool.submit(record_task, benchmark_name, t, n, str(paths[t]), obs_mode, image_size, extra_steps): t
                     for t in todo}
             for fut in cf.as_completed(futs):

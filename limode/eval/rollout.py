@@ -97,7 +97,8 @@ class Evaluator:
 
     def __init__(self, benchmark, episodes: int, max_steps: int | None, workers: int, obs_mode: str,
                  image_size: int):
-        self.bench, self.episodes, self.workers = benchmark, episodes, max(1, workers)
+        self.bench, self.episodes = benchmark, episodes
+        self.workers = benchmark.max_workers(max(1, workers))  # LIBERO: as many as memory allows
         self.max_steps = max_steps  # None: the benchmark's cap per task
         self.obs_mode, self.image_size = obs_mode, image_size
         self._pool = None

@@ -294,12 +294,18 @@ class LiberoBenchmark:
         return nested if nested.exists() else Path(data_dir) / name
 
     def envs_per_worker(self, workers: int) -> int:
-        """How many LIBERO envs each rollout worker may hold, from the memory available now."""
+        """One env per rollout worker, its episodes run one after another: building a LIBERO env
+        (5-9 s) costs more than an episode, and lock-stepped envs would step one after another
+        anyway; only the policy forward would batch."""
+        return 1
+
+    def max_workers(self, wanted: int) -> int:
+        """Worker processes that fit in the memory available now (~1.9 GB per env + headroom)."""
         try:
             avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / 2**30
         except (ValueError, OSError):
-            avail = 8.0
-        return int(np.clip((avail - 3.0) / (ENV_GB * max(1, workers)), 1, 8))
+            return wanted
+        return int(max(1, min(wanted, (avail - 2.0) // ENV_GB)))
 
     def read_demos(self, path: Path, obs_mode: str, image_size: int):
         """A demo file (ours or official) in policy layout; derives `object` from `states` when missing."""
