@@ -77,7 +77,7 @@ def setup(preset: str, clip: str | None = None) -> BenchSetup:
                                 history=10, dropout=0.0, image_size=128, clip_blocks_adapted=4),
             # 64 router inputs per layer and task: ~5 MB at these widths (256 would be ~20 MB)
             experts=LifelongExpertConfig(rank=8, top_k=2, replay_tokens=64))
-        shapes = {"proprio": (15,), "agentview_rgb": (128, 128, 3)}
+        shapes = {"proprio": (12,), "agentview_rgb": (128, 128, 3)}  # LIBERO proprio + static camera
         return BenchSetup(cfg, shapes, 7, clip, pretrained)
     raise ValueError(f"unknown bench preset {preset!r}; available: {', '.join(BENCH_PRESETS)}")
 

@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("libero", reason="LIBERO extra not installed (pip install -e '.[libero]')")
 
-from limode.benchmarks.libero import OBJECT_DIM, LiberoBenchmark, init_states  # noqa: E402
+from limode.benchmarks.libero import OBJECT_DIM, PER_OBJECT, LiberoBenchmark, init_states  # noqa: E402
 from limode.data.hdf5 import Demos, Episode, write_demos  # noqa: E402
 
 TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"  # libero_object task 0
@@ -50,7 +50,7 @@ def test_env_reset_step_and_layouts(bench, env):
     m = env.control.sim.model
     adr = [m.jnt_qposadr[m.joint(f"{n}_joint0").id] for n in env._objects]
     init_xy = np.array([init_states(TASK)[3][1 + a:3 + a] for a in adr])
-    now = np.array([obs["object"][7 * i:7 * i + 2] for i in range(len(adr))])
+    now = np.array([obs["object"][PER_OBJECT * i:PER_OBJECT * i + 2] for i in range(len(adr))])
     assert np.abs(now - init_xy).max() < 0.01
     o2 = env.reset(bench.demo_seed(TASK, 0))
     assert not np.allclose(o2["object"], obs["object"])
@@ -84,7 +84,7 @@ def test_official_layout_reader_derives_object_states(bench, env, tmp_path):
     demos = bench.read_demos(path, "state", 128)
     assert demos.task == TASK and len(demos.episodes) == 2
     got = demos.episodes[0].obs
-    assert got["proprio"].shape == (6, 15)
+    assert got["proprio"].shape == (6, 12)
     # robosuite's observations read body poses from the kinematics of the last physics substep,
     # the saved state is the qpos after it: moving (settling) objects differ by one 2 ms substep
     np.testing.assert_allclose(got["object"], np.stack([f["object"] for f in frames]), atol=3e-3)
@@ -149,4 +149,4 @@ def test_recorded_demos_never_start_from_an_eval_init_state(bench, tmp_path):
     g = gap(start)  # ... and the demo starts from none of them
     assert g.min() > 2e-3, f"demo starts {g.min():.4f} m from init state {g.argmin()}"
     demos = bench.read_demos(path, "state", 128)
-    assert demos.episodes[0].obs["proprio"].shape[1] == 15
+    assert demos.episodes[0].obs["proprio"].shape[1] == 12

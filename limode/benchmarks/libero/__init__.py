@@ -11,8 +11,11 @@ the objects settle, and success is LIBERO's `check_success()` (every goal predic
 Files use the official hdf5 layout (`data/demo_i/obs/{agentview_rgb, eye_in_hand_rgb,
 joint_states, gripper_states, ee_pos, ee_ori, ee_states}`, `actions`, `states`, `problem_info`),
 plus `obs/object` in state mode. The policy sees
-    proprio = [ee_pos, ee_ori (axis-angle), gripper_states, joint_states]   (15,)
-    object  = [pos, quat] of each object in the scene, then fixture joint positions, zero-padded (64,)
+    proprio = [ee_pos, gripper_states, joint_states]                        (12,)
+              (not ee_ori: the top-down gripper sits at an axis-angle of ~pi, where the vector
+              flips sign under tiny rotations; the joint positions carry the orientation)
+    object  = [pos, quat, pos relative to the gripper] of each object in the scene, then fixture
+              joint positions, zero-padded (88,)
     agentview_rgb, eye_in_hand_rgb (image mode)  upright (H, W, 3) uint8
 An official file without `obs/object` gets it from its `states` (set each state, read the objects).
 """
@@ -38,7 +41,8 @@ MAX_STEPS = {"libero_spatial": 280, "libero_object": 280, "libero_goal": 300, "l
 SETTLE_STEPS = 5  # no-op steps after every reset (LIBERO's evaluation waits for objects to settle)
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])
 MAX_OBJECTS, MAX_FIXTURE_JOINTS = 8, 8  # the largest LIBERO scene has 8 objects; fixtures pad to 8 joints
-OBJECT_DIM = 7 * MAX_OBJECTS + MAX_FIXTURE_JOINTS
+PER_OBJECT = 10  # position, quaternion, position relative to the end effector
+OBJECT_DIM = PER_OBJECT * MAX_OBJECTS + MAX_FIXTURE_JOINTS
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
 _CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
 _DEMO_SEED, _EVAL_SEED = 0, 10_000_000  # demo seeds sample layouts; eval "seeds" index the fixed init states
@@ -140,10 +144,14 @@ class LiberoEnv:
     def object_state(self, raw: dict) -> np.ndarray:
         v = np.zeros(OBJECT_DIM, dtype=np.float32)
         for i, name in enumerate(self._objects):
-            v[7 * i:7 * i + 3] = raw[f"{name}_pos"]
-            v[7 * i + 3:7 * i + 7] = raw[f"{name}_quat"]
+            o = PER_OBJECT * i
+            v[o:o + 3] = raw[f"{name}_pos"]
+            v[o + 3:o + 7] = raw[f"{name}_quat"]
+            # the gripper-relative position makes the grasp geometry directly visible to the policy
+            v[o + 7:o + 10] = raw[f"{name}_to_robot0_eef_pos"]
         q = self.control.sim.data.qpos
-        v[7 * MAX_OBJECTS:7 * MAX_OBJECTS + len(self._fixture_qadr)] = q[self._fixture_qadr]
+        f0 = PER_OBJECT * MAX_OBJECTS
+        v[f0:f0 + len(self._fixture_qadr)] = q[self._fixture_qadr]
         return v
 
     def _obs(self, raw: dict) -> dict[str, np.ndarray]:
@@ -233,7 +241,7 @@ class LiberoBenchmark:
         return shapes
 
     def obs_shapes(self, obs_mode: str, image_size: int = 128) -> dict[str, tuple[int, ...]]:
-        shapes = {"proprio": (15,)}
+        shapes = {"proprio": (12,)}
         if obs_mode == "image":
             shapes.update({k: (image_size, image_size, 3) for k in IMAGE_KEYS})
         else:
@@ -242,7 +250,7 @@ class LiberoBenchmark:
 
     def to_policy_obs(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """File/env layout -> policy keys; works on any leading dims (one step, an episode, a batch)."""
-        out = {"proprio": np.concatenate([obs["ee_pos"], obs["ee_ori"], obs["gripper_states"], obs["joint_states"]],
+        out = {"proprio": np.concatenate([obs["ee_pos"], obs["gripper_states"], obs["joint_states"]],
                                          axis=-1).astype(np.float32)}
         for k in IMAGE_KEYS:
             if k in obs:  # robosuite renders upside down (OpenGL origin): flip rows
