@@ -41,10 +41,7 @@ class ExpertBank(nn.Module):
         self.n_experts = 0
         self._capture: int | None = None  # number of router inputs to sample on the next forward
         self.captured: torch.Tensor | None = None
-        # derived weights, rebuilt when a weight changes: (key, A_all, B_all, slice_index) and the
-        # fused inference weights of LiMoEAM
-        self._stack_cache: tuple | None = None
-        self._cache: tuple | None = None
+        self._cache: tuple | None = None  # LiMoEAM's fused inference weights, rebuilt when a weight changes
 
     def add_expert(self) -> None:
         """Freeze the experts learned so far and start a new trainable one."""
@@ -78,29 +75,15 @@ class ExpertBank(nn.Module):
 
     def __getstate__(self):
         state = super().__getstate__().copy()
-        state["_cache"] = state["_stack_cache"] = None  # derived: not shipped to rollout workers
+        state["_cache"] = None  # derived: not shipped to rollout workers
         return state
 
     def _stacked(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """All experts as one A (C_in, n r), B (n r, C_out) and the expert id of each rank column.
-
-        Concatenating the frozen buffers with the trainable pair costs two copies per layer and
-        call (~20 us each on a CPU, 21 layers): without autograd (rollouts, evaluation) the result
-        is cached until a weight changes (in-place optimiser steps bump `_version`)."""
-        n = self.n_experts
-        if (torch.is_grad_enabled() and self.A_new.requires_grad) or torch.compiler.is_compiling():
-            # (a compiled graph fuses the concatenation itself; Python-side caches would break it)
-            A = torch.cat([self.A_old, self.A_new], dim=1)
-            B = torch.cat([self.B_old, self.B_new], dim=0)
-            return A, B, self._slice_index(n, A.device)
-        key = (n, self.A_old.data_ptr(), self.A_new.data_ptr(), self.A_new._version, self.B_new._version,
-               self.B_old.data_ptr())
-        if self._stack_cache is None or self._stack_cache[0] != key:
-            with torch.no_grad():
-                A = torch.cat([self.A_old, self.A_new], dim=1)
-                B = torch.cat([self.B_old, self.B_new], dim=0)
-            self._stack_cache = (key, A, B, self._slice_index(n, A.device))
-        return self._stack_cache[1], self._stack_cache[2], self._stack_cache[3]
+        (Inference does not come here every call: LiMoEAM caches its fused weights, `_fused`.)"""
+        A = torch.cat([self.A_old, self.A_new], dim=1)
+        B = torch.cat([self.B_old, self.B_new], dim=0)
+        return A, B, self._slice_index(self.n_experts, A.device)
 
     def _slice_index(self, n: int, device) -> torch.Tensor:
         idx = getattr(self, "_idx", None)
@@ -215,8 +198,9 @@ class LiMoEAM(ExpertBank):
     def _fused(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if torch.compiler.is_compiling():
             return self._fused_weights()  # inductor's freezing folds the concatenation into a constant
-        key = ("fused", self.n_experts, self.A_old.data_ptr(), self.A_new.data_ptr(), self.A_new._version,
-               self.B_new._version, self.router.data_ptr(), self.router._version, self.base.weight._version)
+        key = (self.n_experts, self.A_old.data_ptr(), self.A_old._version, self.B_old.data_ptr(), self.B_old._version,
+               self.A_new.data_ptr(), self.A_new._version, self.B_new._version, self.router.data_ptr(),
+               self.router._version, self.base.weight._version)
         if self._cache is None or self._cache[0] != key:
             with torch.no_grad():
                 W, b, B = self._fused_weights()
