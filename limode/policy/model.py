@@ -74,7 +74,7 @@ class Policy(nn.Module):
         for k, (mean, std) in stats.items():
             std = torch.as_tensor(std, dtype=torch.float32)
             getattr(self, f"mean_{k}").copy_(torch.as_tensor(mean))
-            getattr(self, f"std_{k}").copy_(torch.where(std < 1e-2, torch.ones_like(std), std))
+            getattr(self, f"std_{k}").copy_(torch.where(std < 1e-3, torch.ones_like(std), std))
 
     def check_obs(self, obs: dict[str, torch.Tensor]) -> None:
         for k, shape in self.obs_shapes.items():
