@@ -110,7 +110,9 @@ def cmd_demos(args) -> None:
     t0 = time.time()
     rows = []
     paths = ensure_demos(bench.name, tasks, args.n, args.out or cfg.data.data_dir, cfg.policy.obs_mode,
-                         image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append, strict=False)
+                         image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append, strict=False,
+                         action_noise=args.action_noise if args.action_noise is not None else
+                         (cfg.data.action_noise if cfg.benchmark == bench.name else None))
     w = max(len(t) for t in tasks)
     for r in sorted(rows, key=lambda r: tasks.index(r["task"])):
         if "error" in r:
@@ -250,6 +252,9 @@ def main(argv=None) -> int:
     p.add_argument("--image-size", type=int, help="camera image size in image mode (LIBERO default 128)")
     p.add_argument("--episodes", type=int, default=20, dest="n", help="successful demos per task (default 20)")
     p.add_argument("--out", help="output folder (default: the cache or --data-dir)")
+    p.add_argument("--action-noise", type=float,
+                   help="std of the noise on executed pose actions, labels kept clean (default: the "
+                        "benchmark's, LIBERO 0.1, Meta-World 0)")
     p.set_defaults(fn=cmd_demos)
 
     p = sub.add_parser("pretrain", help="stage 1: multi-task pre-training on the base tasks")

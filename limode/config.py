@@ -167,11 +167,15 @@ class DataConfig:
         demos_per_task: successful scripted-expert episodes kept per task.
         data_dir: where demo hdf5 files are cached (None: <cache>/demos/<benchmark>).
         extra_steps: steps recorded after the first success (the policy must learn to hold).
+        action_noise: std of the Gaussian noise added to the executed pose actions while
+            recording (labels stay the expert's clean actions; DART). None: the benchmark's
+            default (LIBERO 0.1, Meta-World 0).
     """
 
     demos_per_task: int = 20
     data_dir: str | None = None
     extra_steps: int = 5
+    action_noise: float | None = None
 
 
 @dataclass
@@ -337,6 +341,13 @@ def cw10() -> RunConfig:
     )
 
 
+# GMM std floor on LIBERO. The scripted demos are nearly noise-free, and with TAIL's 1e-4 the NLL
+# is won by shrinking the stds of the easy dimensions while the means of the hard ones stay off:
+# on LIBERO-Object task 0 the mean |error| of the z action was 0.20 (1e-4) against 0.06 (0.05),
+# the level a plain MSE regressor reaches; 1e-4 policies never closed the gripper on the object.
+LIBERO_MIN_STD = 0.05
+
+
 def _libero(name: str, suite: str) -> RunConfig:
     """The paper's LIBERO protocol: pre-train on the LIBERO-90 tasks that have demonstrations,
     then learn `suite` as a lifelong sequence (10 epochs per task, evaluation every 2, batch 32,
@@ -352,7 +363,8 @@ def _libero(name: str, suite: str) -> RunConfig:
         lifelong_tasks=bench.split(suite),
         methods=("limode", "seqft", "er", "tail"),
         seeds=(0, 1, 2),
-        policy=PolicyConfig(embed_dim=128, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128),
+        policy=PolicyConfig(embed_dim=128, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128,
+                            gmm_min_std=LIBERO_MIN_STD),
         data=DataConfig(demos_per_task=50),
         pretrain=TrainConfig(epochs=30, lr=1e-4, eval_every=0),
         lifelong=TrainConfig(epochs=10, lr=1e-4, eval_every=2, batch_size=32),
@@ -383,17 +395,18 @@ def libero_long() -> RunConfig:
 @preset
 def libero_quick() -> RunConfig:
     """A short LIBERO-Object run on 2 CPU cores: 6 LIBERO-90 pick-and-place tasks for
-    pre-training, the first 3 LIBERO-Object tasks, 5 demos per task (what
-    `limode demos --benchmark libero --suite libero_object --episodes 5` makes), 5 evaluation
-    episodes, a reduced step budget; every method on the DyMoES backbone, one seed."""
+    pre-training, the first 3 LIBERO-Object tasks, 20 demos per task, 5 evaluation episodes, a
+    reduced step budget (900 pre-training steps, 500 per lifelong task); every method on the
+    DyMoES backbone, one seed."""
     cfg = _libero("libero-quick", "libero_object")
     cfg.base_tasks = LIBERO_QUICK_BASE
     cfg.lifelong_tasks = cfg.lifelong_tasks[:3]
     cfg.seeds = (0,)
-    cfg.policy = PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128)
-    cfg.data = DataConfig(demos_per_task=5)
-    cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=100)
-    cfg.lifelong = TrainConfig(epochs=4, lr=1e-3, eval_every=2, max_steps_per_epoch=40)
+    cfg.policy = PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128,
+                              gmm_min_std=LIBERO_MIN_STD)
+    cfg.data = DataConfig(demos_per_task=20)
+    cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=150)
+    cfg.lifelong = TrainConfig(epochs=4, lr=1e-3, eval_every=2, max_steps_per_epoch=125)
     cfg.eval = EvalConfig(episodes=5, workers=2, max_steps_factor=1.5)
     cfg.experts = LifelongExpertConfig(replay_epochs=10)
     cfg.er_memories_per_task = 500

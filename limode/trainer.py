@@ -47,7 +47,8 @@ def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True) -> dict:
             log(f"no demonstrations for {info['task']}, left out: {info['error']}")
 
     paths = ensure_demos(bench.name, tasks, cfg.data.demos_per_task, cfg.data.data_dir, p.obs_mode, p.image_size,
-                         cfg.data.extra_steps, cfg.eval.workers, progress=done, strict=strict)
+                         cfg.data.extra_steps, cfg.eval.workers, progress=done, strict=strict,
+                         action_noise=cfg.data.action_noise)
     bar.update(len(tasks) - bar.n)
     bar.close()
     return load_task_demos(bench, paths, p.obs_mode, p.image_size, cfg.data.demos_per_task)

@@ -55,6 +55,33 @@ def test_expert_demos_are_successful_fresh_layouts(bench, tmp_path):
     assert ok
 
 
+def test_noisy_recording_executes_perturbed_actions_and_keeps_clean_labels(bench, tmp_path):
+    import h5py
+
+    from limode.data.demos import ensure_demos
+
+    clean, noisy = (tmp_path / d / bench.demo_filename("reach-v3") for d in ("clean", "noisy"))
+    for p, sigma in ((clean, 0.0), (noisy, 0.3)):
+        p.parent.mkdir()
+        record_task("metaworld", "reach-v3", 1, str(p), extra_steps=2, action_noise=sigma)
+    c, n = (read_demos(p, bench.obs_shapes("state"), 4).episodes[0] for p in (clean, noisy))
+    np.testing.assert_array_equal(c.actions[0], n.actions[0])  # same layout, same first expert action
+    assert not np.allclose(c.obs["proprio"][1:5], n.obs["proprio"][1:5])  # the executed actions differ
+    with h5py.File(noisy) as f:
+        assert f["data"].attrs["action_noise"] == 0.3
+
+    def replay(ep):  # the stored labels, executed open-loop from the demo's own seed
+        env = bench.make_env("reach-v3")
+        env.reset(bench.demo_seed("reach-v3", 0))
+        return np.stack([env.step(a)[0]["proprio"] for a in ep.actions[:20]])
+
+    np.testing.assert_allclose(replay(c), c.obs["proprio"][1:21], atol=1e-6)  # clean: labels = executed
+    assert np.abs(replay(n) - n.obs["proprio"][1:21]).max() > 1e-3  # noisy: labels are not what ran
+    # a file recorded with another noise is refused, by name, rather than silently reused
+    with pytest.raises(ValueError, match="action_noise"):
+        ensure_demos("metaworld", ["reach-v3"], 1, data_dir=noisy.parent, action_noise=0.0)
+
+
 def test_image_observations_are_upright_uint8(bench):
     env = bench.make_env("push-v3", obs_mode="image", image_size=48)
     obs = env.reset(bench.eval_seed("push-v3", 0))
