@@ -190,8 +190,11 @@ def data_loader_throughput(s: BenchSetup, train_step_s: float, batch_size: int =
 
     rng = np.random.default_rng(0)
     L, T = 150, s.cfg.policy.history
-    demos = [Demos(f"t{i}", "x", [Episode(_np_obs(s.shapes, L, rng), rng.uniform(-1, 1, (L, s.action_dim)).astype(np.float32))
-                                  for _ in range(10)]) for i in range(5)]
+    def episode():
+        obs = {k: v.numpy() for k, v in _obs(s.shapes, (L,), "cpu").items()}
+        return Episode(obs, rng.uniform(-1, 1, (L, s.action_dim)).astype(np.float32))
+
+    demos = [Demos(f"t{i}", "x", [episode() for _ in range(10)]) for i in range(5)]
     data = WindowDataset(demos, np.zeros((5, MINILM_DIM), np.float32), T, list(s.shapes))
     n, t0 = 0, time.perf_counter()
     for b in data.epoch(batch_size, rng, max_batches=20):
@@ -199,11 +202,6 @@ def data_loader_throughput(s: BenchSetup, train_step_s: float, batch_size: int =
     rate = n / (time.perf_counter() - t0)
     need = batch_size / train_step_s
     return {"samples_per_s": rate, "consumed_per_s": need, "headroom": rate / need}
-
-
-def _np_obs(shapes, L, rng):
-    return {k: (rng.integers(0, 256, (L, *v), dtype=np.uint8) if len(v) == 3 else rng.standard_normal((L, *v)).astype(np.float32))
-            for k, v in shapes.items()}
 
 
 def eval_throughput(pol: Policy, workers=(1, 2, 4), episodes: int = 8, max_steps: int = 100) -> dict:

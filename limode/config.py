@@ -407,7 +407,7 @@ def libero_quick() -> RunConfig:
     cfg.data = DataConfig(demos_per_task=20)
     cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=150)
     cfg.lifelong = TrainConfig(epochs=4, lr=1e-3, eval_every=2, max_steps_per_epoch=125)
-    cfg.eval = EvalConfig(episodes=5, workers=2, max_steps_factor=1.5)
+    cfg.eval = EvalConfig(episodes=5, workers=2)  # LIBERO-Object's own cap, 280 steps
     cfg.experts = LifelongExpertConfig(replay_epochs=10)
     cfg.er_memories_per_task = 500
     cfg.baseline_backbone = "dymoes"
