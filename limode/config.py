@@ -396,7 +396,7 @@ def libero_long() -> RunConfig:
 def libero_quick() -> RunConfig:
     """A short LIBERO-Object run on 2 CPU cores: 6 LIBERO-90 pick-and-place tasks for
     pre-training, the first 3 LIBERO-Object tasks, 20 demos per task, 5 evaluation episodes, a
-    reduced step budget (900 pre-training steps, 500 per lifelong task); every method on the
+    reduced step budget (3,000 pre-training steps, 1,600 per lifelong task; about an hour); every method on the
     DyMoES backbone, one seed."""
     cfg = _libero("libero-quick", "libero_object")
     cfg.base_tasks = LIBERO_QUICK_BASE
@@ -405,8 +405,8 @@ def libero_quick() -> RunConfig:
     cfg.policy = PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128,
                               gmm_min_std=LIBERO_MIN_STD)
     cfg.data = DataConfig(demos_per_task=20)
-    cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=150)
-    cfg.lifelong = TrainConfig(epochs=4, lr=1e-3, eval_every=2, max_steps_per_epoch=125)
+    cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=500)
+    cfg.lifelong = TrainConfig(epochs=4, lr=1e-3, eval_every=2, max_steps_per_epoch=400)
     cfg.eval = EvalConfig(episodes=5, workers=2)  # LIBERO-Object's own cap, 280 steps
     cfg.experts = LifelongExpertConfig(replay_epochs=10)
     cfg.er_memories_per_task = 500
