@@ -406,7 +406,8 @@ def libero_quick() -> RunConfig:
                               gmm_min_std=LIBERO_MIN_STD)
     cfg.data = DataConfig(demos_per_task=20)
     cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=500)
-    cfg.lifelong = TrainConfig(epochs=4, lr=1e-3, eval_every=2, max_steps_per_epoch=400)
+    # 20 demos are ~100 batches an epoch: 16 epochs ~ 1,650 steps, evaluated twice per task
+    cfg.lifelong = TrainConfig(epochs=16, lr=1e-3, eval_every=8)
     cfg.eval = EvalConfig(episodes=5, workers=2)  # LIBERO-Object's own cap, 280 steps
     cfg.experts = LifelongExpertConfig(replay_epochs=10)
     cfg.er_memories_per_task = 500
