@@ -58,18 +58,17 @@ def build_policy(spec: dict, source: str = "config") -> Policy:
     policy = Policy(cfg, {k: tuple(v) for k, v in spec["obs_shapes"].items()}, spec["action_dim"], spec["lang_dim"])
     ad = spec.get("adapters")
     if ad:
-        from limode.moe import LiMoEAM, TaskLoRA, attach_scoped, banks
+        from limode.moe import attach_adapters
 
-        if ad["kind"] == "limoeam":
-            e = LifelongExpertConfig(rank=ad["rank"], top_k=ad["top_k"], shared_expert=ad.get("shared_expert", False))
-            attach_scoped(policy, lambda lin: LiMoEAM(lin, e.rank, e.top_k, shared_expert=e.shared_expert),
-                          ad["scopes"], ad["targets"])
-            layers = banks(policy, LiMoEAM)
-        elif ad["kind"] == "tasklora":
-            attach_scoped(policy, lambda lin: TaskLoRA(lin, ad["rank"]), ad["scopes"], ad["targets"])
-            layers = banks(policy, TaskLoRA)
-        else:
-            raise ValueError(f"{source}: unknown adapters.kind {ad['kind']!r} (expected limoeam or tasklora)")
+        try:
+            e = LifelongExpertConfig(rank=ad["rank"], top_k=ad.get("top_k", 2),
+                                     shared_expert=ad.get("shared_expert", False),
+                                     scopes=tuple(ad["scopes"]), targets=tuple(ad["targets"]))
+            layers = attach_adapters(policy, ad["kind"], e)
+        except KeyError as err:
+            raise ValueError(f"{source}: 'adapters' lacks key {err}") from None
+        except ValueError as err:
+            raise ValueError(f"{source}: adapters: {err}") from None
         for b in layers:
             for _ in range(ad["n_experts"]):
                 b.add_expert()

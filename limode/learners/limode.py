@@ -11,7 +11,7 @@ import torch
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import LiMoEAM, attach_scoped, banks
+from limode.moe import LiMoEAM, attach_adapters
 
 
 @register("limode")
@@ -24,9 +24,7 @@ class LiMoDE(Learner):
         e = cfg.experts
         for p in policy.parameters():
             p.requires_grad_(False)  # all stage-1 weights, DyMoES included, stay frozen
-        attach_scoped(policy, lambda lin: LiMoEAM(lin, e.rank, e.top_k, e.frozen_router, e.shared_expert),
-                      e.scopes, e.targets)
-        self.banks: list[LiMoEAM] = banks(policy, LiMoEAM)
+        self.banks: list[LiMoEAM] = attach_adapters(policy, "limoeam", e)
 
     def start_task(self, k, data=None):
         for b in self.banks:

@@ -1,7 +1,7 @@
 """TAIL: a task-specific LoRA per task on the frozen backbone; the oracle task id picks it at evaluation."""
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import TaskLoRA, attach_scoped, banks
+from limode.moe import attach_adapters
 
 
 @register("tail")
@@ -12,9 +12,7 @@ class TAIL(Learner):
         super().__init__(policy, cfg)
         for p in policy.parameters():
             p.requires_grad_(False)
-        e = cfg.experts
-        attach_scoped(policy, lambda lin: TaskLoRA(lin, e.rank), e.scopes, e.targets)
-        self.banks = banks(policy, TaskLoRA)
+        self.banks = attach_adapters(policy, "tasklora", cfg.experts)
 
     def start_task(self, k, data=None):
         for b in self.banks:

@@ -12,7 +12,8 @@ import torch.nn as nn
 from limode.moe.dymoes import FFN, DyMoES, lowrank_mix
 from limode.moe.limoeam import ExpertBank, LiMoEAM, TaskLoRA
 
-__all__ = ["DyMoES", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "attach_scoped", "banks"]
+__all__ = ["DyMoES", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "attach_scoped",
+           "attach_adapters", "banks"]
 
 
 def attach(root: nn.Module, factory, targets=("qkv", "proj", "fc1", "fc2"), skip=()) -> list[ExpertBank]:
@@ -50,6 +51,20 @@ def attach_scoped(policy: nn.Module, factory, scopes, targets) -> list[ExpertBan
             for layer in c.adapted_layers(policy.cfg.clip_blocks_adapted):
                 made += attach(layer, factory, names)
     return made
+
+
+def attach_adapters(policy: nn.Module, kind: str, e) -> list[ExpertBank]:
+    """Stage-2 adapters on the linears `e` (a LifelongExpertConfig) scopes: "limoeam" (LiMoDE's
+    lifelong experts + router) or "tasklora" (TAIL). Learners and checkpoint loading both use it,
+    so a reloaded policy has exactly the layers it was trained with."""
+    if kind == "limoeam":
+        attach_scoped(policy, lambda lin: LiMoEAM(lin, e.rank, e.top_k, e.frozen_router, e.shared_expert),
+                      e.scopes, e.targets)
+        return banks(policy, LiMoEAM)
+    if kind == "tasklora":
+        attach_scoped(policy, lambda lin: TaskLoRA(lin, e.rank), e.scopes, e.targets)
+        return banks(policy, TaskLoRA)
+    raise ValueError(f"unknown adapter kind {kind!r} (expected limoeam or tasklora)")
 
 
 def banks(root: nn.Module, kind=ExpertBank) -> list:
