@@ -396,8 +396,8 @@ def libero_long() -> RunConfig:
 def libero_quick() -> RunConfig:
     """A short LIBERO-Object run on 2 CPU cores: 6 LIBERO-90 pick-and-place tasks for
     pre-training, the first 3 LIBERO-Object tasks, 20 demos per task, 5 evaluation episodes, a
-    reduced step budget (3,000 pre-training steps, 1,600 per lifelong task; about an hour); every method on the
-    DyMoES backbone, one seed."""
+    reduced step budget (3,000 pre-training steps, ~1,650 per lifelong task; 75 min on 2 cores);
+    every method on the DyMoES backbone, one seed."""
     cfg = _libero("libero-quick", "libero_object")
     cfg.base_tasks = LIBERO_QUICK_BASE
     cfg.lifelong_tasks = cfg.lifelong_tasks[:3]
