@@ -45,7 +45,8 @@ def record_task(benchmark_name: str, task: str, n: int, path: str, obs_mode: str
     plus Gaussian noise of that std on the pose dimensions (not the gripper), the file keeps the
     expert's clean action as the label. The closed-loop expert then corrects the perturbation, so
     the demos show how to get back on track, which plain scripted demos never do (measured on
-    LIBERO-Object task 0, 20 demos, same policy and budget: 1/10 successes clean, 7/10 with 0.1)."""
+    LIBERO-Object task 0, 20 demos, one dense policy, 2,100 steps: 0/10 successes clean, 4/10
+    with 0.1; the README's Measured section has the commands)."""
     from limode.benchmarks import get_benchmark
 
     bench = get_benchmark(benchmark_name)
@@ -111,7 +112,7 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
         workers = bench.max_workers(max(1, min(workers, len(todo))))
         with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
             futs = {pool.submit(record_task, benchmark_name, t, n, str(paths[t]), obs_mode, image_size, extra_steps,
-                                3, noise): t
+                                action_noise=noise): t
                     for t in todo}
             for fut in cf.as_completed(futs):
                 try:

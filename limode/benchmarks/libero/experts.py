@@ -589,6 +589,23 @@ class _Articulated(Skill):
                 return self.servo(obs, eef, grip, 10)
         return None
 
+    def approach(self, obs: dict, pre: np.ndarray, grip: float, tol: float, rot_tol: float,
+                 pre_tol: float) -> Optional[np.ndarray]:
+        """Phases 0-1 of both drawer skills: turn the hand and go above `pre` (in front of the
+        handle), then to `pre`; None once there (phase 2 on)."""
+        eef = obs["robot0_eef_pos"]
+        if self.phase == 0:
+            a = self.prelude(obs, grip)
+            if a is not None:
+                return a
+            goal = self.above_pre(obs, pre)
+            self.advance((np.linalg.norm(goal - eef) < tol and self.rot_err(obs) < rot_tol) or self.t > 150)
+            return self.servo(obs, goal, grip, 10)
+        if self.phase == 1:
+            self.advance(np.linalg.norm(pre - eef) < pre_tol or self.t > 60)
+            return self.servo(obs, pre, grip, 10)
+        return None
+
     def retract(self, obs: dict, grip: float) -> np.ndarray:
         """Back off the handle, return to the start position with the hand still sideways, then
         turn it top-down there. Turning it near the cabinet drives the wrist into its limits
@@ -629,17 +646,10 @@ class PullOpen(_Articulated):
         od = self.od
         bar = self.bar_now()
         pre = bar + 0.12 * od
+        a = self.approach(obs, pre, GRIP_OPEN, 0.01, 0.08, 0.006)
+        if a is not None:
+            return a
         ph = self.phase
-        if ph == 0:  # turn the hand, then in front of the handle and a bit above
-            a = self.prelude(obs, GRIP_OPEN)
-            if a is not None:
-                return a
-            goal = self.above_pre(obs, pre)
-            self.advance((np.linalg.norm(goal - eef) < 0.01 and self.rot_err(obs) < 0.08) or self.t > 150)
-            return self.servo(obs, goal, GRIP_OPEN, 10)
-        if ph == 1:
-            self.advance(np.linalg.norm(pre - eef) < 0.006 or self.t > 60)
-            return self.servo(obs, pre, GRIP_OPEN, 10)
         if ph == 2:  # approach along -od
             goal = bar + 0.004 * od
             self.advance(np.linalg.norm(goal - eef) < 0.005 or self.t > 80)
@@ -662,22 +672,13 @@ class PushClose(_Articulated):
     lead, nothing else of the arm is at that height in front of the cabinet)."""
 
     def step(self, obs: dict) -> np.ndarray:
-        eef = obs["robot0_eef_pos"]
         od = self.od
         bar = self.bar_now()
         pre = bar + 0.10 * od
-        ph = self.phase
-        if ph == 0:
-            a = self.prelude(obs, GRIP_CLOSE)
-            if a is not None:
-                return a
-            goal = self.above_pre(obs, pre)
-            self.advance((np.linalg.norm(goal - eef) < 0.012 and self.rot_err(obs) < 0.1) or self.t > 150)
-            return self.servo(obs, goal, GRIP_CLOSE, 10)
-        if ph == 1:
-            self.advance(np.linalg.norm(pre - eef) < 0.008 or self.t > 60)
-            return self.servo(obs, pre, GRIP_CLOSE, 10)
-        if ph == 2:  # push past the closed position (the joint limit stops the drawer)
+        a = self.approach(obs, pre, GRIP_CLOSE, 0.012, 0.1, 0.008)
+        if a is not None:
+            return a
+        if self.phase == 2:  # push past the closed position (the joint limit stops the drawer)
             goal = self.bar_closed() - 0.02 * od
             self.advance(self.q() > 0.004 or self.t > 150)
             return self.servo(obs, goal, GRIP_CLOSE, 8, 0.6)
