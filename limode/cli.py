@@ -7,12 +7,10 @@ RunConfig fields; `--set section.field=value` reaches any other field (e.g. the 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import sys
 from pathlib import Path
 
-from limode.config import PRESETS, RunConfig, get_preset
+from limode.config import PRESETS, RunConfig, apply_set, get_preset
 
 
 def _csv(s: str) -> tuple[str, ...]:
@@ -21,29 +19,6 @@ def _csv(s: str) -> tuple[str, ...]:
 
 def _ints(s: str) -> tuple[int, ...]:
     return tuple(int(x) for x in _csv(s))
-
-
-def apply_set(cfg: RunConfig, assignment: str) -> None:
-    """Apply `section.field=value` (value parsed as JSON when possible, else kept as text)."""
-    if "=" not in assignment:
-        raise ValueError(f"--set expects section.field=value, got {assignment!r}")
-    path, raw = assignment.split("=", 1)
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    obj, parts = cfg, path.split(".")
-    for p in parts[:-1]:
-        if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
-            raise ValueError(f"--set {path}: {p!r} is not a config section")
-        obj = getattr(obj, p)
-    field = parts[-1]
-    if not dataclasses.is_dataclass(obj) or field not in {f.name for f in dataclasses.fields(obj)}:
-        raise ValueError(f"--set {path}: unknown field {field!r} in {type(obj).__name__}")
-    if isinstance(value, list):
-        value = tuple(value)
-    setattr(obj, field, value)
-    obj.__post_init__() if hasattr(obj, "__post_init__") else None
 
 
 def add_common(p: argparse.ArgumentParser, eval_episodes: bool = True) -> None:
@@ -71,6 +46,8 @@ def build_config(args) -> RunConfig:
         cfg.eval.workers = args.workers
     if getattr(args, "threads", None):
         cfg.threads = args.threads
+    if getattr(args, "jobs", None):
+        cfg.jobs = args.jobs
     if getattr(args, "methods", None):
         cfg.methods = _csv(args.methods)
     if getattr(args, "seeds", None):
@@ -213,6 +190,14 @@ def cmd_eval(args) -> None:
         write_json_atomic(Path(args.json), {"checkpoint": str(args.checkpoint), "success": rows})
 
 
+def cmd_ablate(args) -> None:
+    from limode.ablations import ablate, format_ablations
+
+    out = ablate(Path(args.run_dir), _csv(args.rows) if args.rows else None, args.tasks, args.jobs)
+    print(format_ablations(out))
+    print(f"wall time {out['wall_s']:.0f} s; written {Path(args.run_dir) / 'ablations.json'}")
+
+
 def cmd_bench(args) -> None:
     import torch
 
@@ -240,6 +225,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", help="run directory (default: runs/<preset>)")
     p.add_argument("--methods", help="comma-separated methods (limode, seqft, er, tail, multitask)")
     p.add_argument("--seeds", help="comma-separated seeds")
+    p.add_argument("--jobs", type=int, help="parallel processes for the (seed, method) runs, 1 torch thread each "
+                   "(default 1; results do not depend on the number of jobs > 1)")
     p.set_defaults(fn=cmd_run)
 
     p = sub.add_parser("demos", help="generate scripted-expert demonstrations (hdf5, one file per task; resumable)")
@@ -282,6 +269,15 @@ def main(argv=None) -> int:
     p.add_argument("--max-steps", type=int, help="step cap per episode")
     p.add_argument("--json", help="also write the success rates to this JSON file")
     p.set_defaults(fn=cmd_eval)
+
+    p = sub.add_parser("ablate", help="the paper's stage-2 ablations: LiMoDE re-run with one switch changed per "
+                       "row, from a finished run's pre-trained checkpoints and settings")
+    p.add_argument("run_dir", help="a `limode run` directory (its results.json and pretrain/ are reused)")
+    p.add_argument("--rows", help="comma-separated rows (default: all): default, dense, no-replay, replay-1, "
+                   "top1, top3, rank16, rank32, random-init, frozen-router")
+    p.add_argument("--tasks", type=int, help="run every row on the first N lifelong tasks only")
+    p.add_argument("--jobs", type=int, default=2, help="parallel processes, 1 torch thread each (default 2)")
+    p.set_defaults(fn=cmd_ablate)
 
     p = sub.add_parser("bench", help="parameters, FLOPs, latency and training-step time of TAIL, the dense "
                        "backbone and LiMoDE (stage 1, stage 2 with 1/5/10 experts), ratios against TAIL")

@@ -7,6 +7,7 @@ fields and nothing else (see `limode.cli`).
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -113,7 +114,9 @@ class LifelongExpertConfig:
         replay: coefficient replay (L_RS) on or off.
         replay_tokens: router inputs stored per layer per task for coefficient replay.
         replay_weight: weight of L_RS.
-        replay_epochs: router-only replay epochs after each task (paper: 10).
+        replay_epochs: how many of each task's first training epochs carry L_RS on the stored
+            coefficients of the earlier tasks (paper: "replay for 10 epochs after each task" with
+            10 epochs per task, Tab. 5's 100 %; capped at the epochs per task; 0 = no replay).
         scopes: the policy's sub-modules that get adapters: "encoders" (observation encoders and
             their FiLM layers: TAIL's spatial-encoder adapters), "transformer" (the temporal
             decoder), "head" (every linear of the GMM head: without it the pre-trained head's
@@ -218,8 +221,14 @@ class RunConfig:
     # (every method on LiMoDE's pre-trained weights; one pre-training instead of two)
     baseline_backbone: str = "dense"
     threads: int = 2
+    # parallel processes for the independent (seed, backbone) pre-trainings and (seed, method)
+    # lifelong runs; each job uses 1 torch thread and evaluates in its own process
+    jobs: int = 1
 
     def __post_init__(self):
+        if int(self.jobs) < 1:
+            raise ValueError(f"RunConfig.jobs must be >= 1, got {self.jobs}")
+        self.jobs = int(self.jobs)
         self.base_tasks = tuple(self.base_tasks)
         self.lifelong_tasks = tuple(self.lifelong_tasks)
         self.methods = tuple(self.methods)
@@ -234,6 +243,29 @@ class RunConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
         return _from_dict(cls, d)
+
+
+def apply_set(cfg: "RunConfig", assignment: str) -> None:
+    """Apply `section.field=value` (value parsed as JSON when possible, else kept as text)."""
+    if "=" not in assignment:
+        raise ValueError(f"--set expects section.field=value, got {assignment!r}")
+    path, raw = assignment.split("=", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    obj, parts = cfg, path.split(".")
+    for p in parts[:-1]:
+        if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
+            raise ValueError(f"--set {path}: {p!r} is not a config section")
+        obj = getattr(obj, p)
+    field = parts[-1]
+    if not dataclasses.is_dataclass(obj) or field not in {f.name for f in dataclasses.fields(obj)}:
+        raise ValueError(f"--set {path}: unknown field {field!r} in {type(obj).__name__}")
+    if isinstance(value, list):
+        value = tuple(value)
+    setattr(obj, field, value)
+    obj.__post_init__() if hasattr(obj, "__post_init__") else None
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]):
@@ -261,6 +293,14 @@ def _from_dict(cls, d: dict[str, Any]):
 
 
 # --------------------------------------------------------------------------- presets
+
+# GMM std floor for scripted demonstrations (LIBERO and Meta-World presets). The scripted demos
+# are nearly noise-free, and with TAIL's 1e-4 the NLL is won by shrinking the stds of the easy
+# dimensions while the means of the hard ones stay off: on LIBERO-Object task 0 the mean |error|
+# of the z action was 0.20 (1e-4) against 0.06 (0.05), the level a plain MSE regressor reaches;
+# 1e-4 policies never closed the gripper on the object. On Meta-World `quick` it improved every
+# method (README).
+SCRIPTED_MIN_STD = 0.05
 
 PRESETS: dict[str, Callable[[], RunConfig]] = {}
 
@@ -298,11 +338,11 @@ def smoke() -> RunConfig:
 
 @preset
 def quick() -> RunConfig:
-    """Default of `limode run`: 10 base tasks, the first 5 CW10 tasks, 4 methods, under 20 min on
-    2 CPU cores. Reduced against the paper's protocol to fit: 300 optimisation steps per task
-    (6 epochs of at most 50 batches), evaluation every 3 epochs with a step cap of 1.5x the
-    mean demo length, and every method on the one
-    pre-trained DyMoES backbone (`cw10` keeps the paper's dense backbone for the baselines)."""
+    """Default of `limode run`: 10 base tasks, the first 5 CW10 tasks, 4 methods, minutes on 2 CPU
+    cores. Reduced against the paper's protocol to fit: 300 optimisation steps per task (6
+    epochs of at most 50 batches), evaluation every 3 epochs with a step cap of 1.5x the mean
+    demo length, one seed, 10 episodes. The paper's comparison: baselines on the dense
+    backbone, LiMoDE on DyMoES (the two pre-trainings run side by side as 2 jobs)."""
     from limode.benchmarks.metaworld import BASE_TASKS, CW10
 
     return RunConfig(
@@ -311,14 +351,48 @@ def quick() -> RunConfig:
         lifelong_tasks=CW10[:5],
         methods=("limode", "seqft", "er", "tail"),
         # dropout off: on 2 CPU cores its masks cost ~25% of a training step
-        policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0),
+        policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0,
+                            gmm_min_std=SCRIPTED_MIN_STD),
         data=DataConfig(demos_per_task=30),
         pretrain=TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=250),
         lifelong=TrainConfig(epochs=6, lr=1e-3, eval_every=3, max_steps_per_epoch=50),
         eval=EvalConfig(episodes=10, max_steps=500, max_steps_factor=1.5, workers=2),
         experts=LifelongExpertConfig(replay_epochs=10),
         er_memories_per_task=1000,
-        baseline_backbone="dymoes",
+        baseline_backbone="dense",
+        threads=1,
+        jobs=2,
+    )
+
+
+@preset
+def evidence() -> RunConfig:
+    """A Meta-World run that can order the methods (3 seeds, 20 episodes, ~1 h on 2 CPU cores):
+    pre-training on the 40 MT50 tasks outside CW10, then the first 5 CW10 tasks in order; the
+    paper's comparison: the baselines (SeqFT, ER, TAIL) and the multitask upper bound on the
+    dense TAIL-style backbone, LiMoDE on its DyMoES backbone. Every seed re-runs pre-training.
+    All methods share data (30 demos per task, DART noise 0.1), optimiser (AdamW 1e-3), budget
+    (8 epochs of 75 batches = 600 steps per task, evaluated every 4 epochs) and evaluation
+    (20 held-out layouts, cap 1.5x the mean demo length). Runs as 2 parallel jobs."""
+    from limode.benchmarks.metaworld import BASE_TASKS, CW10
+
+    return RunConfig(
+        name="evidence",
+        base_tasks=BASE_TASKS,
+        lifelong_tasks=CW10[:5],
+        methods=("limode", "seqft", "er", "tail", "multitask"),
+        seeds=(0, 1, 2),
+        policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0,
+                            gmm_min_std=SCRIPTED_MIN_STD),
+        data=DataConfig(demos_per_task=30),
+        pretrain=TrainConfig(epochs=10, lr=1e-3, eval_every=0, max_steps_per_epoch=500),
+        lifelong=TrainConfig(epochs=8, lr=1e-3, eval_every=4, max_steps_per_epoch=75),
+        eval=EvalConfig(episodes=20, max_steps=500, max_steps_factor=1.5, workers=1),
+        experts=LifelongExpertConfig(replay_epochs=10),
+        er_memories_per_task=1000,
+        baseline_backbone="dense",
+        threads=1,
+        jobs=2,
     )
 
 
@@ -333,7 +407,7 @@ def cw10() -> RunConfig:
         lifelong_tasks=CW10,
         methods=("limode", "seqft", "er", "tail", "multitask"),
         seeds=(0, 1, 2),
-        policy=PolicyConfig(embed_dim=128, n_layers=4, n_heads=4, history=10),
+        policy=PolicyConfig(embed_dim=128, n_layers=4, n_heads=4, history=10, gmm_min_std=SCRIPTED_MIN_STD),
         data=DataConfig(demos_per_task=50),
         pretrain=TrainConfig(epochs=30, lr=1e-3, eval_every=0),
         lifelong=TrainConfig(epochs=10, lr=1e-3, eval_every=2),
@@ -341,11 +415,6 @@ def cw10() -> RunConfig:
     )
 
 
-# GMM std floor on LIBERO. The scripted demos are nearly noise-free, and with TAIL's 1e-4 the NLL
-# is won by shrinking the stds of the easy dimensions while the means of the hard ones stay off:
-# on LIBERO-Object task 0 the mean |error| of the z action was 0.20 (1e-4) against 0.06 (0.05),
-# the level a plain MSE regressor reaches; 1e-4 policies never closed the gripper on the object.
-LIBERO_MIN_STD = 0.05
 
 
 def _libero(name: str, suite: str) -> RunConfig:
@@ -364,7 +433,7 @@ def _libero(name: str, suite: str) -> RunConfig:
         methods=("limode", "seqft", "er", "tail"),
         seeds=(0, 1, 2),
         policy=PolicyConfig(embed_dim=128, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128,
-                            gmm_min_std=LIBERO_MIN_STD),
+                            gmm_min_std=SCRIPTED_MIN_STD),
         data=DataConfig(demos_per_task=50),
         pretrain=TrainConfig(epochs=30, lr=1e-4, eval_every=0),
         lifelong=TrainConfig(epochs=10, lr=1e-4, eval_every=2, batch_size=32),
@@ -403,7 +472,7 @@ def libero_quick() -> RunConfig:
     cfg.lifelong_tasks = cfg.lifelong_tasks[:3]
     cfg.seeds = (0,)
     cfg.policy = PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0, image_size=128,
-                              gmm_min_std=LIBERO_MIN_STD)
+                              gmm_min_std=SCRIPTED_MIN_STD)
     cfg.data = DataConfig(demos_per_task=20)
     cfg.pretrain = TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=500)
     # 20 demos are ~100 batches an epoch: 16 epochs ~ 1,650 steps, evaluated twice per task

@@ -120,7 +120,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     tc = cfg.lifelong
     K = len(tasks)
     S = [[None] * K for _ in range(K)]
-    curves = []
+    curves, selected, drift = [], [], []
     rng = np.random.default_rng(seed)
     keys = list(policy.obs_shapes)
     caps = episode_caps(cfg, demo_list)
@@ -136,6 +136,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         best, snap = curve[0], learner.snapshot()
         bar = tqdm(range(1, tc.epochs + 1), desc=f"{method} s{seed} task {k + 1}/{K} {task}", unit="ep")
         for epoch in bar:
+            learner.start_epoch(epoch)
             for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
                 info = learner.observe(batch)
             if epoch in evals:
@@ -150,8 +151,10 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         for j in range(k + 1):
             S[k][j] = evaluate(j)
         curves.append(curve)
+        selected.append(best)  # the restored checkpoint's success, before end_task
+        drift.append(learner.router_drift())
         log(f"[{method} seed {seed}] after task {k + 1}/{K} ({task}): curve {np.round(curve, 2).tolist()}, "
-            f"row {np.round(S[k][:k + 1], 2).tolist()}")
+            f"selected {best:.2f}, row {np.round(S[k][:k + 1], 2).tolist()}")
     if out_dir is not None:
         save_checkpoint(learner.policy, out_dir / method / f"seed{seed}", learner.adapter_spec(),
                         benchmark=bench.name, tasks=tasks, stage="lifelong", method=method)
@@ -159,6 +162,8 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "tasks": tasks,
         "success_matrix": S,
         "curves": curves,
+        "selected": selected,
+        "router_drift": drift if any(d is not None for d in drift) else None,
         "metrics": lifelong_metrics(S, curves),
         "trainable_params": learner.trainable_params(),
         "total_params": learner.total_params(),
@@ -178,20 +183,55 @@ def aggregate(per_seed: list[dict], seeds) -> dict:
     first = per_seed[0]
     rec = {k: first[k] for k in ("tasks", "trainable_params", "total_params", "replay_bytes_per_task")}
     if len(per_seed) == 1:
-        rec.update(success_matrix=first["success_matrix"], curves=first["curves"], metrics=first["metrics"])
+        rec.update(success_matrix=first["success_matrix"], curves=first["curves"], selected=first["selected"],
+                   metrics=first["metrics"])
     else:
         K = len(first["tasks"])
         rec["success_matrix"] = [[float(np.mean([r["success_matrix"][k][j] for r in per_seed])) if j <= k else None
                                   for j in range(K)] for k in range(K)]
         rec["curves"] = [np.mean([r["curves"][k] for r in per_seed], axis=0).tolist() for k in range(K)]
+        rec["selected"] = np.mean([r["selected"] for r in per_seed], axis=0).tolist()
         rec["metrics"] = {m: float(np.mean([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
         rec["metrics_std"] = {m: float(np.std([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
-    rec["per_seed"] = [dict(seed=s, **{k: r[k] for k in ("success_matrix", "curves", "metrics", "wall_s")})
+    rec["per_seed"] = [dict(seed=s, **{k: r[k] for k in ("success_matrix", "curves", "selected", "router_drift",
+                                                   "metrics", "wall_s")})
                        for s, r in zip(seeds, per_seed)]
     return rec
 
 
+def _job_init():
+    import os
+    import warnings
+
+    os.environ["TQDM_DISABLE"] = "1"  # parallel jobs log one line per task instead of progress bars
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(1)
+
+
+def _pretrain_job(cfg_dict: dict, backbone: str, seed: int, out: str) -> str:
+    cfg = RunConfig.from_dict(cfg_dict)
+    bench = get_benchmark(cfg.benchmark)
+    base = prepare_demos(cfg, bench, cfg.base_tasks, strict=False)  # cached by the parent: a read
+    return str(pretrain(cfg, bench, backbone, seed, base, Path(out)))
+
+
+def _lifelong_job(cfg_dict: dict, method: str, seed: int, ckpt: str, out: str) -> dict:
+    cfg = RunConfig.from_dict(cfg_dict)
+    bench = get_benchmark(cfg.benchmark)
+    life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+    evaluator = Evaluator(bench, cfg.eval.episodes, cfg.eval.max_steps, 1, cfg.policy.obs_mode, cfg.policy.image_size)
+    try:
+        return lifelong(cfg, bench, method, seed, Path(ckpt), life, evaluator, Path(out))
+    finally:
+        evaluator.close()
+
+
 def run(cfg: RunConfig, out: Path) -> dict:
+    """The whole experiment. With cfg.jobs > 1 the (seed, backbone) pre-trainings and the
+    (seed, method) lifelong runs are independent jobs on a pool of that many processes, each with
+    one torch thread and in-process evaluation (a policy of this size is per-op-overhead bound, so
+    processes scale where threads do not); the results equal those of a cfg.jobs = 1 run with
+    cfg.threads = 1 and cfg.eval.workers = 1, whatever the number of jobs."""
     out = Path(out)
     torch.set_num_threads(cfg.threads)
     bench = get_benchmark(cfg.benchmark)
@@ -200,17 +240,32 @@ def run(cfg: RunConfig, out: Path) -> dict:
     t0 = time.time()
     base = prepare_demos(cfg, bench, cfg.base_tasks, strict=False)
     life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
-    evaluator = Evaluator.from_config(bench, cfg)
     per_method: dict[str, list] = {m: [] for m in cfg.methods}
-    try:
-        for seed in cfg.seeds:
-            ckpts = {}
-            for backbone in sorted({backbone_of(m, cfg) for m in cfg.methods}):
-                ckpts[backbone] = pretrain(cfg, bench, backbone, seed, base, out)
-            for m in cfg.methods:
-                per_method[m].append(lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
-    finally:
-        evaluator.close()
+    backbones = sorted({backbone_of(m, cfg) for m in cfg.methods})
+    if cfg.jobs > 1:
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        d = cfg.to_dict()
+        with cf.ProcessPoolExecutor(cfg.jobs, mp_context=mp.get_context("spawn"), initializer=_job_init) as pool:
+            pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out)) for s in cfg.seeds for b in backbones}
+            futs = {}
+            for s in cfg.seeds:
+                for m in cfg.methods:
+                    ckpt = pre[(s, backbone_of(m, cfg))].result()
+                    futs[(s, m)] = pool.submit(_lifelong_job, d, m, s, ckpt, str(out))
+            for s in cfg.seeds:
+                for m in cfg.methods:
+                    per_method[m].append(futs[(s, m)].result())
+    else:
+        evaluator = Evaluator.from_config(bench, cfg)
+        try:
+            for seed in cfg.seeds:
+                ckpts = {b: pretrain(cfg, bench, b, seed, base, out) for b in backbones}
+                for m in cfg.methods:
+                    per_method[m].append(lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
+        finally:
+            evaluator.close()
     results = {
         "benchmark": cfg.benchmark,
         "preset": cfg.name,

@@ -75,9 +75,16 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
         assert len(S) == 2 and S[0][1] is None and S[1][0] is not None
         assert len(rec["curves"]) == 2 and len(rec["curves"][0]) == 3  # epoch 0, 1, 2
         assert rec["metrics"] == lifelong_metrics(S, rec["curves"])
+        # the selected checkpoint's success is what the row after the task shows: end_task
+        # (memories, LiMoDE's coefficient record) does not change the policy, and rollouts are seeded
+        assert rec["selected"] == [max(c) for c in rec["curves"]]
+        assert [S[k][k] for k in range(2)] == rec["selected"]
         assert (out / f"heatmap_{name}.png").read_bytes()[:4] == b"\x89PNG"
         assert rec["trainable_params"] <= rec["total_params"]
     assert len(res["methods"]["limode"]["replay_bytes_per_task"]) == 2
+    drift = res["methods"]["limode"]["per_seed"][0]["router_drift"]
+    assert [len(d["coef_dist"]) for d in drift] == [1, 2] and all(0 <= v <= 1 for d in drift for v in d["own_in_topk"])
+    assert res["methods"]["tail"]["per_seed"][0]["router_drift"] is None
     assert res["methods"]["tail"]["trainable_params"] < res["methods"]["seqft"]["trainable_params"]
     # the stage commands work on the run's own checkpoints
     ck = out / "limode" / "seed0"
@@ -87,3 +94,22 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
     assert set(ev["success"]) == set(res["methods"]["limode"]["tasks"])
     assert all(0.0 <= v <= 1.0 for v in ev["success"].values())
     assert not list(out.rglob(".*tmp"))
+
+
+def test_parallel_jobs_give_the_results_of_a_one_thread_run(tmp_path):
+    """--jobs N runs every (seed, method) in its own 1-thread process: the same weights and
+    results as a sequential run with 1 thread and in-process evaluation."""
+    from safetensors.torch import load_file
+
+    common = ["run", "--preset", "smoke", "--methods", "limode,tail", "--set", "baseline_backbone=dense"]
+    assert main(common + ["--jobs", "2", "--out", str(tmp_path / "par")]) == 0
+    assert main(common + ["--jobs", "1", "--threads", "1", "--workers", "1", "--out", str(tmp_path / "seq")]) == 0
+    par, seq = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("par", "seq"))
+    for m in ("limode", "tail"):
+        for key in ("success_matrix", "curves", "selected", "metrics"):
+            assert par["methods"][m][key] == seq["methods"][m][key]
+        a, b = (load_file(tmp_path / d / m / "seed0" / "model.safetensors") for d in ("par", "seq"))
+        assert a.keys() == b.keys()
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"{m}: {k} differs")
+    assert (tmp_path / "par" / "pretrain" / "dense-seed0").is_dir()

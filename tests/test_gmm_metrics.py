@@ -45,7 +45,8 @@ def test_seeds_are_aggregated_as_mean_and_std():
     def record(s00, s11, curve0):
         S = [[s00, None], [0.5, s11]]
         curves = [curve0, [0.0, s11]]
-        return {"tasks": ["a", "b"], "success_matrix": S, "curves": curves, "metrics": lifelong_metrics(S, curves),
+        return {"tasks": ["a", "b"], "success_matrix": S, "curves": curves, "selected": [max(curve0), s11],
+                "router_drift": None, "metrics": lifelong_metrics(S, curves),
                 "trainable_params": 10, "total_params": 20, "replay_bytes_per_task": [4, 4], "wall_s": 1.0}
 
     runs = [record(1.0, 0.8, [0.0, 1.0]), record(0.6, 0.4, [0.2, 0.6])]
@@ -56,3 +57,5 @@ def test_seeds_are_aggregated_as_mean_and_std():
         assert rec["metrics_std"][m] == pytest.approx(abs(vals[0] - vals[1]) / 2)
     assert rec["success_matrix"] == [[pytest.approx(0.8), None], [pytest.approx(0.5), pytest.approx(0.6)]]
     assert [r["seed"] for r in rec["per_seed"]] == [0, 1]
+    assert rec["selected"] == [pytest.approx(0.8), pytest.approx(0.6)]  # mean over seeds, per task
+    assert [r["selected"] for r in rec["per_seed"]] == [[1.0, 0.8], [0.6, 0.4]]

@@ -80,33 +80,74 @@ def test_multitask_trains_on_the_union():
     assert len(get_learner("seqft")(learner.policy, c).training_data(2, ds, lang, 3, list(SHAPES))) == 3 * 12
 
 
-def test_limode_replay_epochs_pull_the_router_back_on_old_tasks():
+def _limode_two_tasks(replay_epochs, perturb=False, epochs=3):
+    """LiMoDE over two tasks; returns (learner, task-0 drift after task 1, outputs before/after end_task)."""
     learner, c = make("limode")
-    c.experts.replay_epochs = 20
+    c.experts.replay_epochs = replay_epochs
     ds = [demos(i) for i in range(2)]
     lang = np.eye(3, dtype=np.float32)[:2]
-
-    def drift_on_task0():  # L_RS restricted to the memory of task 0
-        total = 0.0
-        for b in learner.banks:
-            e, c_old = b.memory[0]
-            total += 0.5 * ((b.coefficients(e.float())[:, :1] - c_old.float()) ** 2).sum(-1).mean().item()
-        return total
-
+    outs = []
     for k in range(2):
         data = learner.training_data(k, ds, lang, 3, list(SHAPES))
         learner.start_task(k, data)
-        for b in data.epoch(8, np.random.default_rng(k)):
-            info = learner.observe(b)
-        if k == 1:
-            assert "l_rs" in info  # the replay term is part of the task-2 loss
-            with torch.no_grad():  # make the router drift on task 0's inputs
-                for b in learner.banks:
-                    b.router[:, 1].add_(b.memory[0][0].float().mean(0) * 0.5)
-            before = drift_on_task0()
-        learner.end_task(k, data)
-    assert before > 0.05
-    assert drift_on_task0() < 0.5 * before
+        rng = np.random.default_rng(k)
+        for epoch in range(1, epochs + 1):
+            learner.start_epoch(epoch)
+            if k == 1 and perturb and epoch == 1:
+                with torch.no_grad():  # start task 2 with its query pulling task 0's tokens away
+                    for b in learner.banks:
+                        b.router[:, 1].add_(b.memory[0][0].float().mean(0) * 0.5)
+            for batch in data.epoch(8, rng):
+                info = learner.observe(batch)
+            assert ("l_rs" in info) == (k == 1 and epoch <= replay_epochs)  # L_RS only in the replay epochs
+        learner.policy.eval()
+        batch = data.batch(np.arange(len(data)))
+        with torch.no_grad():
+            before = learner.policy.distribution(batch["obs"], batch["lang"])
+            learner.end_task(k, data)
+            after = learner.policy.distribution(batch["obs"], batch["lang"])
+        outs.append((before, after))
+    return learner, learner.router_drift(), outs
+
+
+def test_limode_end_task_stores_memory_without_changing_the_policy():
+    """The task's selected checkpoint is what later rows evaluate: end_task only records memory."""
+    learner, drift, outs = _limode_two_tasks(replay_epochs=3)
+    for before, after in outs:
+        for x, y in zip(before, after):
+            torch.testing.assert_close(x, y, rtol=0, atol=0)
+    assert all(len(b.memory) == 2 for b in learner.banks)
+    assert len(drift["coef_dist"]) == 2 and len(drift["own_in_topk"]) == 2
+    assert drift["coef_dist"][1] < 1e-2 and drift["own_in_topk"][1] == 1.0  # task 2 just recorded (fp16 memory)
+
+
+def test_coefficient_replay_keeps_old_tasks_routing_while_the_next_task_trains():
+    _, with_replay, _ = _limode_two_tasks(replay_epochs=10, perturb=True, epochs=10)
+    _, without, _ = _limode_two_tasks(replay_epochs=0, perturb=True, epochs=10)
+    assert without["coef_dist"][0] > 0.05  # the perturbation moved task 0's coefficients
+    assert with_replay["coef_dist"][0] < 0.5 * without["coef_dist"][0]
+
+
+def test_task_query_init_reads_the_old_models_router_inputs():
+    """q_n is set from the inputs the model had before task n's query existed, so the new expert
+    takes part in the top-k on its task from the first step."""
+    learner, c = make("limode")
+    ds = [demos(i) for i in range(2)]
+    lang = np.eye(3, dtype=np.float32)[:2]
+    data0 = learner.training_data(0, ds, lang, 3, list(SHAPES))
+    learner.start_task(0, data0)
+    for batch in data0.epoch(8, np.random.default_rng(0)):
+        learner.observe(batch)
+    learner.end_task(0, data0)
+    data1 = learner.training_data(1, ds, lang, 3, list(SHAPES))
+    learner.task = 1
+    expected = learner.router_inputs(data1)
+    learner.start_task(1, data1)
+    for b, x in zip(learner.banks, expected):
+        assert b.n_experts == 2
+        assert (b.coefficients(x)[:, 1] > 0).all()  # with 2 experts and top-2, both are mixed
+        mu = x.mean(0) / x.mean(0).norm()
+        torch.testing.assert_close(b.router[:, 1] / b.router[:, 1].norm(), mu, rtol=1e-4, atol=1e-5)
 
 
 def test_observation_of_the_wrong_size_is_refused():

@@ -144,7 +144,8 @@ class MetaWorldBenchmark:
     tasks = MT50
     action_dim = 4
     default_image_size = 64
-    demo_action_noise = 0.0  # the quick/cw10 numbers in the README were measured on clean demos
+    # DART-style recording (see data/demos.py): with it every method improved on `quick` (README)
+    demo_action_noise = 0.1
     light_envs = True  # ~100 MB each: rollout workers keep every task's envs
 
     def max_steps(self, task: str) -> int:

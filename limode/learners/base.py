@@ -3,6 +3,7 @@
 A learner owns a policy and its optimiser. The shared trainer (`limode.trainer`) calls:
     data = learner.training_data(k, demos, lang, ...)   which demonstrations task k trains on
     learner.start_task(k, data)                           grow/freeze parameters, new optimiser
+    learner.start_epoch(e)                                before each training epoch e = 1, 2, ...
     learner.observe(batch)                                one optimisation step
     learner.end_task(k, data)                             memories, replay
     learner.policy_for_task(j)                            the policy to evaluate on task j
@@ -36,6 +37,9 @@ class Learner:
     def start_task(self, k: int, data: WindowDataset | None = None) -> None:
         self.task = k
         self.opt = self.make_optimizer()
+
+    def start_epoch(self, epoch: int) -> None:
+        pass
 
     def make_optimizer(self):
         params = [p for p in self.policy.parameters() if p.requires_grad]
@@ -76,6 +80,10 @@ class Learner:
 
     def replay_bytes_per_task(self) -> list[int]:
         return []
+
+    def router_drift(self) -> dict | None:
+        """How far the routing of earlier tasks has moved (learners with a router; None otherwise)."""
+        return None
 
     def adapter_spec(self) -> dict | None:
         """How to rebuild the adapted policy from a checkpoint (None: plain policy)."""

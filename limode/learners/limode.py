@@ -2,11 +2,23 @@
 
 Per task: every adapted linear gets a new expert and router query (earlier experts frozen, router
 queries trainable unless `frozen_router`); the loss is L_BC + w * sum_layers L_RS. After the task
-(best checkpoint restored) a sample of router inputs per layer is stored with its coefficients,
-then `replay_epochs` router-only passes minimise L_RS over the whole memory.
+(best checkpoint restored) a sample of router inputs per layer is stored with its coefficients.
+
+How the coefficient replay is scheduled (our reading of the paper). Sec. III-B: "We store their
+coefficients for supervision during learning the n-th new task", and the replay strategy avoids
+"replay-time forward passes through the full policy": L_RS is a term of the adaptation loss,
+computed on the stored router inputs. Implementation details: "We perform expert coefficient
+replay for 10 epochs after each task", with 10 training epochs per task; Tab. 5 reports the
+replay epochs as 0 %, 10 % and 100 %, and its 100 % column is the main result. So the replay
+epochs are the epochs of the following tasks' training that carry L_RS (10 of 10 = 100 %), not a
+separate router-only phase: `replay_epochs` = how many of each task's first epochs include L_RS
+(capped at the epochs per task). An earlier version of this file ran router-only replay steps
+after each task instead; they moved the router that the task had just been selected with, and
+changed its success after selection (measured: the closing note of issue 9).
 """
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from limode.learners import register
@@ -25,60 +37,80 @@ class LiMoDE(Learner):
         for p in policy.parameters():
             p.requires_grad_(False)  # all stage-1 weights, DyMoES included, stay frozen
         self.banks: list[LiMoEAM] = attach_adapters(policy, "limoeam", e)
+        self.epoch = 0
 
     def start_task(self, k, data=None):
+        self.task = k
+        init = data is not None and self.cfg.experts.query_init == "task" and self.banks[0].n_experts > 0
+        # the new task's router inputs under the model learned so far, before its query exists
+        inputs = self.router_inputs(data) if init else None
         for b in self.banks:
             b.add_expert()
-        self.task = k
-        if data is not None and self.cfg.experts.query_init == "task" and self.banks[0].n_experts > 1:
-            # the new experts are zero maps, so this forward sees exactly the router inputs of the old model
-            for b, e in zip(self.banks, self._capture(data)):
-                b.init_query_from(e)
+        if inputs is not None:
+            for b, x in zip(self.banks, inputs):
+                b.init_query_from(x)
         super().start_task(k, data)
+
+    def start_epoch(self, epoch):
+        self.epoch = epoch
+
+    def replay_active(self) -> bool:
+        e = self.cfg.experts
+        return e.replay and bool(self.banks[0].memory) and self.epoch <= e.replay_epochs
 
     def replay_loss(self) -> torch.Tensor:
         return torch.stack([b.replay_loss() for b in self.banks]).sum()
 
     def loss(self, batch):
         loss, info = self.policy(batch)
-        if self.cfg.experts.replay and self.banks[0].memory:
+        if self.replay_active():
             rs = self.replay_loss()
             info["l_rs"] = float(rs.detach())
             loss = loss + self.cfg.experts.replay_weight * rs
         return loss, info
 
     @torch.no_grad()
-    def _capture(self, data) -> list[torch.Tensor]:
+    def router_inputs(self, data) -> list[torch.Tensor]:
         """Router inputs (m, C_in) of every layer, sampled from a batch of this task's windows."""
         m = self.cfg.experts.replay_tokens
         rng = torch.Generator().manual_seed(1000 + self.task)
         idx = torch.randperm(len(data), generator=rng)[: max(1, min(len(data), 4 * m // self.policy.cfg.history + 1))]
-        for b in self.banks:
-            b._capture = m
+        seen: dict[int, torch.Tensor] = {}  # keyed by layer: forward order need not be module order
+
+        def keep(mod, args):
+            seen[id(mod)] = args[0].reshape(-1, args[0].shape[-1])
+
+        hooks = [b.register_forward_pre_hook(keep) for b in self.banks]
+        was_training = self.policy.training
         self.policy.eval()
-        self.policy(data.batch(idx.numpy()))
-        out = []
-        for b in self.banks:
-            b._capture = None
-            out.append(b.captured)
-            b.captured = None
-        return out
+        try:
+            self.policy(data.batch(idx.numpy()))
+        finally:
+            for h in hooks:
+                h.remove()
+            self.policy.train(was_training)
+        if len(seen) != len(self.banks):
+            raise RuntimeError(f"expected one input per LiMoEAM layer, saw {len(seen)} for {len(self.banks)}")
+        return [seen[id(b)][torch.randperm(seen[id(b)].shape[0], generator=rng)[:m]].clone() for b in self.banks]
 
     def end_task(self, k, data):
         e = self.cfg.experts
         if not e.replay or e.shared_expert:
             return
-        for b, inputs in zip(self.banks, self._capture(data)):
+        for b, inputs in zip(self.banks, self.router_inputs(data)):
             b.remember(inputs)
-        routers = [b.router for b in self.banks if b.router is not None and b.router.requires_grad]
-        if not routers or e.replay_epochs <= 0:
-            return
-        opt = torch.optim.AdamW(routers, lr=self.train_cfg.lr, weight_decay=0.0)
-        for _ in range(e.replay_epochs):  # one replay epoch = one full pass (one batch) over the memory
-            loss = self.replay_loss()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+
+    def router_drift(self):
+        """Per stored task j (all tasks so far): the L2 distance between the stored coefficients and
+        the router's current ones on the stored inputs, per layer and its mean over layers, and the
+        fraction of those tokens whose own expert j is still in the top-k (mean over layers)."""
+        per_layer = [b.drift() for b in self.banks if b.memory]  # [layer][task] -> (dist, own)
+        if not per_layer:
+            return None
+        n = len(per_layer[0])
+        return {"coef_dist": [float(np.mean([layer[j][0] for layer in per_layer])) for j in range(n)],
+                "own_in_topk": [float(np.mean([layer[j][1] for layer in per_layer])) for j in range(n)],
+                "coef_dist_per_layer": [[round(layer[j][0], 5) for layer in per_layer] for j in range(n)]}
 
     def trainable_params(self):
         """All lifelong experts (every task's) and the router queries."""

@@ -39,8 +39,6 @@ class ExpertBank(nn.Module):
         self.register_parameter("A_new", None)
         self.register_parameter("B_new", None)
         self.n_experts = 0
-        self._capture: int | None = None  # number of router inputs to sample on the next forward
-        self.captured: torch.Tensor | None = None
         self._cache: tuple | None = None  # LiMoEAM's fused inference weights, rebuilt when a weight changes
 
     def add_expert(self) -> None:
@@ -97,9 +95,6 @@ class ExpertBank(nn.Module):
             return y
         shape = x.shape
         xf = x.reshape(-1, shape[-1])  # (N, C_in)
-        if self._capture:
-            idx = torch.randperm(xf.shape[0], device=xf.device)[: self._capture]
-            self.captured = xf[idx].detach()
         delta = self.mix(xf)  # (N, C_out)
         return y + delta.reshape(*shape[:-1], -1)
 
@@ -141,10 +136,14 @@ class LiMoEAM(ExpertBank):
 
     @torch.no_grad()
     def init_query_from(self, x: torch.Tensor, quantile: float = 0.9) -> None:
-        """Point the newest query at the new task's router inputs x (m, C_in), scaled so that its
-        logit tops the old experts' best logit on `quantile` of those tokens. The top-2 mixture
-        then starts as "new expert + the best old one" (the paper's Fig. 5c), instead of the new
-        expert losing the top-k to older, longer-trained queries and learning from a small share."""
+        """Point the newest query at the new task's router inputs x (m, C_in), recorded from the
+        model learned so far (before this task's expert and query existed), with a norm such that
+        on a token of median projection its logit tops the `quantile` of the old experts' best
+        logits. The top-2 mixture then starts as "new expert + the best old one" (the paper's
+        Fig. 5c), instead of the new expert losing the top-k to older, longer-trained queries and
+        learning from a small share. (The scale is set from the median projection, not from the
+        per-token ratio best_old / projection, which explodes on tokens nearly orthogonal to the
+        mean direction and then gives q_n a norm that saturates every softmax it enters.)"""
         n = self.n_experts
         if n < 2 or self.shared_expert:
             return
@@ -153,10 +152,11 @@ class LiMoEAM(ExpertBank):
         mu = mu / mu.norm().clamp(min=1e-8)
         proj = x @ mu  # (m,)
         best_old = (x @ self.router[:, : n - 1]).max(-1).values  # (m,)
-        ok = proj > 1e-6
-        if ok.sum() == 0:
+        pos = proj[proj > 1e-6]
+        if pos.numel() == 0:
             return
-        scale = torch.quantile(best_old[ok] / proj[ok], quantile).clamp(min=1e-3)
+        target = torch.quantile(best_old, quantile).clamp(min=0.0)
+        scale = (target / pos.median()).clamp(min=1e-3)
         self.router[:, n - 1] = mu * scale * 1.05
 
     def router_logits(self, x: torch.Tensor) -> torch.Tensor:
@@ -176,7 +176,7 @@ class LiMoEAM(ExpertBank):
         return self._topk_softmax(self.router_logits(x))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert or self._capture:
+        if self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert:
             return super().forward(x)
         # inference: W_pre, all experts' A and the router in ONE matmul (weights fused and cached),
         # so a LiMoEAM layer issues as many matmuls as a LoRA layer does
@@ -223,6 +223,19 @@ class LiMoEAM(ExpertBank):
             c_now = self.coefficients(e.float())[:, :j]  # (m, j)
             losses.append(0.5 * ((c_now - c_old.float()) ** 2).sum(-1).mean())
         return torch.stack(losses).mean()
+
+    @torch.no_grad()
+    def drift(self) -> list[tuple[float, float]]:
+        """Per stored task j: the mean L2 distance between the router's current coefficients
+        C(e)_{1:j} and the stored C_j(e) on its stored inputs e, and the fraction of those tokens
+        whose own expert j is still among the current top-k."""
+        out = []
+        for e, c_old in self.memory:
+            j = c_old.shape[1]
+            c_now = self.coefficients(e.float())
+            dist = (c_now[:, :j] - c_old.float()).norm(dim=-1).mean()
+            out.append((float(dist), float((c_now[:, j - 1] > 0).float().mean())))
+        return out
 
     def memory_bytes(self) -> list[int]:
         return [e.numel() * e.element_size() + c.numel() * c.element_size() for e, c in self.memory]

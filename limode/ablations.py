@@ -1,0 +1,107 @@
+"""The paper's stage-2 ablations (Tab. 4a/4b, Tab. 5) on a finished run.
+
+`ablate(run_dir)` re-runs LiMoDE with one switch changed per row, from the run's own pre-trained
+checkpoints, seeds, data, budget and evaluation (read from its results.json), and writes
+`ablations.json` next to it. Rows reach as far as our switches do:
+
+    default        the run's LiMoDE record (not recomputed when the task set is the run's)
+    dense          LiMoEAM on the dense pre-trained backbone instead of DyMoES (Tab. 4a)
+    no-replay      no coefficient replay (Tab. 4a "+ L_RS" removed)
+    replay-1       L_RS in the first epoch of each task only (Tab. 5, ~10 % of the epochs)
+    top1, top3     top-k of LiMoEAM (Tab. 5; default 2)
+    rank16, rank32 lifelong expert rank (default 8)
+    random-init    the new query q_n drawn at random (the paper does not say how it starts)
+    frozen-router  router queries not trained (Tab. 4b)
+
+With `tasks`, every row (the default one included) runs on the first `tasks` lifelong tasks.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import copy
+import json
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+from limode.config import RunConfig, apply_set
+from limode.trainer import _job_init, _lifelong_job, aggregate
+from limode.utils import write_json_atomic
+
+# row -> (pre-trained backbone, --set assignments)
+ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "default": ("dymoes", ()),
+    "dense": ("dense", ()),
+    "no-replay": ("dymoes", ("experts.replay=false",)),
+    "replay-1": ("dymoes", ("experts.replay_epochs=1",)),
+    "top1": ("dymoes", ("experts.top_k=1",)),
+    "top3": ("dymoes", ("experts.top_k=3",)),
+    "rank16": ("dymoes", ("experts.rank=16",)),
+    "rank32": ("dymoes", ("experts.rank=32",)),
+    "random-init": ("dymoes", ("experts.query_init=random",)),
+    "frozen-router": ("dymoes", ("experts.frozen_router=true",)),
+}
+
+
+def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, progress=print) -> dict:
+    run_dir = Path(run_dir)
+    res_path = run_dir / "results.json"
+    if not res_path.exists():
+        raise FileNotFoundError(f"{res_path} not found: run `limode run` first (its checkpoints are reused)")
+    res = json.loads(res_path.read_text())
+    cfg = RunConfig.from_dict(res["config"])
+    rows = list(rows or ROWS)
+    bad = [r for r in rows if r not in ROWS]
+    if bad:
+        raise ValueError(f"unknown ablation row(s) {bad}; available: {', '.join(ROWS)}")
+    if tasks is not None:
+        if not 1 <= tasks <= len(cfg.lifelong_tasks):
+            raise ValueError(f"--tasks must be in [1, {len(cfg.lifelong_tasks)}], got {tasks}")
+        cfg.lifelong_tasks = cfg.lifelong_tasks[:tasks]
+    reuse = tasks in (None, len(res["config"]["lifelong_tasks"])) and "limode" in res["methods"]
+    work = []
+    for row in rows:
+        if row == "default" and reuse:
+            continue
+        backbone, sets = ROWS[row]
+        c = copy.deepcopy(cfg)
+        for a in sets:
+            apply_set(c, a)
+        for s in cfg.seeds:
+            ckpt = run_dir / "pretrain" / f"{backbone}-seed{s}"
+            if not (ckpt / "config.json").exists():
+                raise FileNotFoundError(f"{ckpt} not found: row {row!r} needs the run's {backbone} backbone "
+                                        f"for seed {s} (add a method that uses it to the run)")
+            work.append((row, s, c.to_dict(), str(ckpt)))
+    t0 = time.time()
+    records: dict[str, list] = {r: [] for r in rows}
+    with cf.ProcessPoolExecutor(max(1, jobs), mp_context=mp.get_context("spawn"), initializer=_job_init) as pool:
+        futs = [(row, s, pool.submit(_lifelong_job, d, "limode", s, ck, str(run_dir / "ablations" / row)))
+                for row, s, d, ck in work]
+        for row, s, f in futs:
+            records[row].append(f.result())
+            progress(f"ablation {row} seed {s}: {records[row][-1]['metrics']}")
+    out = {"run": str(run_dir), "tasks": list(cfg.lifelong_tasks), "seeds": list(cfg.seeds),
+           "rows": {}, "wall_s": round(time.time() - t0, 1)}
+    for row in rows:
+        if row == "default" and reuse:
+            rec = res["methods"]["limode"]
+        else:
+            rec = aggregate(records[row], cfg.seeds)
+        out["rows"][row] = {"sets": list(ROWS[row][1]), "backbone": ROWS[row][0], "metrics": rec["metrics"],
+                            "metrics_std": rec.get("metrics_std"), "per_seed": [
+                                {"seed": p["seed"], "metrics": p["metrics"]} for p in rec["per_seed"]]}
+    write_json_atomic(run_dir / "ablations.json", out)
+    return out
+
+
+def format_ablations(out: dict) -> str:
+    lines = [f"{'row':<14} {'FWT':>11} {'NBT':>11} {'AUC':>11}   per-seed AUC"]
+    for row, r in out["rows"].items():
+        m, sd = r["metrics"], r["metrics_std"] or {k: 0.0 for k in r["metrics"]}
+        cells = " ".join(f"{m[k]:.3f}±{sd[k]:.3f}" for k in ("fwt", "nbt", "auc"))
+        lines.append(f"{row:<14} {cells}   " + " / ".join(f"{p['metrics']['auc']:.3f}" for p in r["per_seed"]))
+    return "\n".join(lines)
+
+
+__all__ = ["ROWS", "ablate", "format_ablations"]
