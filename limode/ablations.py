@@ -13,6 +13,7 @@ checkpoints, seeds, data, budget and evaluation (read from its results.json), an
     random-init    the new query q_n drawn at random (the paper does not say how it starts)
     frozen-router  router queries not trained (Tab. 4b)
 
+By default the rows of the paper's tables (`PAPER_ROWS`); replay-1 and frozen-router on request.
 With `tasks`, every row (the default one included) runs on the first `tasks` lifelong tasks.
 """
 from __future__ import annotations
@@ -41,16 +42,27 @@ ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
     "random-init": ("dymoes", ("experts.query_init=random",)),
     "frozen-router": ("dymoes", ("experts.frozen_router=true",)),
 }
+# the rows of the paper's Tab. 4a / 5 that our switches reach (the default of `limode ablate`)
+PAPER_ROWS = ("default", "dense", "no-replay", "top1", "top3", "rank16", "rank32", "random-init")
 
 
-def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, progress=print) -> dict:
+def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, progress=print,
+           preset: str | None = None) -> dict:
+    """`preset`: take the settings from this preset instead of the run's results.json (for a run
+    still in progress whose pre-training has finished)."""
     run_dir = Path(run_dir)
     res_path = run_dir / "results.json"
-    if not res_path.exists():
-        raise FileNotFoundError(f"{res_path} not found: run `limode run` first (its checkpoints are reused)")
-    res = json.loads(res_path.read_text())
-    cfg = RunConfig.from_dict(res["config"])
-    rows = list(rows or ROWS)
+    if preset is not None:
+        from limode.config import get_preset
+
+        res, cfg = {"config": get_preset(preset).to_dict(), "methods": {}}, get_preset(preset)
+    elif res_path.exists():
+        res = json.loads(res_path.read_text())
+        cfg = RunConfig.from_dict(res["config"])
+    else:
+        raise FileNotFoundError(f"{res_path} not found: run `limode run` first (its checkpoints are reused), "
+                                f"or name the run's preset with --preset")
+    rows = list(rows or PAPER_ROWS)
     bad = [r for r in rows if r not in ROWS]
     if bad:
         raise ValueError(f"unknown ablation row(s) {bad}; available: {', '.join(ROWS)}")
@@ -59,6 +71,8 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
             raise ValueError(f"--tasks must be in [1, {len(cfg.lifelong_tasks)}], got {tasks}")
         cfg.lifelong_tasks = cfg.lifelong_tasks[:tasks]
     reuse = tasks in (None, len(res["config"]["lifelong_tasks"])) and "limode" in res["methods"]
+    if reuse and "selected" not in res["methods"]["limode"]:
+        reuse = False  # a run from before `selected` was recorded: recompute its row too
     work = []
     for row in rows:
         if row == "default" and reuse:
@@ -104,4 +118,4 @@ def format_ablations(out: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["ROWS", "ablate", "format_ablations"]
+__all__ = ["ROWS", "PAPER_ROWS", "ablate", "format_ablations"]

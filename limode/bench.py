@@ -32,6 +32,7 @@ from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 
 BENCH_PRESETS = ("small", "paper")
+SPREAD_WARN = 0.15  # a ratio whose rounds differ by more than this (relative) is flagged as noisy
 CLIP_ID = "openai/clip-vit-base-patch32"
 
 
@@ -125,8 +126,10 @@ def _median_time(fn, repeats: int, warmup: int, sync=lambda: None) -> float:
     return statistics.median(ts)
 
 
-def measure(pol: Policy, s: BenchSetup, repeats: int, warmup: int, device: str, train_batch: int,
-            compile: bool = False, amp: bool = False) -> dict:
+def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: bool = False,
+            amp: bool = False) -> tuple[dict, dict]:
+    """Static figures (parameters, FLOPs, the no-cache latency) and the two timed closures of one
+    model: a control step and a training step."""
     from torch.utils.flop_counter import FlopCounterMode
 
     T = s.cfg.policy.history
@@ -146,6 +149,7 @@ def measure(pol: Policy, s: BenchSetup, repeats: int, warmup: int, device: str, 
         encode, act = torch.compile(encode), torch.compile(act)
 
     def control_step():  # one new frame through the encoders, the window through the transformer
+        pol.eval()
         with torch.no_grad(), autocast():
             new = encode(frame, lang1)
             return act(torch.cat([window[:, 1:], new.unsqueeze(1)], dim=1))
@@ -154,33 +158,50 @@ def measure(pol: Policy, s: BenchSetup, repeats: int, warmup: int, device: str, 
         control_step()
     with FlopCounterMode(display=False) as fc_full:
         pol.select_action(window_obs, lang1)
-    latency = _median_time(control_step, repeats, warmup, sync)
     with autocast():
-        full = _median_time(lambda: pol.select_action(window_obs, lang1), max(3, repeats // 10), 1, sync)
+        full = _median_time(lambda: pol.select_action(window_obs, lang1), 5, 1, sync)
 
-    pol.train()
     batch = {"obs": _obs(s.shapes, (train_batch, T), device), "lang": torch.randn(train_batch, MINILM_DIM, device=device),
              "actions": torch.rand(train_batch, T, s.action_dim, device=device) * 2 - 1,
              "valid": torch.ones(train_batch, T, dtype=torch.bool, device=device)}
     params = [p for p in pol.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4)
 
-    def step():
+    def train_step():
+        pol.train()
         with autocast():
             loss, _ = pol(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    if cuda:
-        torch.cuda.reset_peak_memory_stats()
-    train = _median_time(step, max(2, repeats // 5), 1, sync)
-    peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else None
-    pol.to("cpu")
-    return {"trainable_params": sum(p.numel() for p in params), "total_params": sum(p.numel() for p in pol.parameters()),
-            "flops_per_step": int(fc.get_total_flops()), "flops_full_window": int(fc_full.get_total_flops()),
-            "latency_ms": 1e3 * latency, "latency_full_window_ms": 1e3 * full, "train_step_ms": 1e3 * train,
-            "train_peak_mem_mb": peak}
+    static = {"trainable_params": sum(p.numel() for p in params), "total_params": sum(p.numel() for p in pol.parameters()),
+              "flops_per_step": int(fc.get_total_flops()), "flops_full_window": int(fc_full.get_total_flops()),
+              "latency_full_window_ms": 1e3 * full}
+    return static, {"control": control_step, "train": train_step, "sync": sync}
+
+
+def _spread(xs) -> float:
+    """(max - min) / median of a list of positive numbers."""
+    return (max(xs) - min(xs)) / statistics.median(xs)
+
+
+def measure_interleaved(timers: dict[str, dict], repeats: int, warmup: int, rounds: int) -> dict[str, dict]:
+    """Latency and training-step time of every model, measured in `rounds` interleaved rounds (each
+    round times every model, in a rotated order), so that a change of machine load lands on all
+    models alike. Per model: the median over rounds of each round's median, and the spread."""
+    names = list(timers)
+    lat = {n: [] for n in names}
+    train = {n: [] for n in names}
+    per_round = max(1, repeats // rounds)
+    per_round_train = max(1, repeats // (5 * rounds))
+    for r in range(rounds):
+        for n in names[r % len(names):] + names[: r % len(names)]:
+            t = timers[n]
+            lat[n].append(_median_time(t["control"], per_round, warmup if r == 0 else 1, t["sync"]))
+            train[n].append(_median_time(t["train"], per_round_train, 1, t["sync"]))
+    return {n: {"latency_rounds_ms": [1e3 * x for x in lat[n]], "train_rounds_ms": [1e3 * x for x in train[n]]}
+            for n in names}
 
 
 def data_loader_throughput(s: BenchSetup, train_step_s: float, batch_size: int = 32) -> dict:
@@ -226,30 +247,48 @@ def eval_throughput(pol: Policy, workers=(1, 2, 4), episodes: int = 8, max_steps
 
 def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: RunConfig | None = None,
               device: str | None = None, train_batch: int | None = None, compile: bool = False,
-              throughput: bool | None = None, progress=None, clip: str | None = None) -> dict:
+              throughput: bool | None = None, progress=None, clip: str | None = None, rounds: int = 5) -> dict:
     s = setup(preset, clip) if cfg is None else BenchSetup(cfg, _shapes_of(cfg), 4)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     amp = device.startswith("cuda")  # bf16 autocast on a GPU
     if train_batch is None:  # the paper's batch 32; ViT-B on 2 CPU cores: 2 (stated in the output)
         train_batch = 2 if (preset == "paper" and device == "cpu") else 32
     models = build_models(s)
-    rows = {}
+    rows, timers = {}, {}
     for name, (pol, _) in models.items():
         if progress:
             progress(name)
-        rows[name] = measure(pol, s, repeats, warmup, device, train_batch, compile, amp)
+        rows[name], timers[name] = prepare(pol, s, device, train_batch, compile, amp)
+    rounds = max(1, min(rounds, repeats))
+    timed = measure_interleaved(timers, repeats, warmup, rounds)
+    for name, t in timed.items():
+        rows[name].update(t)
+        rows[name]["latency_ms"] = statistics.median(t["latency_rounds_ms"])
+        rows[name]["train_step_ms"] = statistics.median(t["train_rounds_ms"])
+        rows[name]["latency_spread"] = _spread(t["latency_rounds_ms"])
+        rows[name]["train_spread"] = _spread(t["train_rounds_ms"])
+    for pol, _ in models.values():
+        pol.to("cpu")
     # coefficient replay memory of one task: replay_tokens router inputs per layer, fp16
     pol, lb = models["limode_stage2_10"]
     for b in lb:
         b.remember(torch.randn(s.cfg.experts.replay_tokens, b.base.in_features))
     replay = sum(b.memory_bytes()[0] for b in lb)
-    tail = rows["tail"]
-    ratios = {name: {"inference_latency": r["latency_ms"] / tail["latency_ms"],
-                     "train_step": r["train_step_ms"] / tail["train_step_ms"],
-                     "flops": r["flops_per_step"] / tail["flops_per_step"]} for name, r in rows.items()}
+    def ratio(name, key):  # per round against TAIL's time in the same round, then the median over rounds
+        per = [a / b for a, b in zip(timed[name][key], timed["tail"][key])]
+        return statistics.median(per), _spread(per)
+
+    ratios, spreads = {}, {}
+    for name, r in rows.items():
+        (lat_r, lat_s), (tr_r, tr_s) = ratio(name, "latency_rounds_ms"), ratio(name, "train_rounds_ms")
+        ratios[name] = {"inference_latency": lat_r, "train_step": tr_r,
+                        "flops": r["flops_per_step"] / rows["tail"]["flops_per_step"]}
+        spreads[name] = {"inference_latency": lat_s, "train_step": tr_s}
+    noisy = sorted({n for n, sp in spreads.items() for v in sp.values() if v > SPREAD_WARN})
     res = {"preset": preset, "device": _device_name(device), "threads": torch.get_num_threads(),
            "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
-           "clip": s.clip, "clip_pretrained": s.clip_pretrained, "models": rows, "ratios": ratios,
+           "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
+           "ratio_spreads": spreads, "noisy": noisy,
            "ratios_vs_tail": {k: ratios["limode_stage2_10"][k] for k in ("inference_latency", "train_step", "flops")},
            "replay_mb_per_task": replay / 2**20}
     if throughput if throughput is not None else preset == "small":
@@ -281,6 +320,15 @@ def format_bench(res: dict) -> str:
         lines.append(f"{name:<18} {r['trainable_params']:>11,} {r['total_params']:>12,} {r['flops_per_step'] / 1e9:>11.4f} "
                      f"{r['latency_ms']:>11.2f} {r['latency_full_window_ms']:>11.2f} {r['train_step_ms']:>9.1f} "
                      f"{q['inference_latency']:>9.2f} {q['train_step']:>10.2f}")
+    lines.append(f"times: median of {res['rounds']} interleaved rounds; ratios: median of the per-round ratios "
+                 f"(spread = (max - min) / median over rounds)")
+    sp = res["ratio_spreads"]["limode_stage2_10"]
+    q = res["ratios"]["limode_stage2_10"]
+    lines.append(f"LiMoDE-10 / TAIL: latency {q['inference_latency']:.2f}x (spread {sp['inference_latency']:.0%}), "
+                 f"training step {q['train_step']:.2f}x (spread {sp['train_step']:.0%})")
+    if res["noisy"]:
+        lines.append(f"WARNING: ratios of {', '.join(res['noisy'])} vary by more than {SPREAD_WARN:.0%} between "
+                     f"rounds: the machine was busy; rerun on a quiet machine or with --threads 1")
     lines.append(f"replay memory (LiMoDE coefficients): {res['replay_mb_per_task']:.2f} MB per task")
     if res.get("data_loader"):
         d = res["data_loader"]

@@ -193,7 +193,8 @@ def cmd_eval(args) -> None:
 def cmd_ablate(args) -> None:
     from limode.ablations import ablate, format_ablations
 
-    out = ablate(Path(args.run_dir), _csv(args.rows) if args.rows else None, args.tasks, args.jobs)
+    out = ablate(Path(args.run_dir), _csv(args.rows) if args.rows else None, args.tasks, args.jobs,
+                 preset=args.preset)
     print(format_ablations(out))
     print(f"wall time {out['wall_s']:.0f} s; written {Path(args.run_dir) / 'ablations.json'}")
 
@@ -205,7 +206,7 @@ def cmd_bench(args) -> None:
     from limode.utils import write_json_atomic
 
     torch.set_num_threads(args.threads or 2)
-    res = run_bench(args.preset, repeats=args.repeats, device=args.device, train_batch=args.train_batch,
+    res = run_bench(args.preset, repeats=args.repeats, rounds=args.rounds, device=args.device, train_batch=args.train_batch,
                     compile=args.compile, throughput=False if args.no_throughput else None, clip=args.clip,
                     progress=lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True))
     print(format_bench(res))
@@ -273,8 +274,10 @@ def main(argv=None) -> int:
     p = sub.add_parser("ablate", help="the paper's stage-2 ablations: LiMoDE re-run with one switch changed per "
                        "row, from a finished run's pre-trained checkpoints and settings")
     p.add_argument("run_dir", help="a `limode run` directory (its results.json and pretrain/ are reused)")
-    p.add_argument("--rows", help="comma-separated rows (default: all): default, dense, no-replay, replay-1, "
-                   "top1, top3, rank16, rank32, random-init, frozen-router")
+    p.add_argument("--rows", help="comma-separated rows (default: the paper's: default, dense, no-replay, top1, "
+                   "top3, rank16, rank32, random-init; also replay-1, frozen-router)")
+    p.add_argument("--preset", choices=sorted(PRESETS),
+                   help="the run's preset, for a run still in progress (default: its results.json)")
     p.add_argument("--tasks", type=int, help="run every row on the first N lifelong tasks only")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes, 1 torch thread each (default 2)")
     p.set_defaults(fn=cmd_ablate)
@@ -285,6 +288,8 @@ def main(argv=None) -> int:
                    help="small: the policy the CPU presets train; paper: CLIP ViT-B/32 at the paper's sizes")
     p.add_argument("--json", help="also write the results to this JSON file")
     p.add_argument("--repeats", type=int, default=50, help="timed inference runs per model (median reported)")
+    p.add_argument("--rounds", type=int, default=5,
+                   help="interleaved rounds: every model is timed once per round (default 5); medians over rounds")
     p.add_argument("--threads", type=int, help="torch threads (default 2)")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     p.add_argument("--train-batch", type=int, help="training-step batch (default 32; paper preset on a CPU: 2)")

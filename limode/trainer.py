@@ -26,6 +26,9 @@ from limode.policy.model import Policy
 from limode.utils import seed_everything, write_json_atomic
 
 
+_BARS = {"disable": None}  # progress bars: on a terminal only (tqdm's None); parallel jobs turn them off
+
+
 def log(msg: str) -> None:
     tqdm.write(msg)
 
@@ -38,7 +41,7 @@ def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True) -> dict:
     for t in tasks:
         bench.check_task(t)
     p = cfg.policy
-    bar = tqdm(total=len(tasks), desc="demos", unit="task")
+    bar = tqdm(total=len(tasks), desc="demos", unit="task", **_BARS)
 
     def done(info):
         bar.update(1)
@@ -76,7 +79,8 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
     rng = np.random.default_rng(seed)
     rdr_w = cfg.dymoes.rdr_weight if backbone == "dymoes" else 0.0
     policy.train()
-    bar = tqdm(total=tc.epochs * steps_per_epoch, desc=f"pretrain {backbone} seed{seed}", unit="step")
+    bar = tqdm(total=tc.epochs * steps_per_epoch, desc=f"pretrain {backbone} seed{seed}", unit="step", **_BARS)
+    steps, t_start = 0, time.time()
     for epoch in range(tc.epochs):
         for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
             nll, info = policy(batch)
@@ -86,9 +90,12 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
             torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
             opt.step()
             sched.step()
+            steps += 1
             bar.update(1)
             bar.set_postfix(nll=f"{info['nll']:.3f}", epoch=epoch + 1)
     bar.close()
+    log(f"[pretrain {backbone} seed {seed}] {steps} steps in {time.time() - t_start:.0f} s, "
+        f"last nll {info['nll']:.3f}" if steps else f"[pretrain {backbone} seed {seed}] no steps")
     ckpt = out_dir / "pretrain" / f"{backbone}-seed{seed}"
     save_checkpoint(policy, ckpt, benchmark=bench.name, tasks=tasks, stage="pretrain", backbone=backbone)
     return ckpt
@@ -134,7 +141,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         evals = sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
         curve = [evaluate(k)]  # epoch 0
         best, snap = curve[0], learner.snapshot()
-        bar = tqdm(range(1, tc.epochs + 1), desc=f"{method} s{seed} task {k + 1}/{K} {task}", unit="ep")
+        bar = tqdm(range(1, tc.epochs + 1), desc=f"{method} s{seed} task {k + 1}/{K} {task}", unit="ep", **_BARS)
         for epoch in bar:
             learner.start_epoch(epoch)
             for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
@@ -200,10 +207,9 @@ def aggregate(per_seed: list[dict], seeds) -> dict:
 
 
 def _job_init():
-    import os
     import warnings
 
-    os.environ["TQDM_DISABLE"] = "1"  # parallel jobs log one line per task instead of progress bars
+    _BARS["disable"] = True  # parallel jobs log one line per task instead of interleaved progress bars
     warnings.filterwarnings("ignore")
     torch.set_num_threads(1)
 

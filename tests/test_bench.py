@@ -18,10 +18,7 @@ def test_bench_small_policy_writes_ratios(tmp_path):
     # the lifelong experts add parameters and FLOPs as they grow
     assert m["limode_stage2_1"]["total_params"] < m["limode_stage2_5"]["total_params"] < m["limode_stage2_10"]["total_params"]
     assert m["limode_stage2_1"]["flops_per_step"] < m["limode_stage2_10"]["flops_per_step"]
-    r = res["ratios_vs_tail"]
-    assert r["inference_latency"] == m["limode_stage2_10"]["latency_ms"] / m["tail"]["latency_ms"]
-    assert r["train_step"] == m["limode_stage2_10"]["train_step_ms"] / m["tail"]["train_step_ms"]
-    assert res["ratios"]["tail"]["inference_latency"] == 1.0
+    assert all(len(r["latency_rounds_ms"]) == res["rounds"] for r in m.values())
     assert 0 < res["replay_mb_per_task"] < 1
     # the frame cache: a control step encodes one frame, the no-cache path all T of them
     assert m["dense"]["flops_per_step"] < m["dense"]["flops_full_window"]
@@ -51,3 +48,19 @@ def test_paper_preset_runs_on_a_tiny_random_clip():
     clip_frame = m["tail"]["flops_full_window"] - m["tail"]["flops_per_step"]
     assert clip_frame > 0
     assert "tiny (random init" in format_bench(res)
+
+
+def test_interleaved_rounds_give_the_ratio_of_the_models_times():
+    """Two stand-in models that sleep 2 ms and 4 ms per control step: the per-round ratio is ~2
+    whatever the round, and the spread is small."""
+    import time
+
+    from limode.bench import measure_interleaved
+
+    def model(ms):
+        return {"control": lambda: time.sleep(ms / 1e3), "train": lambda: time.sleep(ms / 1e3), "sync": lambda: None}
+
+    timed = measure_interleaved({"a": model(2), "b": model(4)}, repeats=10, warmup=1, rounds=3)
+    per = [b / a for a, b in zip(timed["a"]["latency_rounds_ms"], timed["b"]["latency_rounds_ms"])]
+    assert len(per) == 3 and all(1.6 < r < 2.4 for r in per)
+    assert all(3.5 < t < 6 for t in timed["b"]["train_rounds_ms"])

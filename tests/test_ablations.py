@@ -1,0 +1,24 @@
+"""`limode ablate` on a real (smoke) run: rows reuse the run's checkpoints and change one switch."""
+import json
+
+from limode.cli import main
+
+
+def test_ablate_reruns_limode_with_one_switch_per_row(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["run", "--preset", "smoke", "--methods", "limode,tail", "--set", "baseline_backbone=dense",
+                 "--out", str(run)]) == 0
+    capsys.readouterr()
+    assert main(["ablate", str(run), "--rows", "default,dense,top1", "--tasks", "1", "--jobs", "2"]) == 0
+    table = capsys.readouterr().out
+    assert "dense" in table and "top1" in table
+    out = json.loads((run / "ablations.json").read_text())
+    assert out["tasks"] == ["hammer-v3"] and list(out["rows"]) == ["default", "dense", "top1"]
+    assert out["rows"]["top1"]["sets"] == ["experts.top_k=1"] and out["rows"]["dense"]["backbone"] == "dense"
+    # each row's final checkpoint: the dense row's LiMoEAM sits on the dense FFNs, top1 keeps its k
+    dense = json.loads((run / "ablations" / "dense" / "limode" / "seed0" / "config.json").read_text())
+    top1 = json.loads((run / "ablations" / "top1" / "limode" / "seed0" / "config.json").read_text())
+    assert dense["policy"]["moe"] is None and top1["policy"]["moe"] is not None
+    assert top1["adapters"]["top_k"] == 1
+    assert main(["ablate", str(run), "--rows", "nope"]) == 2
+    assert "unknown ablation row" in capsys.readouterr().err
