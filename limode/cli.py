@@ -64,7 +64,7 @@ def cmd_run(args) -> None:
 
     cfg = build_config(args)
     out = Path(args.out or f"runs/{cfg.name}")
-    results = run(cfg, out)
+    results = run(cfg, out, Path(args.pretrained) if args.pretrained else None)
     print(format_table(results))
     print(f"wall time {results['wall_s']:.0f} s; results in {out / 'results.json'}")
 
@@ -228,6 +228,9 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", help="comma-separated seeds")
     p.add_argument("--jobs", type=int, help="parallel processes for the (seed, method) runs, 1 torch thread each "
                    "(default 1; results do not depend on the number of jobs > 1)")
+    p.add_argument("--pretrained", metavar="RUN_DIR",
+                   help="use RUN_DIR/pretrain/<backbone>-seed<s> (made with the same settings) instead of "
+                        "pre-training again; missing ones are pre-trained")
     p.set_defaults(fn=cmd_run)
 
     p = sub.add_parser("demos", help="generate scripted-expert demonstrations (hdf5, one file per task; resumable)")

@@ -97,7 +97,38 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
     log(f"[pretrain {backbone} seed {seed}] {steps} steps in {time.time() - t_start:.0f} s, "
         f"last nll {info['nll']:.3f}" if steps else f"[pretrain {backbone} seed {seed}] no steps")
     ckpt = out_dir / "pretrain" / f"{backbone}-seed{seed}"
-    save_checkpoint(policy, ckpt, benchmark=bench.name, tasks=tasks, stage="pretrain", backbone=backbone)
+    save_checkpoint(policy, ckpt, benchmark=bench.name, tasks=tasks, stage="pretrain", backbone=backbone,
+                    **pretrain_settings(cfg, seed))
+    return ckpt
+
+
+def pretrain_settings(cfg: RunConfig, seed: int) -> dict:
+    """What a pre-trained checkpoint depends on besides its policy config and tasks."""
+    return {"seed": seed, "pretrain": dataclasses.asdict(cfg.pretrain), "demos_per_task": cfg.data.demos_per_task,
+            "action_noise": cfg.data.action_noise, "rdr_weight": cfg.dymoes.rdr_weight}
+
+
+def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: list[str], root: Path) -> Path | None:
+    """root/pretrain/<backbone>-seed<seed> if it holds a checkpoint of these settings, None if absent;
+    a checkpoint of other settings is refused, naming the first setting that differs."""
+    import json
+
+    from limode.checkpoint import read_spec
+
+    ckpt = Path(root) / "pretrain" / f"{backbone}-seed{seed}"
+    if not (ckpt / "config.json").exists() or not (ckpt / "model.safetensors").exists():
+        return None
+    spec = read_spec(ckpt)
+    pcfg = dataclasses.replace(cfg.policy, moe=cfg.dymoes if backbone == "dymoes" else None)
+    want = {"policy": dataclasses.asdict(pcfg), "benchmark": bench.name, "tasks": list(tasks), "backbone": backbone,
+            **pretrain_settings(cfg, seed)}
+    want = json.loads(json.dumps(want))  # tuples as lists, as in the file
+    for key, value in want.items():
+        if key in spec and spec[key] != value:
+            raise ValueError(f"{ckpt / 'config.json'}: {key} is {spec[key]!r}, this run has {value!r}; "
+                             f"not reused (pass another --pretrained, or none to pre-train)")
+        if key not in spec:
+            log(f"note: {ckpt / 'config.json'} records no {key!r}; reused as given")
     return ckpt
 
 
@@ -232,12 +263,14 @@ def _lifelong_job(cfg_dict: dict, method: str, seed: int, ckpt: str, out: str) -
         evaluator.close()
 
 
-def run(cfg: RunConfig, out: Path) -> dict:
+def run(cfg: RunConfig, out: Path, pretrained: Path | None = None) -> dict:
     """The whole experiment. With cfg.jobs > 1 the (seed, backbone) pre-trainings and the
     (seed, method) lifelong runs are independent jobs on a pool of that many processes, each with
     one torch thread and in-process evaluation (a policy of this size is per-op-overhead bound, so
     processes scale where threads do not); the results equal those of a cfg.jobs = 1 run with
-    cfg.threads = 1 and cfg.eval.workers = 1, whatever the number of jobs."""
+    cfg.threads = 1 and cfg.eval.workers = 1, whatever the number of jobs. `pretrained`: a run
+    directory whose pretrain/<backbone>-seed<s> checkpoints of the same settings are used instead
+    of pre-training again."""
     out = Path(out)
     torch.set_num_threads(cfg.threads)
     bench = get_benchmark(cfg.benchmark)
@@ -248,17 +281,27 @@ def run(cfg: RunConfig, out: Path) -> dict:
     life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
     per_method: dict[str, list] = {m: [] for m in cfg.methods}
     backbones = sorted({backbone_of(m, cfg) for m in cfg.methods})
+    reused = {}
+    if pretrained is not None:
+        for s in cfg.seeds:
+            for b in backbones:
+                ck = reusable_pretrain(cfg, bench, b, s, list(base), pretrained)
+                if ck is not None:
+                    reused[(s, b)] = ck
+                    log(f"pre-trained {b} seed {s}: reusing {ck}")
     if cfg.jobs > 1:
         import concurrent.futures as cf
         import multiprocessing as mp
 
         d = cfg.to_dict()
         with cf.ProcessPoolExecutor(cfg.jobs, mp_context=mp.get_context("spawn"), initializer=_job_init) as pool:
-            pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out)) for s in cfg.seeds for b in backbones}
+            pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out)) for s in cfg.seeds for b in backbones
+                   if (s, b) not in reused}
             futs = {}
             for s in cfg.seeds:
                 for m in cfg.methods:
-                    ckpt = pre[(s, backbone_of(m, cfg))].result()
+                    key = (s, backbone_of(m, cfg))
+                    ckpt = str(reused[key]) if key in reused else pre[key].result()
                     futs[(s, m)] = pool.submit(_lifelong_job, d, m, s, ckpt, str(out))
             for s in cfg.seeds:
                 for m in cfg.methods:
@@ -267,7 +310,7 @@ def run(cfg: RunConfig, out: Path) -> dict:
         evaluator = Evaluator.from_config(bench, cfg)
         try:
             for seed in cfg.seeds:
-                ckpts = {b: pretrain(cfg, bench, b, seed, base, out) for b in backbones}
+                ckpts = {b: reused.get((seed, b)) or pretrain(cfg, bench, b, seed, base, out) for b in backbones}
                 for m in cfg.methods:
                     per_method[m].append(lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
         finally:
@@ -289,11 +332,19 @@ def run(cfg: RunConfig, out: Path) -> dict:
 
 
 def format_table(results: dict) -> str:
-    rows = [f"{'method':<10} {'FWT':>7} {'NBT':>7} {'AUC':>7} {'trainable':>10} {'replay/task':>12}"]
+    """Method x FWT / NBT / AUC (mean ± std over seeds when several), the per-seed AUCs, and the
+    largest drop from a task's selected checkpoint to its entry in the row after it (what the
+    learner's end_task did; 0 when it changes nothing)."""
+    rows = [f"{'method':<10} {'FWT':>11} {'NBT':>11} {'AUC':>11} {'trainable':>10} {'replay/task':>12} "
+            f"{'max drop':>8}  per-seed AUC"]
     for m, rec in results["methods"].items():
         mt, sd = rec["metrics"], rec.get("metrics_std")
-        fmt = (lambda k: f"{mt[k]:.3f}") if sd is None else (lambda k: f"{mt[k]:.2f}±{sd[k]:.2f}")
+        fmt = (lambda k: f"{mt[k]:.3f}") if sd is None else (lambda k: f"{mt[k]:.3f}±{sd[k]:.3f}")
         rb = rec["replay_bytes_per_task"]
         replay = f"{np.mean(rb) / 2**20:.2f} MB" if rb else "-"
-        rows.append(f"{m:<10} {fmt('fwt'):>7} {fmt('nbt'):>7} {fmt('auc'):>7} {rec['trainable_params']:>10,} {replay:>12}")
+        drops = [sel - r["success_matrix"][k][k] for r in rec["per_seed"] for k, sel in enumerate(r.get("selected") or [])]
+        drop = f"{max(drops):.2f}" if drops else "-"
+        seeds = " / ".join(f"{r['metrics']['auc']:.3f}" for r in rec["per_seed"])
+        rows.append(f"{m:<10} {fmt('fwt'):>11} {fmt('nbt'):>11} {fmt('auc'):>11} {rec['trainable_params']:>10,} "
+                    f"{replay:>12} {drop:>8}  {seeds}")
     return "\n".join(rows)

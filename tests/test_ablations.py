@@ -22,3 +22,17 @@ def test_ablate_reruns_limode_with_one_switch_per_row(tmp_path, capsys):
     assert top1["adapters"]["top_k"] == 1
     assert main(["ablate", str(run), "--rows", "nope"]) == 2
     assert "unknown ablation row" in capsys.readouterr().err
+
+
+def test_run_reuses_pretrained_checkpoints_of_the_same_settings(tmp_path, capsys):
+    common = ["run", "--preset", "smoke", "--methods", "limode", "--jobs", "1"]
+    assert main(common + ["--out", str(tmp_path / "a")]) == 0
+    assert main(common + ["--pretrained", str(tmp_path / "a"), "--out", str(tmp_path / "b")]) == 0
+    a, b = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("a", "b"))
+    assert a["methods"]["limode"]["success_matrix"] == b["methods"]["limode"]["success_matrix"]
+    assert a["methods"]["limode"]["curves"] == b["methods"]["limode"]["curves"]
+    assert not (tmp_path / "b" / "pretrain").exists()  # nothing pre-trained again
+    capsys.readouterr()
+    assert main(common + ["--pretrained", str(tmp_path / "a"), "--set", "pretrain.lr=0.5",
+                          "--out", str(tmp_path / "c")]) == 2
+    assert "not reused" in capsys.readouterr().err

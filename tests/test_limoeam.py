@@ -144,3 +144,27 @@ def test_fused_inference_path_matches_training_path_and_follows_weight_updates()
         C = b.coefficients(x)
         ref = b.base(x) + sum(C[:, j:j + 1] * (x @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(4))
         torch.testing.assert_close(b(x), ref, rtol=1e-4, atol=1e-5)
+
+
+def test_inference_after_a_fused_optimiser_step_uses_the_new_weights():
+    """AdamW(fused=True) changes weights without bumping their version counters: after a training
+    step (module in train mode), eval-mode inference must not serve the old fused weights."""
+    b = bank(top_k=2)
+    for _ in range(3):
+        b.add_expert()
+    randomize(b)
+    x = torch.randn(9, 16)
+    b.eval()
+    with torch.no_grad():
+        before = b(x)  # builds the fused cache
+    opt = torch.optim.AdamW([p for p in b.parameters() if p.requires_grad], lr=0.5, fused=True)
+    b.train()
+    b(x).pow(2).sum().backward()
+    opt.step()
+    b.eval()
+    C = b.coefficients(x)
+    ref = b.base(x) + sum(C[:, j:j + 1] * (x @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(3))
+    with torch.no_grad():
+        after = b(x)
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, ref.detach(), rtol=1e-4, atol=1e-5)

@@ -61,7 +61,14 @@ class ExpertBank(nn.Module):
         s = slice(j * self.rank, (j + 1) * self.rank)
         return self.A_old[:, s], self.B_old[s]
 
+    def train(self, mode: bool = True):
+        # the fused inference weights are rebuilt after any training: a fused optimiser step
+        # (AdamW(fused=True)) updates the weights in place without bumping their version counters
+        self._cache = None
+        return super().train(mode)
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        self._cache = None
         # the frozen buffers grow with the number of experts: take their saved shapes
         for name in ("A_old", "B_old"):
             if prefix + name in state_dict:
