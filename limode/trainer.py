@@ -163,8 +163,13 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     keys = list(policy.obs_shapes)
     caps = episode_caps(cfg, demo_list)
 
+    spent = {"train_s": 0.0, "eval_s": 0.0}
+
     def evaluate(j: int) -> float:
-        return evaluator.evaluate(learner.policy_for_task(j), tasks[j], lang[j], caps[j])
+        t = time.time()
+        sr = evaluator.evaluate(learner.policy_for_task(j), tasks[j], lang[j], caps[j])
+        spent["eval_s"] += time.time() - t
+        return sr
 
     for k, task in enumerate(tasks):
         data = learner.training_data(k, demo_list, lang, cfg.policy.history, keys)
@@ -175,8 +180,10 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         bar = tqdm(range(1, tc.epochs + 1), desc=f"{method} s{seed} task {k + 1}/{K} {task}", unit="ep", **_BARS)
         for epoch in bar:
             learner.start_epoch(epoch)
+            t = time.time()
             for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
                 info = learner.observe(batch)
+            spent["train_s"] += time.time() - t
             if epoch in evals:
                 sr = evaluate(k)
                 curve.append(sr)
@@ -207,6 +214,8 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "total_params": learner.total_params(),
         "replay_bytes_per_task": learner.replay_bytes_per_task(),
         "wall_s": round(time.time() - t0, 1),
+        "train_s": round(spent["train_s"], 1),  # optimisation steps
+        "eval_s": round(spent["eval_s"], 1),  # rollouts (curves and rows)
     }
 
 
@@ -231,8 +240,8 @@ def aggregate(per_seed: list[dict], seeds) -> dict:
         rec["selected"] = np.mean([r["selected"] for r in per_seed], axis=0).tolist()
         rec["metrics"] = {m: float(np.mean([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
         rec["metrics_std"] = {m: float(np.std([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
-    rec["per_seed"] = [dict(seed=s, **{k: r[k] for k in ("success_matrix", "curves", "selected", "router_drift",
-                                                   "metrics", "wall_s")})
+    rec["per_seed"] = [dict(seed=s, **{k: r.get(k) for k in ("success_matrix", "curves", "selected", "router_drift",
+                                                       "metrics", "wall_s", "train_s", "eval_s")})
                        for s, r in zip(seeds, per_seed)]
     return rec
 
