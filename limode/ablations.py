@@ -43,7 +43,7 @@ ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
     "frozen-router": ("dymoes", ("experts.frozen_router=true",)),
 }
 # the rows of the paper's Tab. 4a / 5 that our switches reach (the default of `limode ablate`)
-PAPER_ROWS = ("default", "dense", "no-replay", "top1", "top3", "rank16", "rank32", "random-init")
+PAPER_ROWS = ("default", "dense", "no-replay", "top1", "rank32", "random-init", "top3", "rank16")
 
 
 def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, progress=print,
@@ -89,23 +89,29 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
             work.append((row, s, c.to_dict(), str(ckpt)))
     t0 = time.time()
     records: dict[str, list] = {r: [] for r in rows}
+    out = {"run": str(run_dir), "tasks": list(cfg.lifelong_tasks), "seeds": list(cfg.seeds), "rows": {}, "wall_s": 0.0}
+
+    def summarise(row):
+        rec = res["methods"]["limode"] if row == "default" and reuse else aggregate(records[row], cfg.seeds)
+        return {"sets": list(ROWS[row][1]), "backbone": ROWS[row][0], "metrics": rec["metrics"],
+                "metrics_std": rec.get("metrics_std"),
+                "per_seed": [{"seed": p["seed"], "metrics": p["metrics"]} for p in rec["per_seed"]]}
+
+    def save():  # after every finished row: an interrupted ablation keeps its finished rows
+        out["rows"] = {r: summarise(r) for r in rows if (r == "default" and reuse) or len(records[r]) == len(cfg.seeds)}
+        out["pending"] = [r for r in rows if r not in out["rows"]]
+        out["wall_s"] = round(time.time() - t0, 1)
+        write_json_atomic(run_dir / "ablations.json", out)
+
     with cf.ProcessPoolExecutor(max(1, jobs), mp_context=mp.get_context("spawn"), initializer=_job_init) as pool:
         futs = [(row, s, pool.submit(_lifelong_job, d, "limode", s, ck, str(run_dir / "ablations" / row)))
                 for row, s, d, ck in work]
         for row, s, f in futs:
             records[row].append(f.result())
             progress(f"ablation {row} seed {s}: {records[row][-1]['metrics']}")
-    out = {"run": str(run_dir), "tasks": list(cfg.lifelong_tasks), "seeds": list(cfg.seeds),
-           "rows": {}, "wall_s": round(time.time() - t0, 1)}
-    for row in rows:
-        if row == "default" and reuse:
-            rec = res["methods"]["limode"]
-        else:
-            rec = aggregate(records[row], cfg.seeds)
-        out["rows"][row] = {"sets": list(ROWS[row][1]), "backbone": ROWS[row][0], "metrics": rec["metrics"],
-                            "metrics_std": rec.get("metrics_std"), "per_seed": [
-                                {"seed": p["seed"], "metrics": p["metrics"]} for p in rec["per_seed"]]}
-    write_json_atomic(run_dir / "ablations.json", out)
+            if len(records[row]) == len(cfg.seeds):
+                save()
+    save()
     return out
 
 
