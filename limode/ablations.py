@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 
 from limode.config import RunConfig, apply_set
-from limode.trainer import _job_init, _lifelong_job, aggregate
+from limode.trainer import _job_init, _lifelong_job, aggregate, reusable_pretrain
 from limode.utils import write_json_atomic
 
 # row -> (pre-trained backbone, --set assignments)
@@ -62,7 +62,7 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
     else:
         raise FileNotFoundError(f"{res_path} not found: run `limode run` first (its checkpoints are reused), "
                                 f"or name the run's preset with --preset")
-    rows = list(rows or PAPER_ROWS)
+    rows = list(dict.fromkeys(rows or PAPER_ROWS))
     bad = [r for r in rows if r not in ROWS]
     if bad:
         raise ValueError(f"unknown ablation row(s) {bad}; available: {', '.join(ROWS)}")
@@ -70,6 +70,10 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
         if not 1 <= tasks <= len(cfg.lifelong_tasks):
             raise ValueError(f"--tasks must be in [1, {len(cfg.lifelong_tasks)}], got {tasks}")
         cfg.lifelong_tasks = cfg.lifelong_tasks[:tasks]
+    from limode.benchmarks import get_benchmark
+
+    bench = get_benchmark(cfg.benchmark)
+    base_tasks = None  # each checkpoint's own record of its base tasks (a subset of the preset's)
     reuse = tasks in (None, len(res["config"]["lifelong_tasks"])) and "limode" in res["methods"]
     if reuse and "selected" not in res["methods"]["limode"]:
         reuse = False  # a run from before `selected` was recorded: recompute its row too
@@ -82,10 +86,10 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
         for a in sets:
             apply_set(c, a)
         for s in cfg.seeds:
-            ckpt = run_dir / "pretrain" / f"{backbone}-seed{s}"
-            if not (ckpt / "config.json").exists():
-                raise FileNotFoundError(f"{ckpt} not found: row {row!r} needs the run's {backbone} backbone "
-                                        f"for seed {s} (add a method that uses it to the run)")
+            ckpt = reusable_pretrain(cfg, bench, backbone, s, base_tasks, run_dir)
+            if ckpt is None:
+                raise FileNotFoundError(f"{run_dir / 'pretrain' / f'{backbone}-seed{s}'} not found: row {row!r} needs "
+                                        f"the run's {backbone} backbone for seed {s} (add a method that uses it)")
             work.append((row, s, c.to_dict(), str(ckpt)))
     t0 = time.time()
     records: dict[str, list] = {r: [] for r in rows}

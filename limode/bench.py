@@ -149,7 +149,6 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
         encode, act = torch.compile(encode), torch.compile(act)
 
     def control_step():  # one new frame through the encoders, the window through the transformer
-        pol.eval()
         with torch.no_grad(), autocast():
             new = encode(frame, lang1)
             return act(torch.cat([window[:, 1:], new.unsqueeze(1)], dim=1))
@@ -168,7 +167,6 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
     opt = torch.optim.AdamW(params, lr=1e-4)
 
     def train_step():
-        pol.train()
         with autocast():
             loss, _ = pol(batch)
         opt.zero_grad(set_to_none=True)
@@ -178,7 +176,7 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
     static = {"trainable_params": sum(p.numel() for p in params), "total_params": sum(p.numel() for p in pol.parameters()),
               "flops_per_step": int(fc.get_total_flops()), "flops_full_window": int(fc_full.get_total_flops()),
               "latency_full_window_ms": 1e3 * full}
-    return static, {"control": control_step, "train": train_step, "sync": sync}
+    return static, {"control": control_step, "train": train_step, "sync": sync, "module": pol}
 
 
 def _spread(xs) -> float:
@@ -198,7 +196,11 @@ def measure_interleaved(timers: dict[str, dict], repeats: int, warmup: int, roun
     for r in range(rounds):
         for n in names[r % len(names):] + names[: r % len(names)]:
             t = timers[n]
+            if "module" in t:  # mode switches outside the timed calls (eval() also walks every submodule)
+                t["module"].eval()
             lat[n].append(_median_time(t["control"], per_round, warmup if r == 0 else 1, t["sync"]))
+            if "module" in t:
+                t["module"].train()
             train[n].append(_median_time(t["train"], per_round_train, 1, t["sync"]))
     return {n: {"latency_rounds_ms": [1e3 * x for x in lat[n]], "train_rounds_ms": [1e3 * x for x in train[n]]}
             for n in names}

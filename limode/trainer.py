@@ -104,13 +104,18 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
 
 def pretrain_settings(cfg: RunConfig, seed: int) -> dict:
     """What a pre-trained checkpoint depends on besides its policy config and tasks."""
+    from limode.data.demos import resolve_noise
+
     return {"seed": seed, "pretrain": dataclasses.asdict(cfg.pretrain), "demos_per_task": cfg.data.demos_per_task,
-            "action_noise": cfg.data.action_noise, "rdr_weight": cfg.dymoes.rdr_weight}
+            "action_noise": resolve_noise(get_benchmark(cfg.benchmark), cfg.data.action_noise),
+            "extra_steps": cfg.data.extra_steps, "rdr_weight": cfg.dymoes.rdr_weight}
 
 
-def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: list[str], root: Path) -> Path | None:
+def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: list[str] | None,
+                      root: Path) -> Path | None:
     """root/pretrain/<backbone>-seed<seed> if it holds a checkpoint of these settings, None if absent;
-    a checkpoint of other settings is refused, naming the first setting that differs."""
+    a checkpoint of other settings is refused, naming the first setting that differs. tasks: the
+    base tasks with demonstrations (None: any subset of cfg.base_tasks)."""
     import json
 
     from limode.checkpoint import read_spec
@@ -120,15 +125,18 @@ def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: li
         return None
     spec = read_spec(ckpt)
     pcfg = dataclasses.replace(cfg.policy, moe=cfg.dymoes if backbone == "dymoes" else None)
+    if tasks is None:
+        tasks = [t for t in cfg.base_tasks if t in set(spec.get("tasks") or ())]
     want = {"policy": dataclasses.asdict(pcfg), "benchmark": bench.name, "tasks": list(tasks), "backbone": backbone,
             **pretrain_settings(cfg, seed)}
     want = json.loads(json.dumps(want))  # tuples as lists, as in the file
     for key, value in want.items():
-        if key in spec and spec[key] != value:
+        if key not in spec:
+            raise ValueError(f"{ckpt / 'config.json'} records no {key!r}, so it cannot be checked against this "
+                             f"run; not reused (pre-train again: drop --pretrained)")
+        if spec[key] != value:
             raise ValueError(f"{ckpt / 'config.json'}: {key} is {spec[key]!r}, this run has {value!r}; "
                              f"not reused (pass another --pretrained, or none to pre-train)")
-        if key not in spec:
-            log(f"note: {ckpt / 'config.json'} records no {key!r}; reused as given")
     return ckpt
 
 
@@ -254,10 +262,10 @@ def _job_init():
     torch.set_num_threads(1)
 
 
-def _pretrain_job(cfg_dict: dict, backbone: str, seed: int, out: str) -> str:
+def _pretrain_job(cfg_dict: dict, backbone: str, seed: int, out: str, tasks: list[str]) -> str:
     cfg = RunConfig.from_dict(cfg_dict)
     bench = get_benchmark(cfg.benchmark)
-    base = prepare_demos(cfg, bench, cfg.base_tasks, strict=False)  # cached by the parent: a read
+    base = prepare_demos(cfg, bench, tasks)  # the base tasks the parent found demos for: a read
     return str(pretrain(cfg, bench, backbone, seed, base, Path(out)))
 
 
@@ -304,17 +312,27 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None) -> dict:
 
         d = cfg.to_dict()
         with cf.ProcessPoolExecutor(cfg.jobs, mp_context=mp.get_context("spawn"), initializer=_job_init) as pool:
-            pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out)) for s in cfg.seeds for b in backbones
-                   if (s, b) not in reused}
+            def fail(e):  # a failed job: drop the queued ones instead of running them for nothing
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise e
+
+            pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out), list(base)) for s in cfg.seeds
+                   for b in backbones if (s, b) not in reused}
             futs = {}
             for s in cfg.seeds:
                 for m in cfg.methods:
                     key = (s, backbone_of(m, cfg))
-                    ckpt = str(reused[key]) if key in reused else pre[key].result()
+                    try:
+                        ckpt = str(reused[key]) if key in reused else pre[key].result()
+                    except Exception as e:
+                        fail(e)
                     futs[(s, m)] = pool.submit(_lifelong_job, d, m, s, ckpt, str(out))
             for s in cfg.seeds:
                 for m in cfg.methods:
-                    per_method[m].append(futs[(s, m)].result())
+                    try:
+                        per_method[m].append(futs[(s, m)].result())
+                    except Exception as e:
+                        fail(e)
     else:
         evaluator = Evaluator.from_config(bench, cfg)
         try:

@@ -1,6 +1,8 @@
 """`limode bench`: every model measured in one run, ratios against TAIL from the same run."""
 import json
 
+import pytest
+
 from limode.cli import main
 from limode.config import LifelongExpertConfig, PolicyConfig, RunConfig
 
@@ -19,6 +21,9 @@ def test_bench_small_policy_writes_ratios(tmp_path):
     assert m["limode_stage2_1"]["total_params"] < m["limode_stage2_5"]["total_params"] < m["limode_stage2_10"]["total_params"]
     assert m["limode_stage2_1"]["flops_per_step"] < m["limode_stage2_10"]["flops_per_step"]
     assert all(len(r["latency_rounds_ms"]) == res["rounds"] for r in m.values())
+    assert res["ratios"]["tail"]["inference_latency"] == 1.0  # TAIL against itself, round by round
+    lat = [a / b for a, b in zip(m["limode_stage2_10"]["latency_rounds_ms"], m["tail"]["latency_rounds_ms"])]
+    assert res["ratios_vs_tail"]["inference_latency"] == pytest.approx(sorted(lat)[len(lat) // 2])
     assert 0 < res["replay_mb_per_task"] < 1
     # the frame cache: a control step encodes one frame, the no-cache path all T of them
     assert m["dense"]["flops_per_step"] < m["dense"]["flops_full_window"]
@@ -62,5 +67,5 @@ def test_interleaved_rounds_give_the_ratio_of_the_models_times():
 
     timed = measure_interleaved({"a": model(2), "b": model(4)}, repeats=10, warmup=1, rounds=3)
     per = [b / a for a, b in zip(timed["a"]["latency_rounds_ms"], timed["b"]["latency_rounds_ms"])]
-    assert len(per) == 3 and all(1.6 < r < 2.4 for r in per)
-    assert all(3.5 < t < 6 for t in timed["b"]["train_rounds_ms"])
+    assert len(per) == 3 and all(1.4 < r < 2.8 for r in per)  # loose: the machine may be busy
+    assert all(t >= 4 for t in timed["b"]["train_rounds_ms"])

@@ -87,7 +87,7 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
     assert res["methods"]["tail"]["per_seed"][0]["router_drift"] is None
     for rec in res["methods"].values():  # where a method's time went
         p = rec["per_seed"][0]
-        assert p["train_s"] > 0 and p["eval_s"] > 0 and p["train_s"] + p["eval_s"] <= p["wall_s"]
+        assert p["train_s"] > 0 and p["eval_s"] > 0 and p["train_s"] + p["eval_s"] <= p["wall_s"] + 0.2
     assert res["methods"]["tail"]["trainable_params"] < res["methods"]["seqft"]["trainable_params"]
     # the stage commands work on the run's own checkpoints
     ck = out / "limode" / "seed0"

@@ -102,10 +102,13 @@ def _limode_two_tasks(replay_epochs, perturb=False, epochs=3):
             assert ("l_rs" in info) == (k == 1 and epoch <= replay_epochs)  # L_RS only in the replay epochs
         learner.policy.eval()
         batch = data.batch(np.arange(len(data)))
+        state = {n: t.clone() for n, t in learner.policy.state_dict().items()}
         with torch.no_grad():
             before = learner.policy.distribution(batch["obs"], batch["lang"])
             learner.end_task(k, data)
             after = learner.policy.distribution(batch["obs"], batch["lang"])
+        for n, t in learner.policy.state_dict().items():
+            assert torch.equal(t, state[n]), f"end_task changed {n}"
         outs.append((before, after))
     return learner, learner.router_drift(), outs
 
@@ -121,6 +124,10 @@ def test_limode_end_task_stores_memory_without_changing_the_policy():
     assert drift["coef_dist"][1] < 1e-2 and drift["own_in_topk"][1] == 1.0  # task 2 just recorded (fp16 memory)
 
 
+def test_replay_epochs_count_from_each_tasks_first_epoch():
+    _limode_two_tasks(replay_epochs=1, epochs=3)  # asserts L_RS in epoch 1 of task 2 only
+
+
 def test_coefficient_replay_keeps_old_tasks_routing_while_the_next_task_trains():
     _, with_replay, _ = _limode_two_tasks(replay_epochs=10, perturb=True, epochs=10)
     _, without, _ = _limode_two_tasks(replay_epochs=0, perturb=True, epochs=10)
@@ -129,25 +136,32 @@ def test_coefficient_replay_keeps_old_tasks_routing_while_the_next_task_trains()
 
 
 def test_task_query_init_reads_the_old_models_router_inputs():
-    """q_n is set from the inputs the model had before task n's query existed, so the new expert
-    takes part in the top-k on its task from the first step."""
+    """q_n is set from the inputs the model had before task n's query existed: it points along
+    their mean, and on a token of median projection its logit tops the 90th percentile of the
+    old experts' best logits, so the new expert is in the top-2 on most of its task's tokens."""
     learner, c = make("limode")
-    ds = [demos(i) for i in range(2)]
-    lang = np.eye(3, dtype=np.float32)[:2]
-    data0 = learner.training_data(0, ds, lang, 3, list(SHAPES))
-    learner.start_task(0, data0)
-    for batch in data0.epoch(8, np.random.default_rng(0)):
-        learner.observe(batch)
-    learner.end_task(0, data0)
-    data1 = learner.training_data(1, ds, lang, 3, list(SHAPES))
-    learner.task = 1
-    expected = learner.router_inputs(data1)
-    learner.start_task(1, data1)
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    for k in range(2):
+        data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+        learner.start_task(k, data)
+        for batch in data.epoch(8, np.random.default_rng(k)):
+            learner.observe(batch)
+        learner.end_task(k, data)
+    data2 = learner.training_data(2, ds, lang, 3, list(SHAPES))
+    learner.task = 2
+    expected = learner.router_inputs(data2)
+    learner.start_task(2, data2)
     for b, x in zip(learner.banks, expected):
-        assert b.n_experts == 2
-        assert (b.coefficients(x)[:, 1] > 0).all()  # with 2 experts and top-2, both are mixed
+        assert b.n_experts == 3
         mu = x.mean(0) / x.mean(0).norm()
-        torch.testing.assert_close(b.router[:, 1] / b.router[:, 1].norm(), mu, rtol=1e-4, atol=1e-5)
+        q = b.router[:, 2].detach()
+        torch.testing.assert_close(q / q.norm(), mu, rtol=1e-4, atol=1e-5)
+        best_old = (x @ b.router[:, :2].detach()).max(-1).values
+        target = torch.quantile(best_old, 0.9).clamp(min=0)
+        pos = x @ mu > 1e-6  # tokens on the mean's side; the median one's new logit tops the target
+        assert (x[pos] @ q).median() >= target - 1e-5
+        assert (b.coefficients(x)[:, 2] > 0).float().mean() >= 0.5
 
 
 def test_observation_of_the_wrong_size_is_refused():

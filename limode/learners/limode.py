@@ -40,7 +40,7 @@ class LiMoDE(Learner):
         self.epoch = 0
 
     def start_task(self, k, data=None):
-        self.task = k
+        self.task, self.epoch = k, 0
         init = data is not None and self.cfg.experts.query_init == "task" and self.banks[0].n_experts > 0
         # the new task's router inputs under the model learned so far, before its query exists
         inputs = self.router_inputs(data) if init else None
@@ -78,6 +78,8 @@ class LiMoDE(Learner):
         seen: dict[int, torch.Tensor] = {}  # keyed by layer: forward order need not be module order
 
         def keep(mod, args):
+            if id(mod) in seen:
+                raise RuntimeError("a LiMoEAM layer ran twice in one forward: its router inputs are ambiguous")
             seen[id(mod)] = args[0].reshape(-1, args[0].shape[-1])
 
         hooks = [b.register_forward_pre_hook(keep) for b in self.banks]

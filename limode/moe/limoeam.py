@@ -64,7 +64,8 @@ class ExpertBank(nn.Module):
     def train(self, mode: bool = True):
         # the fused inference weights are rebuilt after any training: a fused optimiser step
         # (AdamW(fused=True)) updates the weights in place without bumping their version counters
-        self._cache = None
+        if mode:
+            self._cache = None
         return super().train(mode)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
