@@ -273,7 +273,8 @@ def _lifelong_job(cfg_dict: dict, method: str, seed: int, ckpt: str, out: str) -
     cfg = RunConfig.from_dict(cfg_dict)
     bench = get_benchmark(cfg.benchmark)
     life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
-    evaluator = Evaluator(bench, cfg.eval.episodes, cfg.eval.max_steps, 1, cfg.policy.obs_mode, cfg.policy.image_size)
+    cfg.eval.workers = 1  # in-process rollouts: the job is itself one of the parallel processes
+    evaluator = Evaluator.from_config(bench, cfg)
     try:
         return lifelong(cfg, bench, method, seed, Path(ckpt), life, evaluator, Path(out))
     finally:
