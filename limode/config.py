@@ -367,13 +367,14 @@ def quick() -> RunConfig:
 
 @preset
 def evidence() -> RunConfig:
-    """A Meta-World run that can order the methods (3 seeds, 20 episodes, ~1 h on 2 CPU cores):
+    """A Meta-World run that can order the methods (3 seeds, 20 episodes, ~1.5 h on 2 CPU cores):
     pre-training on the 40 MT50 tasks outside CW10, then the first 5 CW10 tasks in order; the
     paper's comparison: the baselines (SeqFT, ER, TAIL) and the multitask upper bound on the
     dense TAIL-style backbone, LiMoDE on its DyMoES backbone. Every seed re-runs pre-training.
     All methods share data (30 demos per task, DART noise 0.1), optimiser (AdamW 1e-3), budget
-    (8 epochs of 75 batches = 600 steps per task, evaluated every 4 epochs) and evaluation
-    (20 held-out layouts, cap 1.5x the mean demo length). Runs as 2 parallel jobs."""
+    (16 epochs of 75 batches = 1,200 steps per task, evaluated every 4 epochs; at 600 steps
+    stick-pull stayed below 0.8 for every method) and evaluation (20 held-out layouts, cap 1.5x
+    the mean demo length). Runs as 2 parallel jobs."""
     from limode.benchmarks.metaworld import BASE_TASKS, CW10
 
     return RunConfig(
@@ -386,9 +387,9 @@ def evidence() -> RunConfig:
                             gmm_min_std=SCRIPTED_MIN_STD),
         data=DataConfig(demos_per_task=30),
         pretrain=TrainConfig(epochs=10, lr=1e-3, eval_every=0, max_steps_per_epoch=500),
-        lifelong=TrainConfig(epochs=8, lr=1e-3, eval_every=4, max_steps_per_epoch=75),
+        lifelong=TrainConfig(epochs=16, lr=1e-3, eval_every=4, max_steps_per_epoch=75),
         eval=EvalConfig(episodes=20, max_steps=500, max_steps_factor=1.5, workers=1),
-        experts=LifelongExpertConfig(replay_epochs=10),
+        experts=LifelongExpertConfig(replay_epochs=16),  # L_RS in every epoch: the paper's 100 % (Tab. 5)
         er_memories_per_task=1000,
         baseline_backbone="dense",
         threads=1,

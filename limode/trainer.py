@@ -201,8 +201,11 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         bar.close()
         learner.restore(snap)
         learner.end_task(k, data)
+        # rollouts are deterministic: when end_task left the restored weights as they were, task
+        # k's entry is the success just measured on them (the other entries are re-measured)
+        same = _same_weights(learner.policy.state_dict(), snap)
         for j in range(k + 1):
-            S[k][j] = evaluate(j)
+            S[k][j] = best if (j == k and same) else evaluate(j)
         curves.append(curve)
         selected.append(best)  # the restored checkpoint's success, before end_task
         drift.append(learner.router_drift())
@@ -225,6 +228,10 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "train_s": round(spent["train_s"], 1),  # optimisation steps
         "eval_s": round(spent["eval_s"], 1),  # rollouts (curves and rows)
     }
+
+
+def _same_weights(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[n], b[n]) for n in a)
 
 
 # ------------------------------------------------------------------------------ everything

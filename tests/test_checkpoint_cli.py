@@ -75,8 +75,9 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
         assert len(S) == 2 and S[0][1] is None and S[1][0] is not None
         assert len(rec["curves"]) == 2 and len(rec["curves"][0]) == 3  # epoch 0, 1, 2
         assert rec["metrics"] == lifelong_metrics(S, rec["curves"])
-        # the selected checkpoint's success is what the row after the task shows: end_task
-        # (memories, LiMoDE's coefficient record) does not change the policy, and rollouts are seeded
+        # the diagonal is the selected checkpoint's success: end_task (memories, LiMoDE's
+        # coefficient record) leaves the weights as they are (tests/test_learners.py checks it
+        # tensor by tensor), so S[k][k] is not measured twice (rollouts are seeded)
         assert rec["selected"] == [max(c) for c in rec["curves"]]
         assert [S[k][k] for k in range(2)] == rec["selected"]
         assert (out / f"heatmap_{name}.png").read_bytes()[:4] == b"\x89PNG"
@@ -116,3 +117,41 @@ def test_parallel_jobs_give_the_results_of_a_one_thread_run(tmp_path):
         for k in a:
             torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"{m}: {k} differs")
     assert (tmp_path / "par" / "pretrain" / "dense-seed0").is_dir()
+
+
+def test_a_learner_whose_end_task_changes_the_weights_gets_its_diagonal_re_measured(tmp_path):
+    """The diagonal S[k][k] reuses the selected checkpoint's success only when end_task left the
+    weights as they were; otherwise it is measured again, on the changed policy."""
+    from limode.benchmarks import get_benchmark
+    from limode.eval.rollout import Evaluator
+    from limode.learners import register
+    from limode.learners.seqft import SeqFT
+    from limode.trainer import lifelong, make_policy, prepare_demos
+
+    calls = []
+
+    class Counting(Evaluator):
+        def evaluate(self, policy, task, lang, max_steps=None):
+            calls.append(task)
+            return super().evaluate(policy, task, lang, max_steps)
+
+    @register("test-perturbing")
+    class Perturbing(SeqFT):
+        def end_task(self, k, data):
+            with torch.no_grad():
+                self.policy.head.logit.bias.add_(1.0)
+
+    cfg = get_preset("smoke")
+    cfg.eval.workers, cfg.eval.max_steps, cfg.lifelong.epochs = 1, 10, 1
+    bench = get_benchmark(cfg.benchmark)
+    ck = tmp_path / "ck"
+    save_checkpoint(make_policy(cfg, bench, "dense"), ck)  # an untrained backbone is enough here
+    life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+    ev = Counting.from_config(bench, cfg)
+    n_curve = 2 * len(life)  # epochs 0 and 1 of each task
+    for method, diagonal_evals in (("seqft", 0), ("test-perturbing", len(life))):
+        calls.clear()
+        rec = lifelong(cfg, bench, method, 0, ck, life, ev)
+        off_diagonal = sum(range(len(life)))  # S[k][j], j < k
+        assert len(calls) == n_curve + off_diagonal + diagonal_evals
+    ev.close()

@@ -168,3 +168,39 @@ def test_inference_after_a_fused_optimiser_step_uses_the_new_weights():
         after = b(x)
     assert not torch.allclose(after, before)
     torch.testing.assert_close(after, ref.detach(), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("n,top_k,frozen_router", [(2, 2, False), (4, 2, False), (4, 1, False), (5, 3, True)])
+def test_training_path_equals_the_per_expert_formula_in_value_and_gradient(n, top_k, frozen_router):
+    """The training forward (frozen weights fused and cached, trainable ones apart) must give the
+    same output and the same gradients as sum_j C_j(x) B_j A_j x computed expert by expert, also
+    after an in-place change of a frozen weight and after the next add_expert."""
+    b = bank(top_k=top_k, frozen_router=frozen_router)
+    for _ in range(n):
+        b.add_expert()
+    randomize(b)
+    x = torch.randn(3, 7, 16, requires_grad=True)
+
+    def reference():
+        xf = x.reshape(-1, 16)
+        C = b.coefficients(xf)
+        y = b.base(xf) + sum(C[:, j:j + 1] * (xf @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(b.n_experts))
+        return y.reshape(3, 7, 8)
+
+    trained = [p for p in (x, b.A_new, b.B_new, b.router) if p.requires_grad]
+    for step in range(3):
+        b.train()
+        out, ref = b(x), reference()
+        torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+        w = torch.randn_like(out)
+        g_out = torch.autograd.grad((out * w).sum(), trained)
+        g_ref = torch.autograd.grad((ref * w).sum(), trained)
+        for a, c in zip(g_out, g_ref):
+            torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-5)
+        with torch.no_grad():
+            if step == 0:
+                b.A_old.mul_(-0.5)  # an in-place edit of a frozen expert: the cache must follow
+            else:
+                b.add_expert()
+                randomize(b)
+        trained = [p for p in (x, b.A_new, b.B_new, b.router) if p.requires_grad]

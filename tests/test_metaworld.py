@@ -90,3 +90,29 @@ def test_image_observations_are_upright_uint8(bench):
     assert img.std() > 5  # a real rendering, not a blank frame
     # upright (the raw corner camera renders upside down): light backdrop on top, dark table below
     assert img[:6].mean() > img[-6:].mean() + 10
+
+
+def test_rollouts_of_one_policy_and_seeds_are_identical(bench):
+    """The trainer reuses the selected checkpoint's success as S[k][k] instead of measuring it
+    again: that rests on a rollout being a function of the weights and the seeds alone. Checked on
+    the trajectories (every env's final raw state), not only the success flags."""
+    import torch
+
+    from limode.config import PolicyConfig
+    from limode.eval import rollout
+    from limode.policy import Policy
+
+    torch.manual_seed(0)
+    pol = Policy(PolicyConfig(embed_dim=16, n_layers=1, n_heads=2, history=3), bench.obs_shapes("state"), 4, 8)
+    with torch.no_grad():
+        pol.head.mean.bias.normal_(0, 1.0)  # an untrained head barely moves the arm: make it move
+    lang = np.ones(8, np.float32)
+    seeds = [bench.eval_seed("push-v3", i) for i in range(3)]
+    finals = []
+    for _ in range(2):
+        rollout.run_episodes(pol, "metaworld", "push-v3", seeds, lang, 30)
+        envs = rollout._ENVS[("metaworld", "push-v3", "state", 64)]
+        finals.append(np.stack([e.raw for e in envs[:3]]))
+    start = np.stack([bench.make_env("push-v3").reset(s)["proprio"][:3] for s in seeds])
+    assert np.linalg.norm(finals[0][:, :3] - start, axis=1).min() > 0.05  # the policy moved every hand
+    np.testing.assert_array_equal(finals[0], finals[1])

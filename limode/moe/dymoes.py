@@ -36,15 +36,16 @@ from limode.config import DyMoESConfig
 
 
 def lowrank_mix(x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, weights: torch.Tensor,
-                slice_index: torch.Tensor) -> torch.Tensor:
-    """sum_i weights_i * B_i A_i x for experts stored as concatenated rank slices.
+                slice_index: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """sum_i weights_i * B_i A_i x for experts stored as concatenated rank slices (+ `add`).
 
     x: (N, C_in); A: (C_in, R) with R = sum of ranks; B: (R, C_out);
-    weights: (N, E) per-expert coefficients; slice_index: (R,) long, expert id of each rank column.
+    weights: (N, E) per-expert coefficients; slice_index: (R,) long, expert id of each rank column;
+    add: (N, C_out) or None, added in the last matmul (one op fewer than a separate add).
     """
     z = x @ A  # (N, R)
     z = z * weights.index_select(-1, slice_index)  # (N, R): each rank column scaled by its expert's weight
-    return z @ B  # (N, C_out)
+    return z @ B if add is None else torch.addmm(add, z, B)  # (N, C_out)
 
 
 class FFN(nn.Module):
@@ -134,7 +135,7 @@ class DyMoES(nn.Module):
         else:  # "Shared MoE": one combination per sequence, from the mean token
             w = self.route(x.mean(1), dyn.mean(1))  # (B, E)
             w = w.repeat_interleave(L, dim=0)  # (N, E)
-        out = self.base.fc2(F.gelu(self.base.fc1(xf))) + lowrank_mix(xf, self.A, self.B, w, self.slice_index)
+        out = lowrank_mix(xf, self.A, self.B, w, self.slice_index, add=self.base.fc2(F.gelu(self.base.fc1(xf))))
         return self.base.drop(out).reshape(Bsz, L, C)
 
     def rdr_loss(self) -> torch.Tensor:
