@@ -172,9 +172,9 @@ def test_inference_after_a_fused_optimiser_step_uses_the_new_weights():
 
 @pytest.mark.parametrize("n,top_k,frozen_router", [(2, 2, False), (4, 2, False), (4, 1, False), (5, 3, True)])
 def test_training_path_equals_the_per_expert_formula_in_value_and_gradient(n, top_k, frozen_router):
-    """The training forward (frozen weights fused and cached, trainable ones apart) must give the
-    same output and the same gradients as sum_j C_j(x) B_j A_j x computed expert by expert, also
-    after an in-place change of a frozen weight and after the next add_expert."""
+    """The training forward (all experts as concatenated rank slices, one weighted matmul pair)
+    must give the same output and the same gradients as sum_j C_j(x) B_j A_j x computed expert by
+    expert, also after an in-place change of a frozen weight and after the next add_expert."""
     b = bank(top_k=top_k, frozen_router=frozen_router)
     for _ in range(n):
         b.add_expert()

@@ -40,11 +40,10 @@ class ExpertBank(nn.Module):
         self.register_parameter("B_new", None)
         self.n_experts = 0
         self._cache: tuple | None = None  # LiMoEAM's fused inference weights, rebuilt when a weight changes
-        self._frozen_cache: tuple | None = None  # LiMoEAM's fused frozen weights for training
 
     def add_expert(self) -> None:
         """Freeze the experts learned so far and start a new trainable one."""
-        self._cache = self._frozen_cache = None
+        self._cache = None
         if self.A_new is not None:
             self.A_old = torch.cat([self.A_old, self.A_new.detach()], dim=1)
             self.B_old = torch.cat([self.B_old, self.B_new.detach()], dim=0)
@@ -71,7 +70,7 @@ class ExpertBank(nn.Module):
         return super().train(mode)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        self._cache = self._frozen_cache = None
+        self._cache = None
         # the frozen buffers grow with the number of experts: take their saved shapes
         for name in ("A_old", "B_old"):
             if prefix + name in state_dict:
@@ -83,7 +82,7 @@ class ExpertBank(nn.Module):
 
     def __getstate__(self):
         state = super().__getstate__().copy()
-        state["_cache"] = state["_frozen_cache"] = None  # derived: not shipped to rollout workers
+        state["_cache"] = None  # derived: not shipped to rollout workers
         return state
 
     def _stacked(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -185,12 +184,8 @@ class LiMoEAM(ExpertBank):
         return self._topk_softmax(self.router_logits(x))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.n_experts < 2 or self.shared_expert:
+        if self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert:
             return super().forward(x)
-        if self.training or torch.is_grad_enabled():
-            if self.base.weight.requires_grad or (self.base.bias is not None and self.base.bias.requires_grad):
-                return super().forward(x)  # a trainable W_pre: nothing frozen to fuse
-            return self._train_forward(x)
         # inference: W_pre, all experts' A and the router in ONE matmul (weights fused and cached),
         # so a LiMoEAM layer issues as many matmuls as a LoRA layer does
         W, b, B = self._fused()
@@ -201,39 +196,6 @@ class LiMoEAM(ExpertBank):
         z = h[:, d_out:d_out + n * r].reshape(-1, n, r) * C.unsqueeze(-1)  # (N, n, r)
         y = torch.addmm(h[:, :d_out], z.reshape(-1, n * r), B)
         return y.reshape(*shape[:-1], d_out)
-
-    def _train_forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Training: the frozen weights (W_pre and the old experts' A) in one cached matmul, the
-        trainable ones (A_new and the router) in another, and B_old / B_new applied separately, so
-        that the backward pass computes no weight gradient of a frozen expert (a concatenated
-        A = [A_old, A_new] would get one of the full width n r). Equal to `ExpertBank.mix`."""
-        shape = x.shape
-        n, r, d_out = self.n_experts, self.rank, self.base.out_features
-        xf = x.reshape(-1, shape[-1])  # (N, C_in)
-        Wf, bf = self._frozen()  # (C_in, C_out + (n-1) r), (C_out + (n-1) r,)
-        h = torch.addmm(bf, xf, Wf)  # (N, C_out + (n-1) r)
-        g = xf @ torch.cat([self.A_new, self.router], dim=1)  # (N, r + n)
-        C = self._topk_softmax(g[:, r:])  # (N, n)
-        z_old = (h[:, d_out:].reshape(-1, n - 1, r) * C[:, :n - 1, None]).reshape(-1, (n - 1) * r)
-        y = torch.addmm(h[:, :d_out], z_old, self.B_old)
-        y = torch.addmm(y, g[:, :r] * C[:, n - 1:], self.B_new)
-        return y.reshape(*shape[:-1], d_out)
-
-    def _frozen(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """[W_pre^T, A_old] and its bias, cached: none of them is trained (they change only through
-        add_expert or a state-dict load, which clear the cache, or an in-place edit, which bumps a
-        version counter)."""
-        w, bias = self.base.weight, self.base.bias
-        key = (self.n_experts, w.data_ptr(), w._version, self.A_old.data_ptr(), self.A_old._version,
-               None if bias is None else bias._version)
-        if self._frozen_cache is None or self._frozen_cache[0] != key:
-            with torch.no_grad():
-                W = torch.cat([w.T, self.A_old], dim=1).contiguous()
-                b = w.new_zeros(W.shape[1])
-                if bias is not None:
-                    b[: bias.shape[0]] = bias
-            self._frozen_cache = (key, W, b)
-        return self._frozen_cache[1], self._frozen_cache[2]
 
     def _fused_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         A, B, _ = self._stacked()
