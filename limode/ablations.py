@@ -58,7 +58,10 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
         res, cfg = {"config": get_preset(preset).to_dict(), "methods": {}}, get_preset(preset)
     elif res_path.exists():
         res = json.loads(res_path.read_text())
-        cfg = RunConfig.from_dict(res["config"])
+        try:
+            cfg = RunConfig.from_dict(res["config"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{res_path}: its 'config' is not a RunConfig ({e})") from None
     else:
         raise FileNotFoundError(f"{res_path} not found: run `limode run` first (its checkpoints are reused), "
                                 f"or name the run's preset with --preset")

@@ -40,13 +40,13 @@ def build_config(args) -> RunConfig:
         cfg.data.data_dir = args.data_dir
     if getattr(args, "obs_mode", None):
         cfg.policy.obs_mode = args.obs_mode
-    if getattr(args, "episodes", None) and args.cmd != "demos":
+    if getattr(args, "episodes", None) is not None and args.cmd != "demos":
         cfg.eval.episodes = args.episodes
-    if getattr(args, "workers", None):
+    if getattr(args, "workers", None) is not None:
         cfg.eval.workers = args.workers
-    if getattr(args, "threads", None):
+    if getattr(args, "threads", None) is not None:
         cfg.threads = args.threads
-    if getattr(args, "jobs", None):
+    if getattr(args, "jobs", None) is not None:
         cfg.jobs = args.jobs
     if getattr(args, "methods", None):
         cfg.methods = _csv(args.methods)
@@ -79,7 +79,14 @@ def cmd_demos(args) -> None:
     bench = get_benchmark(args.benchmark)
     split = args.split or ("cw10" if bench.name == "metaworld" else "libero_object")
     suite = bench.split(split)
-    tasks = tuple(suite[int(t)] if t.isdigit() else t for t in _csv(args.tasks)) if args.tasks else suite
+    def pick(t: str) -> str:  # a task name, or its index in the split
+        if not t.isdigit():
+            return t
+        if int(t) >= len(suite):
+            raise ValueError(f"--tasks {t}: split {split!r} has {len(suite)} tasks (indices 0-{len(suite) - 1})")
+        return suite[int(t)]
+
+    tasks = tuple(pick(t) for t in _csv(args.tasks)) if args.tasks else suite
     for t in tasks:
         bench.check_task(t)
     # an image size given by a preset of another benchmark does not apply (LIBERO renders 128x128)
@@ -308,6 +315,9 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, IndexError) as e:
         print(f"limode {args.cmd}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"limode {args.cmd}: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

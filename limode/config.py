@@ -8,12 +8,107 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 
+_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """`value` as the annotated type `hint` (int, float, bool, str, tuple[X, ...], X | None, a
+    config dataclass); text from the command line is parsed. ValueError names `where`."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+
+    def bad(expected: str):
+        return ValueError(f"{where}: expected {expected}, got {value!r}")
+
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and (value is None or (isinstance(value, str) and value.lower() in ("none", "null"))):
+            return None
+        rest = [a for a in args if a is not type(None)]
+        if len(rest) == 1:
+            return _coerce(value, rest[0], where)
+        return value
+    if origin is tuple:
+        if isinstance(value, str):  # "a,b" from the command line; a single name is a 1-tuple
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise bad("a list")
+        return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+    if dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            value.__post_init__()  # a section edited in place is checked again with its parent
+            return value
+        if isinstance(value, dict):
+            return _from_dict(hint, value)
+        raise bad(f"a {hint.__name__} mapping")
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
+            return value.strip().lower() in _TRUE
+        raise bad("true or false")
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value.strip())
+            except ValueError:
+                pass
+        raise bad("an integer")
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value.strip())
+            except ValueError:
+                pass
+        raise bad("a number")
+    if hint is str:
+        if isinstance(value, str):
+            return value
+        raise bad("text")
+    return value
+
+
+class _Typed:
+    """Config dataclasses check and convert every field to its annotated type on construction
+    (and when `apply_set` changes one), then run their own `validate`."""
+
+    def __post_init__(self):
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, _coerce(getattr(self, f.name), hints[f.name], f"{type(self).__name__}.{f.name}"))
+        self.validate()
+
+    def validate(self) -> None:
+        pass
+
+
+def _at_least(obj, name: str, low, optional: bool = False) -> None:
+    v = getattr(obj, name)
+    if optional and v is None:
+        return
+    if not (v >= low and math.isfinite(v)):
+        raise ValueError(f"{type(obj).__name__}.{name} must be >= {low}{' (or None)' if optional else ''}, got {v!r}")
+
+
+def _positive(obj, name: str) -> None:
+    v = getattr(obj, name)
+    if not (v > 0 and math.isfinite(v)):
+        raise ValueError(f"{type(obj).__name__}.{name} must be a finite number > 0, got {v!r}")
+
+
 @dataclass
-class DyMoESConfig:
+class DyMoESConfig(_Typed):
     """Dynamic Mixture of Experts Structure (paper Sec. III-A).
 
     Fields:
@@ -37,18 +132,19 @@ class DyMoESConfig:
     rdr_weight: float = 1.0
     gumbel_tau: float = 1.0
 
-    def __post_init__(self):
-        self.ranks = tuple(int(r) for r in self.ranks)
+    def validate(self):
         if not self.ranks or min(self.ranks) < 1:
             raise ValueError(f"DyMoESConfig.ranks must be positive ints, got {self.ranks}")
         _check_choice("DyMoESConfig.routing", self.routing, ("top_any", "top_k", "gumbel"))
         _check_choice("DyMoESConfig.threshold", self.threshold, ("dynamics", "shared"))
         if not 1 <= self.top_k <= len(self.ranks):
             raise ValueError(f"DyMoESConfig.top_k must be in [1, {len(self.ranks)}], got {self.top_k}")
+        _at_least(self, "rdr_weight", 0)
+        _positive(self, "gumbel_tau")
 
 
 @dataclass
-class PolicyConfig:
+class PolicyConfig(_Typed):
     """TAIL/LIBERO-style transformer policy.
 
     Fields:
@@ -87,20 +183,22 @@ class PolicyConfig:
     gmm_min_std: float = 1e-4
     moe: DyMoESConfig | None = None
 
-    def __post_init__(self):
+    def validate(self):
+        for name in ("embed_dim", "n_layers", "n_heads", "history", "image_size", "gmm_modes"):
+            _at_least(self, name, 1)
+        _at_least(self, "clip_blocks_adapted", 0)
+        _positive(self, "gmm_min_std")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"PolicyConfig.dropout must be in [0, 1), got {self.dropout}")
         _check_choice("PolicyConfig.obs_mode", self.obs_mode, ("state", "image"))
         _check_choice("PolicyConfig.language", self.language, ("minilm", "onehot"))
         _check_choice("PolicyConfig.vision", self.vision, ("conv", "clip"))
         if self.embed_dim % self.n_heads:
             raise ValueError(f"PolicyConfig.embed_dim ({self.embed_dim}) must divide by n_heads ({self.n_heads})")
-        if self.history < 1:
-            raise ValueError(f"PolicyConfig.history must be >= 1, got {self.history}")
-        if isinstance(self.moe, dict):
-            self.moe = DyMoESConfig(**self.moe)
 
 
 @dataclass
-class LifelongExpertConfig:
+class LifelongExpertConfig(_Typed):
     """Stage-2 adapters: LiMoEAM experts (paper Sec. III-B) and TAIL's task LoRA.
 
     Fields:
@@ -138,8 +236,11 @@ class LifelongExpertConfig:
     scopes: tuple[str, ...] = ("encoders", "transformer", "head")
     targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
 
-    def __post_init__(self):
-        self.targets, self.scopes = tuple(self.targets), tuple(self.scopes)
+    def validate(self):
+        for name in ("rank", "top_k", "replay_tokens"):
+            _at_least(self, name, 1)
+        _at_least(self, "replay_weight", 0)
+        _at_least(self, "replay_epochs", 0)
         _check_choice("LifelongExpertConfig.query_init", self.query_init, ("task", "random"))
         bad = set(self.targets) - {"qkv", "proj", "fc1", "fc2", "out"}
         if bad:
@@ -150,7 +251,7 @@ class LifelongExpertConfig:
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(_Typed):
     """Optimisation of one stage (paper stage 2: AdamW 1e-4, batch 32, 10 epochs, eval every 2)."""
 
     epochs: int = 10
@@ -161,9 +262,16 @@ class TrainConfig:
     eval_every: int = 2
     max_steps_per_epoch: int | None = None  # cap on batches per epoch (None = full pass)
 
+    def validate(self):
+        for name, low in (("epochs", 0), ("batch_size", 1), ("weight_decay", 0), ("eval_every", 0)):
+            _at_least(self, name, low)
+        _at_least(self, "max_steps_per_epoch", 1, optional=True)
+        _positive(self, "lr")
+        _positive(self, "grad_clip")
+
 
 @dataclass
-class DataConfig:
+class DataConfig(_Typed):
     """Demonstrations.
 
     Fields:
@@ -180,9 +288,14 @@ class DataConfig:
     extra_steps: int = 5
     action_noise: float | None = None
 
+    def validate(self):
+        _at_least(self, "demos_per_task", 1)
+        _at_least(self, "extra_steps", 0)
+        _at_least(self, "action_noise", 0, optional=True)
+
 
 @dataclass
-class EvalConfig:
+class EvalConfig(_Typed):
     """Rollout evaluation on held-out seeded layouts.
 
     Fields:
@@ -198,9 +311,16 @@ class EvalConfig:
     max_steps_factor: float | None = None
     workers: int = 2
 
+    def validate(self):
+        _at_least(self, "episodes", 1)
+        _at_least(self, "workers", 1)
+        _at_least(self, "max_steps", 1, optional=True)
+        if self.max_steps_factor is not None:
+            _positive(self, "max_steps_factor")
+
 
 @dataclass
-class RunConfig:
+class RunConfig(_Typed):
     """A whole experiment: pre-training, then the lifelong sequence for each method and seed."""
 
     name: str = "custom"
@@ -225,14 +345,9 @@ class RunConfig:
     # lifelong runs; each job uses 1 torch thread and evaluates in its own process
     jobs: int = 1
 
-    def __post_init__(self):
-        if int(self.jobs) < 1:
-            raise ValueError(f"RunConfig.jobs must be >= 1, got {self.jobs}")
-        self.jobs = int(self.jobs)
-        self.base_tasks = tuple(self.base_tasks)
-        self.lifelong_tasks = tuple(self.lifelong_tasks)
-        self.methods = tuple(self.methods)
-        self.seeds = tuple(int(s) for s in self.seeds)
+    def validate(self):
+        for name, low in (("jobs", 1), ("threads", 1), ("er_memories_per_task", 0)):
+            _at_least(self, name, low)
         if not self.seeds:
             raise ValueError("RunConfig.seeds must name at least one seed")
         _check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes"))
@@ -246,14 +361,12 @@ class RunConfig:
 
 
 def apply_set(cfg: "RunConfig", assignment: str) -> None:
-    """Apply `section.field=value` (value parsed as JSON when possible, else kept as text)."""
+    """Apply `section.field=value`, converted to the field's type (`true`/`false` for flags,
+    `a,b` or a JSON list for tuples, `none` for optional fields); a value of the wrong type or
+    range is an error naming the assignment, and leaves `cfg` unchanged."""
     if "=" not in assignment:
         raise ValueError(f"--set expects section.field=value, got {assignment!r}")
     path, raw = assignment.split("=", 1)
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
     obj, parts = cfg, path.split(".")
     for p in parts[:-1]:
         if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
@@ -262,10 +375,21 @@ def apply_set(cfg: "RunConfig", assignment: str) -> None:
     field = parts[-1]
     if not dataclasses.is_dataclass(obj) or field not in {f.name for f in dataclasses.fields(obj)}:
         raise ValueError(f"--set {path}: unknown field {field!r} in {type(obj).__name__}")
-    if isinstance(value, list):
-        value = tuple(value)
+    hint = typing.get_type_hints(type(obj))[field]
+    if hint is str or hint == (str | None):
+        value = raw  # text as given (a name like "1e-3" stays text)
+    else:
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+    before = getattr(obj, field)
     setattr(obj, field, value)
-    obj.__post_init__() if hasattr(obj, "__post_init__") else None
+    try:
+        obj.__post_init__()
+    except ValueError as e:
+        setattr(obj, field, before)
+        raise ValueError(f"--set {assignment}: {e}") from None
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]):
@@ -281,15 +405,7 @@ def _from_dict(cls, d: dict[str, Any]):
     unknown = set(d) - set(fields)
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
-    kwargs = {}
-    hints = {"policy": PolicyConfig, "dymoes": DyMoESConfig, "experts": LifelongExpertConfig,
-             "data": DataConfig, "pretrain": TrainConfig, "lifelong": TrainConfig, "eval": EvalConfig,
-             "moe": DyMoESConfig}
-    for k, v in d.items():
-        if k in hints and isinstance(v, dict):
-            v = _from_dict(hints[k], v)
-        kwargs[k] = v
-    return cls(**kwargs)
+    return cls(**d)  # nested sections (dicts) are converted and checked by the typed classes
 
 
 # --------------------------------------------------------------------------- presets

@@ -23,7 +23,7 @@ from limode.eval.rollout import Evaluator
 from limode.learners import get_learner
 from limode.policy.language import lang_dim, task_embeddings
 from limode.policy.model import Policy
-from limode.utils import seed_everything, write_json_atomic
+from limode.utils import NonFiniteLoss, optimizer_step, provenance, seed_everything, write_json_atomic
 
 
 _BARS = {"disable": None}  # progress bars: on a terminal only (tqdm's None); parallel jobs turn them off
@@ -85,10 +85,11 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
         for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
             nll, info = policy(batch)
             loss = nll + rdr_w * policy.rdr_loss() if rdr_w else nll
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
-            opt.step()
+            try:
+                optimizer_step(opt, loss, tc.grad_clip)
+            except NonFiniteLoss as e:
+                raise NonFiniteLoss(f"pretrain {backbone} seed {seed}, step {steps + 1} (epoch {epoch + 1}): {e}; "
+                                    f"no checkpoint written") from None
             sched.step()
             steps += 1
             bar.update(1)
@@ -190,7 +191,11 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
             learner.start_epoch(epoch)
             t = time.time()
             for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
-                info = learner.observe(batch)
+                try:
+                    info = learner.observe(batch)
+                except NonFiniteLoss as e:
+                    raise NonFiniteLoss(f"{method} seed {seed}, task {k + 1} ({task}), epoch {epoch}: {e}; "
+                                        f"no results written") from None
             spent["train_s"] += time.time() - t
             if epoch in evals:
                 sr = evaluate(k)
@@ -357,6 +362,7 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None) -> dict:
         "methods": {m: aggregate(r, cfg.seeds) for m, r in per_method.items()},
         "wall_s": round(time.time() - t0, 1),
         "config": cfg.to_dict(),
+        "provenance": provenance(),
     }
     from limode.eval.plots import success_heatmap
 

@@ -68,6 +68,14 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
     assert "FWT" in table and "limode" in table
     res = json.loads((out / "results.json").read_text())
     assert res["benchmark"] == "metaworld" and res["preset"] == "smoke" and res["seeds"] == [0]
+    import os
+
+    import limode
+
+    assert res["provenance"]["limode"] == limode.__version__ and res["provenance"]["torch"] == torch.__version__
+    mask = os.umask(0)
+    os.umask(mask)
+    assert os.stat(out / "results.json").st_mode & 0o777 == 0o666 & ~mask  # not mkstemp's 0600
     assert RunConfig.from_dict(res["config"]) == get_preset("smoke")  # the run is reproducible from its file
     assert set(res["methods"]) == {"limode", "seqft", "er", "tail", "multitask"}
     for name, rec in res["methods"].items():

@@ -59,3 +59,32 @@ def test_windows_pad_with_the_first_frame_and_mark_it_invalid():
     ep0 = d.episodes[0].obs["proprio"]
     np.testing.assert_array_equal(b["obs"]["proprio"][1].numpy(), ep0[[0, 0, 1, 2]])
     np.testing.assert_array_equal(b["actions"][2].numpy(), d.episodes[1].actions)  # never crosses episodes
+
+
+def test_a_users_demo_files_are_never_replaced(tmp_path):
+    """In a --data-dir, a file limode did not write (a user's own, an official dataset) that holds
+    too few demos, or is not readable, is an error naming it, and stays byte for byte as it was;
+    limode's own files there stay resumable."""
+    import os
+
+    from limode.data.demos import ensure_demos
+
+    user = tmp_path / "push-v3.hdf5"
+    write_demos(user, _demos(2), "metaworld", {"source": "my robot"})
+    with h5py.File(user, "a") as f:
+        del f["data"].attrs["recorded_by"]  # as a file from elsewhere has it
+    broken = tmp_path / "reach-v3.hdf5"
+    broken.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)  # a truncated hdf5 header
+    before = {p: (p.read_bytes(), os.stat(p).st_mtime_ns) for p in (user, broken)}
+    with pytest.raises(ValueError, match=r"push-v3.hdf5 holds 2 demos, fewer than the 3 .* not replaced"):
+        ensure_demos("metaworld", ["push-v3"], 3, data_dir=tmp_path, action_noise=0.0)
+    with pytest.raises(ValueError, match=r"reach-v3.hdf5: not a readable hdf5 file"):
+        ensure_demos("metaworld", ["reach-v3"], 3, data_dir=tmp_path, action_noise=0.0)
+    assert {p: (p.read_bytes(), os.stat(p).st_mtime_ns) for p in (user, broken)} == before
+    # enough demos: the user's file is used as it is
+    assert ensure_demos("metaworld", ["push-v3"], 2, data_dir=tmp_path, action_noise=0.0) == {"push-v3": user}
+    ours = tmp_path / "own" / "push-v3.hdf5"
+    write_demos(ours, _demos(2), "metaworld", {"action_noise": 0.0})
+    from limode.data.hdf5 import recorded_by_limode
+
+    assert recorded_by_limode(ours) and not recorded_by_limode(user)

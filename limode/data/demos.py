@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from limode.data.hdf5 import Demos, Episode, count_demos, write_demos
+from limode.data.hdf5 import Demos, Episode, count_demos, recorded_by_limode, write_demos
 from limode.utils import cache_dir
 
 
@@ -105,8 +105,16 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
     noise = resolve_noise(bench, action_noise)
     paths = {t: demo_path(data_dir, bench, t, obs_mode, image_size, noise) for t in tasks}
     for t, p in paths.items():
-        _check_noise(p, noise)
+        _check_noise(p, noise, user=data_dir is not None)
     todo = [t for t, p in paths.items() if count_demos(p) < n]
+    if data_dir is not None:  # a user's folder: files limode did not write are never replaced
+        for t in todo:
+            p = paths[t]
+            if p.exists() and not recorded_by_limode(p):
+                c = count_demos(p)
+                raise ValueError(f"{p} holds {c} demos, fewer than the {n} this run uses (data.demos_per_task), and "
+                                 f"limode did not record it, so it is not replaced: set data.demos_per_task={c} to "
+                                 f"use it, or give a --data-dir without it to record new demos")
     if todo:
         ctx = mp.get_context("spawn")
         workers = bench.max_workers(max(1, min(workers, len(todo))))
@@ -128,14 +136,22 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
     return paths
 
 
-def _check_noise(path: Path, noise: float) -> None:
+def _check_noise(path: Path, noise: float, user: bool) -> None:
     """A cached or given file recorded with another action noise is a different dataset: say so
-    rather than train on it (files without the attribute, e.g. the official ones, pass)."""
+    rather than train on it (files without the attribute, e.g. the official ones, pass). An
+    unreadable file in a user's folder is an error; in the cache it is recorded again."""
     if not Path(path).exists():
         return
     import h5py
 
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        if user:
+            raise ValueError(f"{path}: not a readable hdf5 file ({e}); it is left as it is: move it away, or "
+                             f"give another --data-dir") from None
+        return
+    with f:
         have = f["data"].attrs.get("action_noise") if "data" in f else None
     if have is not None and abs(float(have) - noise) > 1e-9:
         raise ValueError(f"{path}: data.attrs['action_noise'] is {float(have):g}, this run expects {noise:g} "

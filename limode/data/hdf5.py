@@ -40,6 +40,9 @@ class Demos:
     episodes: list[Episode]
 
 
+RECORDED_BY = "limode"
+
+
 def write_demos(path: Path, demos: Demos, benchmark: str, attrs: dict | None = None) -> None:
     path = Path(path)
     tmp = atomic_path(path)
@@ -50,6 +53,7 @@ def write_demos(path: Path, demos: Demos, benchmark: str, attrs: dict | None = N
             g.attrs["task"] = demos.task
             g.attrs["benchmark"] = benchmark
             g.attrs["problem_info"] = json.dumps({"language_instruction": demos.instruction})
+            g.attrs["recorded_by"] = RECORDED_BY  # a file without it is a user's: never replaced
             for k, v in (attrs or {}).items():
                 g.attrs[k] = v
             total = 0
@@ -122,3 +126,12 @@ def count_demos(path: Path) -> int:
             return sum(1 for k in f["data"] if k.startswith("demo_"))
     except (OSError, KeyError):
         return 0
+
+
+def recorded_by_limode(path: Path) -> bool:
+    """Whether `path` is a demo file limode wrote (and may therefore re-record)."""
+    try:
+        with h5py.File(path, "r") as f:
+            return "data" in f and f["data"].attrs.get("recorded_by") == RECORDED_BY
+    except OSError:
+        return False

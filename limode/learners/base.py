@@ -18,6 +18,7 @@ import torch
 
 from limode.config import RunConfig
 from limode.data.dataset import WindowDataset
+from limode.utils import optimizer_step
 
 
 class Learner:
@@ -51,11 +52,7 @@ class Learner:
     def observe(self, batch) -> dict:
         self.policy.train()
         loss, info = self.loss(batch)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_([p for g in self.opt.param_groups for p in g["params"]], self.train_cfg.grad_clip)
-        self.opt.step()
-        info["loss"] = float(loss.detach())
+        info["loss"] = optimizer_step(self.opt, loss, self.train_cfg.grad_clip)
         return info
 
     def end_task(self, k: int, data: WindowDataset) -> None:

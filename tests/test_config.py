@@ -1,0 +1,98 @@
+"""Typed configuration: `--set` and config files are checked against the fields' types and ranges
+before any work starts, through the real CLI and the real training loop."""
+import json
+
+import pytest
+import torch
+
+from limode.cli import main
+from limode.config import PRESETS, RunConfig, apply_set, get_preset
+
+
+def test_every_preset_round_trips_through_its_dict():
+    for name in PRESETS:
+        cfg = get_preset(name)
+        assert RunConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg, name
+
+
+def test_set_converts_text_to_the_fields_types():
+    cfg = get_preset("smoke")
+    for a in ("experts.replay=False", "base_tasks=push-v3", "seeds=0,1,2", "lifelong.lr=3e-4",
+              "policy.moe=none", "data.data_dir=1e-3", "eval.max_steps=none", "dymoes.ranks=[4,8]",
+              "experts.scopes=transformer,head"):
+        apply_set(cfg, a)
+    assert cfg.experts.replay is False  # not the truthy string 'False'
+    assert cfg.base_tasks == ("push-v3",)  # not split into characters
+    assert cfg.seeds == (0, 1, 2) and cfg.lifelong.lr == 3e-4 and cfg.policy.moe is None
+    assert cfg.data.data_dir == "1e-3"  # a text field keeps its text
+    assert cfg.eval.max_steps is None and cfg.dymoes.ranks == (4, 8)
+    assert cfg.experts.scopes == ("transformer", "head")
+
+
+@pytest.mark.parametrize("assignment,message", [
+    ("dymoes.top_k=two", "DyMoESConfig.top_k: expected an integer, got 'two'"),
+    ("lifelong.epochs=abc", "TrainConfig.epochs: expected an integer"),
+    ("lifelong.epochs=2.5", "TrainConfig.epochs: expected an integer, got 2.5"),
+    ("lifelong.lr=fast", "TrainConfig.lr: expected a number"),
+    ("lifelong.lr=nan", "TrainConfig.lr must be a finite number > 0"),
+    ("lifelong.max_steps_per_epoch=0", "TrainConfig.max_steps_per_epoch must be >= 1"),
+    ("experts.replay=maybe", "LifelongExpertConfig.replay: expected true or false"),
+    ("eval.episodes=-1", "EvalConfig.episodes must be >= 1"),
+    ("threads=0", "RunConfig.threads must be >= 1"),
+])
+def test_bad_set_values_fail_before_any_work_naming_the_field(tmp_path, capsys, assignment, message):
+    out = tmp_path / "r"
+    assert main(["run", "--preset", "smoke", "--set", assignment, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"--set {assignment}" in err and message in err
+    assert not out.exists()
+
+
+def test_a_bad_set_leaves_the_config_unchanged():
+    cfg = get_preset("smoke")
+    with pytest.raises(ValueError):
+        apply_set(cfg, "lifelong.epochs=abc")
+    assert cfg == get_preset("smoke")
+
+
+def test_flags_of_zero_are_not_ignored(tmp_path, capsys):
+    assert main(["run", "--preset", "smoke", "--episodes", "0", "--out", str(tmp_path / "r")]) == 2
+    assert "EvalConfig.episodes must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_a_hand_edited_config_file_of_the_wrong_type_is_refused_naming_the_field():
+    d = get_preset("smoke").to_dict()
+    d["lifelong"]["epochs"] = "ten"
+    with pytest.raises(ValueError, match="TrainConfig.epochs: expected an integer, got 'ten'"):
+        RunConfig.from_dict(d)
+    d = get_preset("smoke").to_dict()
+    d["eval"]["episodes"] = -1
+    with pytest.raises(ValueError, match="EvalConfig.episodes must be >= 1"):
+        RunConfig.from_dict(d)
+
+
+def test_diverged_pretraining_stops_with_a_message_and_writes_no_checkpoint(tmp_path, capsys):
+    out = tmp_path / "p"
+    code = main(["pretrain", "--preset", "smoke", "--set", "pretrain.lr=1e12", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "pretrain dymoes seed 0, step" in err and "is nan" in err and "no checkpoint written" in err
+    assert not list(out.rglob("model.safetensors"))
+
+
+def test_diverged_lifelong_training_stops_before_the_weights_change():
+    from limode.learners import get_learner
+    from limode.policy import Policy
+    from limode.utils import NonFiniteLoss
+
+    cfg = get_preset("smoke")
+    cfg.lifelong.lr = 1e12
+    pol = Policy(cfg.policy, {"proprio": (4,), "object": (35,)}, 4, 2)
+    learner = get_learner("seqft")(pol, cfg)
+    learner.start_task(0)
+    batch = {"obs": {"proprio": torch.randn(4, 4, 4), "object": torch.randn(4, 4, 35)}, "lang": torch.eye(2)[[0, 0, 1, 1]],
+             "actions": torch.rand(4, 4, 4) * 2 - 1, "valid": torch.ones(4, 4, dtype=torch.bool)}
+    with pytest.raises(NonFiniteLoss):
+        for _ in range(20):
+            learner.observe(batch)
+    assert all(torch.isfinite(p).all() for p in pol.parameters())  # the step that would write NaN did not run
