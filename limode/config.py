@@ -8,139 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-
-_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
-
-
-def _coerce(value: Any, hint: Any, where: str) -> Any:
-    """`value` as the annotated type `hint` (int, float, bool, str, tuple[X, ...], X | None, a
-    config dataclass); text from the command line is parsed. ValueError names `where`."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-
-    def bad(expected: str):
-        return ValueError(f"{where}: expected {expected}, got {value!r}")
-
-    if origin in (typing.Union, types.UnionType):
-        if type(None) in args and (value is None or (isinstance(value, str) and value.lower() in ("none", "null"))):
-            return None
-        rest = [a for a in args if a is not type(None)]
-        if len(rest) == 1:
-            return _coerce(value, rest[0], where)
-        return value
-    if origin is tuple:
-        if isinstance(value, str):  # "a,b" from the command line; a single name is a 1-tuple
-            value = [v.strip() for v in value.split(",") if v.strip()]
-        if not isinstance(value, (list, tuple)):
-            raise bad("a list")
-        return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
-    if dataclasses.is_dataclass(hint):
-        if isinstance(value, hint):
-            value.__post_init__()  # a section edited in place is checked again with its parent
-            return value
-        if isinstance(value, dict):
-            return _from_dict(hint, value)
-        raise bad(f"a {hint.__name__} mapping")
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.strip().lower() in _TRUE + _FALSE:
-            return value.strip().lower() in _TRUE
-        raise bad("true or false")
-    if hint is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        if isinstance(value, str):
-            try:
-                return int(value.strip())
-            except ValueError:
-                pass
-        raise bad("an integer")
-    if hint is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value.strip())
-            except ValueError:
-                pass
-        raise bad("a number")
-    if hint is str:
-        if isinstance(value, str):
-            return value
-        raise bad("text")
-    return value
-
-
-class _Typed:
-    """Config dataclasses check and convert every field to its annotated type on construction
-    (and when `apply_set` changes one), then run their own `validate`."""
-
-    def __post_init__(self):
-        hints = typing.get_type_hints(type(self))
-        for f in dataclasses.fields(self):
-            setattr(self, f.name, _coerce(getattr(self, f.name), hints[f.name], f"{type(self).__name__}.{f.name}"))
-        self.validate()
-
-    def validate(self) -> None:
-        pass
-
-
-def _at_least(obj, name: str, low, optional: bool = False) -> None:
-    v = getattr(obj, name)
-    if optional and v is None:
-        return
-    if not (v >= low and math.isfinite(v)):
-        raise ValueError(f"{type(obj).__name__}.{name} must be >= {low}{' (or None)' if optional else ''}, got {v!r}")
-
-
-def _positive(obj, name: str) -> None:
-    v = getattr(obj, name)
-    if not (v > 0 and math.isfinite(v)):
-        raise ValueError(f"{type(obj).__name__}.{name} must be a finite number > 0, got {v!r}")
-
-
-@dataclass
-class DyMoESConfig(_Typed):
-    """Dynamic Mixture of Experts Structure (paper Sec. III-A).
-
-    Fields:
-        ranks: ranks r_i of the low-rank experts (paper: 2^{i+1} = 4, 8, 16, 32). Homogeneous-rank
-            ablations: (8, 8, 8, 8) or (16, 16, 16, 16).
-        routing: "top_any" (paper: sign(sigma(s) - (1 - sigma(M))), straight-through), "top_k"
-            (fixed top-k ablation) or "gumbel" (Gumbel-sigmoid ablation).
-        top_k: k for routing="top_k".
-        threshold: "dynamics" (M = MLP(f_o - f_{o-T}), the paper) or "shared" (one learned
-            constant M, the "Shared M" ablation).
-        token_wise: False routes once per sequence (mean token): the "Shared MoE" ablation.
-        rdr_weight: weight of the router-decorrelation regulariser (paper: plain sum, 1.0; 0 = off).
-        gumbel_tau: temperature of the Gumbel-sigmoid ablation.
-    """
-
-    ranks: tuple[int, ...] = (4, 8, 16, 32)
-    routing: str = "top_any"
-    top_k: int = 2
-    threshold: str = "dynamics"
-    token_wise: bool = True
-    rdr_weight: float = 1.0
-    gumbel_tau: float = 1.0
-
-    def validate(self):
-        if not self.ranks or min(self.ranks) < 1:
-            raise ValueError(f"DyMoESConfig.ranks must be positive ints, got {self.ranks}")
-        _check_choice("DyMoESConfig.routing", self.routing, ("top_any", "top_k", "gumbel"))
-        _check_choice("DyMoESConfig.threshold", self.threshold, ("dynamics", "shared"))
-        if not 1 <= self.top_k <= len(self.ranks):
-            raise ValueError(f"DyMoESConfig.top_k must be in [1, {len(self.ranks)}], got {self.top_k}")
-        _at_least(self, "rdr_weight", 0)
-        _positive(self, "gumbel_tau")
+from limode.moe.dymoes import DyMoESConfig
+from limode.typed import _at_least, _check_choice, _from_dict, _positive, _Typed
 
 
 @dataclass
@@ -267,7 +140,7 @@ class TrainConfig(_Typed):
             _at_least(self, name, low)
         _at_least(self, "max_steps_per_epoch", 1, optional=True)
         _positive(self, "lr")
-        _positive(self, "grad_clip")
+        _positive(self, "grad_clip", allow_inf=True)  # inf: no clipping
 
 
 @dataclass
@@ -315,8 +188,7 @@ class EvalConfig(_Typed):
         _at_least(self, "episodes", 1)
         _at_least(self, "workers", 1)
         _at_least(self, "max_steps", 1, optional=True)
-        if self.max_steps_factor is not None:
-            _positive(self, "max_steps_factor")
+        _at_least(self, "max_steps_factor", 0, optional=True)  # 0 or None: the benchmark's cap
 
 
 @dataclass
@@ -346,7 +218,7 @@ class RunConfig(_Typed):
     jobs: int = 1
 
     def validate(self):
-        for name, low in (("jobs", 1), ("threads", 1), ("er_memories_per_task", 0)):
+        for name, low in (("jobs", 1), ("threads", 1), ("er_memories_per_task", 1)):
             _at_least(self, name, low)
         if not self.seeds:
             raise ValueError("RunConfig.seeds must name at least one seed")
@@ -377,7 +249,8 @@ def apply_set(cfg: "RunConfig", assignment: str) -> None:
         raise ValueError(f"--set {path}: unknown field {field!r} in {type(obj).__name__}")
     hint = typing.get_type_hints(type(obj))[field]
     if hint is str or hint == (str | None):
-        value = raw  # text as given (a name like "1e-3" stays text)
+        # text as given (a name like "1e-3" stays text); a JSON-quoted string loses its quotes
+        value = json.loads(raw) if len(raw) >= 2 and raw[0] == raw[-1] == '"' else raw
     else:
         try:
             value = json.loads(raw)
@@ -390,22 +263,6 @@ def apply_set(cfg: "RunConfig", assignment: str) -> None:
     except ValueError as e:
         setattr(obj, field, before)
         raise ValueError(f"--set {assignment}: {e}") from None
-
-
-def _check_choice(name: str, value: str, choices: tuple[str, ...]):
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
-
-
-def _from_dict(cls, d: dict[str, Any]):
-    """Rebuild a (nested) config dataclass from `asdict` output, rejecting unknown keys."""
-    if not isinstance(d, dict):
-        raise ValueError(f"expected a mapping for {cls.__name__}, got {type(d).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(d) - set(fields)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
-    return cls(**d)  # nested sections (dicts) are converted and checked by the typed classes
 
 
 # --------------------------------------------------------------------------- presets

@@ -17,6 +17,12 @@ def cache_dir() -> Path:
 
 
 def _umask() -> int:
+    try:  # Linux: read it, rather than set and restore it (a race with other threads)
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
     mask = os.umask(0)
     os.umask(mask)
     return mask
@@ -44,6 +50,8 @@ def provenance() -> dict:
     out = {"limode": limode.__version__, "torch": torch.__version__, "numpy": np.__version__,
            "python": platform.python_version(), "cpus": os.cpu_count()}
     root = Path(limode.__file__).resolve().parent.parent
+    if not (root / ".git").exists():  # an installed package: no commit (not some enclosing repo's)
+        return out
     try:
         commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
                                 timeout=10)

@@ -21,9 +21,7 @@ def test_bench_small_policy_writes_ratios(tmp_path):
     assert m["limode_stage2_1"]["total_params"] < m["limode_stage2_5"]["total_params"] < m["limode_stage2_10"]["total_params"]
     assert m["limode_stage2_1"]["flops_per_step"] < m["limode_stage2_10"]["flops_per_step"]
     assert all(len(r["latency_rounds_ms"]) == res["rounds"] for r in m.values())
-    assert res["ratios"]["tail"]["inference_latency"] == 1.0  # TAIL against itself, round by round
-    lat = [a / b for a, b in zip(m["limode_stage2_10"]["latency_rounds_ms"], m["tail"]["latency_rounds_ms"])]
-    assert res["ratios_vs_tail"]["inference_latency"] == pytest.approx(sorted(lat)[len(lat) // 2])
+    # (how the ratios are formed is tested with stand-in timers of known ratio below)
     assert 0 < res["replay_mb_per_task"] < 1
     # the frame cache: a control step encodes one frame, the no-cache path all T of them
     assert m["dense"]["flops_per_step"] < m["dense"]["flops_full_window"]

@@ -132,7 +132,7 @@ def test_a_learner_whose_end_task_changes_the_weights_gets_its_diagonal_re_measu
     weights as they were; otherwise it is measured again, on the changed policy."""
     from limode.benchmarks import get_benchmark
     from limode.eval.rollout import Evaluator
-    from limode.learners import register
+    from limode.learners import LEARNERS, register
     from limode.learners.seqft import SeqFT
     from limode.trainer import lifelong, make_policy, prepare_demos
 
@@ -157,9 +157,12 @@ def test_a_learner_whose_end_task_changes_the_weights_gets_its_diagonal_re_measu
     life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
     ev = Counting.from_config(bench, cfg)
     n_curve = 2 * len(life)  # epochs 0 and 1 of each task
-    for method, diagonal_evals in (("seqft", 0), ("test-perturbing", len(life))):
-        calls.clear()
-        rec = lifelong(cfg, bench, method, 0, ck, life, ev)
-        off_diagonal = sum(range(len(life)))  # S[k][j], j < k
-        assert len(calls) == n_curve + off_diagonal + diagonal_evals
-    ev.close()
+    try:
+        for method, diagonal_evals in (("seqft", 0), ("test-perturbing", len(life))):
+            calls.clear()
+            lifelong(cfg, bench, method, 0, ck, life, ev)
+            off_diagonal = sum(range(len(life)))  # S[k][j], j < k
+            assert len(calls) == n_curve + off_diagonal + diagonal_evals
+    finally:
+        ev.close()
+        LEARNERS.pop("test-perturbing")

@@ -27,6 +27,14 @@ def test_set_converts_text_to_the_fields_types():
     assert cfg.data.data_dir == "1e-3"  # a text field keeps its text
     assert cfg.eval.max_steps is None and cfg.dymoes.ranks == (4, 8)
     assert cfg.experts.scopes == ("transformer", "head")
+    for a in ("experts.replay=1", "seeds=3", 'policy.clip="tiny"', "eval.max_steps_factor=0",
+              "lifelong.grad_clip=Infinity"):
+        apply_set(cfg, a)
+    assert cfg.experts.replay is True and cfg.seeds == (3,) and cfg.policy.clip == "tiny"
+    assert cfg.eval.max_steps_factor == 0 and cfg.lifelong.grad_clip == float("inf")
+    import numpy as np
+
+    assert RunConfig(seeds=range(2)).seeds == (0, 1) and RunConfig(seeds=[np.int64(4)]).seeds == (4,)
 
 
 @pytest.mark.parametrize("assignment,message", [

@@ -87,4 +87,8 @@ def test_a_users_demo_files_are_never_replaced(tmp_path):
     write_demos(ours, _demos(2), "metaworld", {"action_noise": 0.0})
     from limode.data.hdf5 import recorded_by_limode
 
-    assert recorded_by_limode(ours) and not recorded_by_limode(user)
+    older = tmp_path / "old" / "push-v3.hdf5"  # limode's own, from before `recorded_by`
+    write_demos(older, _demos(2), "metaworld", {"action_noise": 0.0})
+    with h5py.File(older, "a") as f:
+        del f["data"].attrs["recorded_by"]
+    assert recorded_by_limode(ours) and recorded_by_limode(older) and not recorded_by_limode(user)

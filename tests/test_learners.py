@@ -39,7 +39,7 @@ def test_registry_lists_all_methods():
         get_learner("ewc")
 
 
-@pytest.mark.parametrize("name", ["seqft", "er", "tail", "limode", "multitask"])
+@pytest.mark.parametrize("name", available())  # every registered learner, a new one included
 def test_learner_contract(name):
     learner, c = make(name)
     ds = [demos(i) for i in range(2)]

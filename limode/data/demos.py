@@ -104,17 +104,18 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
     bench = get_benchmark(benchmark_name)
     noise = resolve_noise(bench, action_noise)
     paths = {t: demo_path(data_dir, bench, t, obs_mode, image_size, noise) for t in tasks}
+    user = bool(data_dir)  # a user's folder (else limode's cache)
     for t, p in paths.items():
-        _check_noise(p, noise, user=data_dir is not None)
+        _check_noise(p, noise, user=user)
     todo = [t for t, p in paths.items() if count_demos(p) < n]
-    if data_dir is not None:  # a user's folder: files limode did not write are never replaced
+    if user:  # files limode did not write are never replaced
         for t in todo:
             p = paths[t]
             if p.exists() and not recorded_by_limode(p):
                 c = count_demos(p)
-                raise ValueError(f"{p} holds {c} demos, fewer than the {n} this run uses (data.demos_per_task), and "
-                                 f"limode did not record it, so it is not replaced: set data.demos_per_task={c} to "
-                                 f"use it, or give a --data-dir without it to record new demos")
+                fix = (f"ask for {c} (data.demos_per_task, or `limode demos --episodes`) to use it, or " if c else "")
+                raise ValueError(f"{p} holds {c} demos, fewer than the {n} asked for, and limode did not record it, "
+                                 f"so it is not replaced: {fix}give a --data-dir without it to record new demos")
     if todo:
         ctx = mp.get_context("spawn")
         workers = bench.max_workers(max(1, min(workers, len(todo))))

@@ -129,9 +129,14 @@ def count_demos(path: Path) -> int:
 
 
 def recorded_by_limode(path: Path) -> bool:
-    """Whether `path` is a demo file limode wrote (and may therefore re-record)."""
+    """Whether `path` is a demo file limode wrote (and may therefore re-record): it says so, or,
+    written before that attribute existed, it has the `benchmark` and `action_noise` attributes
+    limode always wrote (LIBERO's and robomimic's own files have neither)."""
     try:
         with h5py.File(path, "r") as f:
-            return "data" in f and f["data"].attrs.get("recorded_by") == RECORDED_BY
+            if "data" not in f:
+                return False
+            a = f["data"].attrs
+            return a.get("recorded_by") == RECORDED_BY or ("benchmark" in a and "action_noise" in a)
     except OSError:
         return False

@@ -1,10 +1,14 @@
-"""Learner registry: `@register("name")` on a Learner subclass; one file per learner."""
+"""Learner registry: `@register("name")` on a Learner subclass; one file per learner.
+
+Every module of this package is imported on first lookup, so a new learner is one new file with
+its decorator and nothing else."""
 from __future__ import annotations
 
 import importlib
+import pkgutil
 
 LEARNERS: dict[str, type] = {}
-_MODULES = ("seqft", "er", "tail", "limode", "multitask")
+_loaded = False
 
 
 def register(name: str):
@@ -14,15 +18,21 @@ def register(name: str):
     return deco
 
 
+def _load_all() -> None:
+    global _loaded
+    if not _loaded:
+        for mod in pkgutil.iter_modules(__path__):
+            importlib.import_module(f"{__name__}.{mod.name}")
+        _loaded = True
+
+
 def get_learner(name: str):
-    for m in _MODULES:
-        importlib.import_module(f"limode.learners.{m}")
+    _load_all()
     if name not in LEARNERS:
         raise ValueError(f"unknown method {name!r}; available: {', '.join(sorted(LEARNERS))}")
     return LEARNERS[name]
 
 
 def available() -> list[str]:
-    for m in _MODULES:
-        importlib.import_module(f"limode.learners.{m}")
+    _load_all()
     return sorted(LEARNERS)

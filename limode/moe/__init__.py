@@ -1,6 +1,7 @@
 """Mixture-of-experts layers, usable as drop-in layers in other backbones.
 
-* `DyMoES(dim, hidden, cfg)`: replaces a transformer FFN; forward(x, dyn).
+* `DyMoES(dim, hidden, cfg)`: replaces a transformer FFN; forward(x, dyn); cfg a `DyMoESConfig`
+  (defined here; `limode.config` re-uses it). The package imports nothing else of limode's.
 * `LiMoEAM(linear, rank, top_k)`: wraps a frozen nn.Linear with lifelong experts and a router.
 * `TaskLoRA(linear, rank)`: TAIL's per-task LoRA on the same bank.
 * `attach(module, factory, targets)`: swap the named linears under a module for banks.
@@ -9,10 +10,10 @@ from __future__ import annotations
 
 import torch.nn as nn
 
-from limode.moe.dymoes import FFN, DyMoES, lowrank_mix
+from limode.moe.dymoes import FFN, DyMoES, DyMoESConfig, lowrank_mix
 from limode.moe.limoeam import ExpertBank, LiMoEAM, TaskLoRA
 
-__all__ = ["DyMoES", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "attach_scoped",
+__all__ = ["DyMoES", "DyMoESConfig", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "attach_scoped",
            "attach_adapters", "banks"]
 
 

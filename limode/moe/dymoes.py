@@ -28,11 +28,49 @@ costs the same two thin matmuls whatever K is.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from limode.config import DyMoESConfig
+from limode.typed import _at_least, _check_choice, _positive, _Typed
+
+
+@dataclass
+class DyMoESConfig(_Typed):
+    """Dynamic Mixture of Experts Structure (paper Sec. III-A).
+
+    Fields:
+        ranks: ranks r_i of the low-rank experts (paper: 2^{i+1} = 4, 8, 16, 32). Homogeneous-rank
+            ablations: (8, 8, 8, 8) or (16, 16, 16, 16).
+        routing: "top_any" (paper: sign(sigma(s) - (1 - sigma(M))), straight-through), "top_k"
+            (fixed top-k ablation) or "gumbel" (Gumbel-sigmoid ablation).
+        top_k: k for routing="top_k".
+        threshold: "dynamics" (M = MLP(f_o - f_{o-T}), the paper) or "shared" (one learned
+            constant M, the "Shared M" ablation).
+        token_wise: False routes once per sequence (mean token): the "Shared MoE" ablation.
+        rdr_weight: weight of the router-decorrelation regulariser (paper: plain sum, 1.0; 0 = off).
+        gumbel_tau: temperature of the Gumbel-sigmoid ablation.
+    """
+
+    ranks: tuple[int, ...] = (4, 8, 16, 32)
+    routing: str = "top_any"
+    top_k: int = 2
+    threshold: str = "dynamics"
+    token_wise: bool = True
+    rdr_weight: float = 1.0
+    gumbel_tau: float = 1.0
+
+    def validate(self):
+        if not self.ranks or min(self.ranks) < 1:
+            raise ValueError(f"DyMoESConfig.ranks must be positive ints, got {self.ranks}")
+        _check_choice("DyMoESConfig.routing", self.routing, ("top_any", "top_k", "gumbel"))
+        _check_choice("DyMoESConfig.threshold", self.threshold, ("dynamics", "shared"))
+        if not 1 <= self.top_k <= len(self.ranks):
+            raise ValueError(f"DyMoESConfig.top_k must be in [1, {len(self.ranks)}], got {self.top_k}")
+        _at_least(self, "rdr_weight", 0)
+        _positive(self, "gumbel_tau")
 
 
 def lowrank_mix(x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, weights: torch.Tensor,
