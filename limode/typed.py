@@ -54,10 +54,8 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             return bool(value)
         raise bad("true or false")
     if hint is int:
-        if isinstance(value, numbers.Integral) and not isinstance(value, bool):
-            return int(value)
-        if isinstance(value, numbers.Real) and float(value).is_integer():
-            return int(value)
+        if isinstance(value, numbers.Real) and not isinstance(value, bool) and float(value).is_integer():
+            return int(value)  # 3, 3.0, numpy integers; never a flag
         if isinstance(value, str):
             try:
                 return int(value.strip())

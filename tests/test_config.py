@@ -41,6 +41,7 @@ def test_set_converts_text_to_the_fields_types():
     ("dymoes.top_k=two", "DyMoESConfig.top_k: expected an integer, got 'two'"),
     ("lifelong.epochs=abc", "TrainConfig.epochs: expected an integer"),
     ("lifelong.epochs=2.5", "TrainConfig.epochs: expected an integer, got 2.5"),
+    ("lifelong.epochs=true", "TrainConfig.epochs: expected an integer, got True"),
     ("lifelong.lr=fast", "TrainConfig.lr: expected a number"),
     ("lifelong.lr=nan", "TrainConfig.lr must be a finite number > 0"),
     ("lifelong.max_steps_per_epoch=0", "TrainConfig.max_steps_per_epoch must be >= 1"),
