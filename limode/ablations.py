@@ -18,16 +18,14 @@ With `tasks`, every row (the default one included) runs on the first `tasks` lif
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import copy
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 
 from limode.config import RunConfig, apply_set
 from limode.trainer import _job_init, _lifelong_job, aggregate, reusable_pretrain
-from limode.utils import write_json_atomic
+from limode.utils import worker_pool, write_json_atomic
 
 # row -> (pre-trained backbone, --set assignments)
 ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -110,7 +108,7 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
         out["wall_s"] = round(time.time() - t0, 1)
         write_json_atomic(run_dir / "ablations.json", out)
 
-    with cf.ProcessPoolExecutor(max(1, jobs), mp_context=mp.get_context("spawn"), initializer=_job_init) as pool:
+    with worker_pool(max(1, jobs), _job_init) as pool:
         futs = [(row, s, pool.submit(_lifelong_job, d, "limode", s, ck, str(run_dir / "ablations" / row)))
                 for row, s, d, ck in work]
         for row, s, f in futs:

@@ -9,27 +9,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 from safetensors.torch import load_file, save_file
 
 from limode.config import LifelongExpertConfig, _from_dict, PolicyConfig
 from limode.policy.model import Policy
-from limode.utils import atomic_path, write_json_atomic
+from limode.utils import atomic_write, write_json_atomic
 
 
 def save_checkpoint(policy: Policy, directory: Path, adapters: dict | None = None, **meta) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().clone() for k, v in policy.state_dict().items()}
-    tmp = atomic_path(directory / "model.safetensors")
-    try:
+    with atomic_write(directory / "model.safetensors") as tmp:
         save_file(state, str(tmp))
-        os.replace(tmp, directory / "model.safetensors")
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     spec = {"policy": dataclasses.asdict(policy.cfg), "obs_shapes": {k: list(v) for k, v in policy.obs_shapes.items()},
             "action_dim": policy.action_dim, "lang_dim": policy.lang_dim, "adapters": adapters, **meta}
     write_json_atomic(directory / "config.json", spec)
@@ -96,6 +90,10 @@ def load_checkpoint(directory: Path, expect: dict | None = None) -> tuple[Policy
         state = load_file(str(weights))
     except Exception as e:  # safetensors raises its own error types on corrupt files
         raise ValueError(f"{weights}: unreadable safetensors file ({e})") from None
+    bad = [k for k, v in state.items() if v.is_floating_point() and not bool(v.isfinite().all())]
+    if bad:
+        raise ValueError(f"{weights}: {len(bad)} of {len(state)} tensors hold NaN or inf values (first: {bad[0]}); "
+                         f"a diverged checkpoint is not loaded")
     try:
         missing, unexpected = policy.load_state_dict(state, strict=False)
     except RuntimeError as e:  # shape mismatches

@@ -22,7 +22,7 @@ def _ints(s: str) -> tuple[int, ...]:
 
 
 def add_common(p: argparse.ArgumentParser, eval_episodes: bool = True) -> None:
-    p.add_argument("--preset", default="quick", choices=sorted(PRESETS),
+    p.add_argument("--preset", choices=sorted(PRESETS),
                    help="named configuration to start from (default: quick)")
     p.add_argument("--data-dir", help="folder of demo hdf5 files (default: $LIMODE_CACHE/demos/<benchmark>)")
     p.add_argument("--obs-mode", choices=("state", "image"), help="observations: state vectors or camera images")
@@ -35,7 +35,7 @@ def add_common(p: argparse.ArgumentParser, eval_episodes: bool = True) -> None:
 
 
 def build_config(args) -> RunConfig:
-    cfg = get_preset(args.preset)
+    cfg = get_preset(args.preset or "quick")
     if getattr(args, "data_dir", None):
         cfg.data.data_dir = args.data_dir
     if getattr(args, "obs_mode", None):
@@ -59,12 +59,36 @@ def build_config(args) -> RunConfig:
 
 
 # ---------------------------------------------------------------------------- commands
+_SETTINGS = ("preset", "data_dir", "obs_mode", "episodes", "workers", "threads", "jobs", "methods", "seeds", "set",
+             "pretrained", "tasks", "checkpoint", "method", "seed", "out")
+
+
+def resumed_config(args) -> tuple[RunConfig, dict]:
+    """--resume DIR: the config and options the run in DIR started with; no other setting may be given."""
+    from limode.rundir import read_run
+
+    given = [f"--{k.replace('_', '-')}" for k in _SETTINGS
+             if getattr(args, k, None) not in (None, [], args.defaults.get(k))]
+    if given:
+        raise ValueError(f"--resume takes every setting from {Path(args.resume) / 'run.json'}; drop {', '.join(given)}")
+    d, options = read_run(Path(args.resume), args.cmd)
+    try:
+        return RunConfig.from_dict(d), options
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{Path(args.resume) / 'run.json'}: bad config ({e})") from None
+
+
 def cmd_run(args) -> None:
     from limode.trainer import format_table, run
 
-    cfg = build_config(args)
-    out = Path(args.out or f"runs/{cfg.name}")
-    results = run(cfg, out, Path(args.pretrained) if args.pretrained else None)
+    if args.resume:
+        cfg, options = resumed_config(args)
+        out, pretrained = Path(args.resume), options.get("pretrained")
+    else:
+        cfg = build_config(args)
+        out, pretrained = Path(args.out or f"runs/{cfg.name}"), args.pretrained
+    args.resume_hint = f"limode run --resume {out}"
+    results = run(cfg, out, Path(pretrained) if pretrained else None, resume=bool(args.resume))
     print(format_table(results))
     print(f"wall time {results['wall_s']:.0f} s; results in {out / 'results.json'}")
 
@@ -138,23 +162,41 @@ def cmd_lifelong(args) -> None:
     from limode.trainer import aggregate, format_table, lifelong, prepare_demos
     from limode.utils import write_json_atomic
 
-    cfg = build_config(args)
-    if args.tasks:
-        cfg.lifelong_tasks = _csv(args.tasks)
+    from limode import rundir
+    from limode.learners import get_learner
+    from limode.utils import provenance, route_mujoco_log
+
+    if args.resume:
+        cfg, opts = resumed_config(args)
+        out = Path(args.resume)
+        rundir.check_resumed(out, "lifelong", cfg.to_dict())
+    else:
+        if not args.checkpoint:
+            raise ValueError("--checkpoint is required (a pre-trained checkpoint directory from `limode pretrain`)")
+        cfg = build_config(args)
+        if args.tasks:
+            cfg.lifelong_tasks = _csv(args.tasks)
+        get_learner(args.method)  # an unknown method fails before the directory is laid out
+        out = Path(args.out or f"runs/{cfg.name}-lifelong")
+        opts = {"method": args.method, "seed": args.seed, "checkpoint": str(args.checkpoint)}
+        rundir.start_run(out, "lifelong", cfg.to_dict(), opts)
+    args.resume_hint = f"limode lifelong --resume {out}"
+    method, seed = opts["method"], opts["seed"]
+    route_mujoco_log(out / "mujoco.log")
     torch.set_num_threads(cfg.threads)
     bench = get_benchmark(cfg.benchmark)
     demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
-    out = Path(args.out or f"runs/{cfg.name}-lifelong")
     ev = Evaluator.from_config(bench, cfg)
     try:
-        rec = lifelong(cfg, bench, args.method, args.seed, Path(args.checkpoint), demos, ev, out)
+        rec = lifelong(cfg, bench, method, seed, Path(opts["checkpoint"]), demos, ev, out)
     finally:
         ev.close()
-    results = {"benchmark": cfg.benchmark, "preset": cfg.name, "seeds": [args.seed],
-               "methods": {args.method: aggregate([rec], [args.seed])}}
+    results = {"benchmark": cfg.benchmark, "preset": cfg.name, "seeds": [seed],
+               "methods": {method: aggregate([rec], [seed])}, "config": cfg.to_dict(), "provenance": provenance()}
     write_json_atomic(out / "results.json", results)
+    rundir.log_event(out, "done")
     print(format_table(results))
-    print(f"results in {out / 'results.json'}; final checkpoint in {out / args.method / f'seed{args.seed}'}")
+    print(f"results in {out / 'results.json'}; final checkpoint in {out / method / f'seed{seed}'}")
 
 
 def cmd_eval(args) -> None:
@@ -174,6 +216,8 @@ def cmd_eval(args) -> None:
     tasks = _csv(args.tasks) if args.tasks else tuple(spec.get("tasks", ()))
     if not tasks:
         raise ValueError("no tasks: pass --tasks (the checkpoint's config.json names none)")
+    for t in tasks:
+        bench.check_task(t)
     lang = task_embeddings(bench, tasks, policy.cfg.language)
     ev = Evaluator.from_config(bench, cfg, policy.cfg.obs_mode, policy.cfg.image_size, args.max_steps)
     lora = banks(policy, TaskLoRA)
@@ -238,6 +282,9 @@ def main(argv=None) -> int:
     p.add_argument("--pretrained", metavar="RUN_DIR",
                    help="use RUN_DIR/pretrain/<backbone>-seed<s> (made with the same settings) instead of "
                         "pre-training again; missing ones are pre-trained")
+    p.add_argument("--resume", metavar="RUN_DIR",
+                   help="continue the stopped run in RUN_DIR with its own settings (run.json): finished "
+                        "pre-trainings, tasks and jobs are kept, the results equal an uninterrupted run's")
     p.set_defaults(fn=cmd_run)
 
     p = sub.add_parser("demos", help="generate scripted-expert demonstrations (hdf5, one file per task; resumable)")
@@ -266,11 +313,13 @@ def main(argv=None) -> int:
 
     p = sub.add_parser("lifelong", help="stage 2: one method over the lifelong task sequence from a checkpoint")
     add_common(p)
-    p.add_argument("--checkpoint", required=True, help="pre-trained checkpoint directory (from `limode pretrain`)")
+    p.add_argument("--checkpoint", help="pre-trained checkpoint directory (from `limode pretrain`); required "
+                   "unless --resume")
     p.add_argument("--method", default="limode", help="limode, seqft, er, tail or multitask")
     p.add_argument("--tasks", help="comma-separated lifelong tasks in order (default: the preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="run directory (default: runs/<preset>-lifelong)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue the stopped `limode lifelong` run in RUN_DIR")
     p.set_defaults(fn=cmd_lifelong)
 
     p = sub.add_parser("eval", help="roll out a checkpoint on held-out layouts")
@@ -310,13 +359,18 @@ def main(argv=None) -> int:
     p.set_defaults(fn=cmd_bench)
 
     args = ap.parse_args(argv)
+    args.defaults = {a.dest: a.default for a in sub.choices[args.cmd]._actions}
     try:
+        from limode.utils import route_mujoco_log
+
+        route_mujoco_log(None)  # MuJoCo's warnings to stderr, not MUJOCO_LOG.TXT in the cwd (runs: into their dir)
         args.fn(args)
     except (ValueError, FileNotFoundError, IndexError) as e:
         print(f"limode {args.cmd}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"limode {args.cmd}: interrupted", file=sys.stderr)
+        hint = getattr(args, "resume_hint", None)
+        print(f"limode {args.cmd}: interrupted" + (f"; continue with `{hint}`" if hint else ""), file=sys.stderr)
         return 130
     return 0
 

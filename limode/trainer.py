@@ -7,6 +7,7 @@ writes `results.json` (atomically) plus a success-matrix heatmap per method.
 from __future__ import annotations
 
 import dataclasses
+import random
 import time
 from pathlib import Path
 
@@ -23,7 +24,9 @@ from limode.eval.rollout import Evaluator
 from limode.learners import get_learner
 from limode.policy.language import lang_dim, task_embeddings
 from limode.policy.model import Policy
-from limode.utils import NonFiniteLoss, optimizer_step, provenance, seed_everything, write_json_atomic
+from limode import rundir
+from limode.utils import (NonFiniteLoss, optimizer_step, provenance, route_mujoco_log, seed_everything, stop_pool,
+                          spawn_pool, write_json_atomic)
 
 
 _BARS = {"disable": None}  # progress bars: on a terminal only (tqdm's None); parallel jobs turn them off
@@ -82,6 +85,7 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
     bar = tqdm(total=tc.epochs * steps_per_epoch, desc=f"pretrain {backbone} seed{seed}", unit="step", **_BARS)
     steps, t_start = 0, time.time()
     for epoch in range(tc.epochs):
+        nll_sum, n = 0.0, 0
         for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
             nll, info = policy(batch)
             loss = nll + rdr_w * policy.rdr_loss() if rdr_w else nll
@@ -92,14 +96,19 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
                                     f"no checkpoint written") from None
             sched.step()
             steps += 1
+            nll_sum, n = nll_sum + info["nll"], n + 1
             bar.update(1)
             bar.set_postfix(nll=f"{info['nll']:.3f}", epoch=epoch + 1)
+        rundir.log_event(out_dir, "pretrain_epoch", backbone=backbone, seed=seed, epoch=epoch + 1, steps=steps,
+                         nll=nll_sum / max(1, n), wall_s=round(time.time() - t_start, 2))
     bar.close()
     log(f"[pretrain {backbone} seed {seed}] {steps} steps in {time.time() - t_start:.0f} s, "
         f"last nll {info['nll']:.3f}" if steps else f"[pretrain {backbone} seed {seed}] no steps")
     ckpt = out_dir / "pretrain" / f"{backbone}-seed{seed}"
     save_checkpoint(policy, ckpt, benchmark=bench.name, tasks=tasks, stage="pretrain", backbone=backbone,
                     **pretrain_settings(cfg, seed))
+    rundir.log_event(out_dir, "pretrain_done", backbone=backbone, seed=seed, steps=steps,
+                     wall_s=round(time.time() - t_start, 2), checkpoint=str(ckpt))
     return ckpt
 
 
@@ -152,27 +161,45 @@ def episode_caps(cfg: RunConfig, demo_list) -> list[int | None]:
 
 def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, demos: dict, evaluator: Evaluator,
              out_dir: Path | None = None) -> dict:
-    """LIBERO's lifelong protocol for one method and seed; returns its result record."""
+    """LIBERO's lifelong protocol for one method and seed; returns its result record.
+
+    With `out_dir` (a run directory) the job's state is saved there after every task and its
+    record when it ends; called again on the same directory it continues after the last saved
+    task (or returns the finished record), with the results an uninterrupted job gives."""
+    if out_dir is not None and (done := rundir.read_record(out_dir, method, seed)) is not None:
+        return done
     t0 = time.time()
-    seed_everything(seed)
-    learner_cls = get_learner(method)
-    p = cfg.policy
-    policy, _ = load_checkpoint(pretrained, expect={  # refuse a checkpoint made for other observations
-        "obs_shapes": bench.obs_shapes(p.obs_mode, p.image_size), "action_dim": bench.action_dim,
-        "lang_dim": lang_dim(p.language, bench)})
-    learner = learner_cls(policy, cfg)
     tasks = list(demos)
     lang = task_embeddings(bench, tasks, cfg.policy.language)
     demo_list = [demos[t] for t in tasks]
     tc = cfg.lifelong
     K = len(tasks)
-    S = [[None] * K for _ in range(K)]
-    curves, selected, drift = [], [], []
-    rng = np.random.default_rng(seed)
-    keys = list(policy.obs_shapes)
     caps = episode_caps(cfg, demo_list)
-
-    spent = {"train_s": 0.0, "eval_s": 0.0}
+    spath = rundir.state_path(out_dir, method, seed) if out_dir is not None else None
+    if spath is not None and spath.exists():
+        st = rundir.load_state(spath)
+        if st["tasks"] != tasks:
+            raise ValueError(f"{spath}: saved for tasks {st['tasks']}, this run has {tasks}")
+        learner, rng, rows = st["learner"], st["rng"], st["rows"]
+        torch.set_rng_state(st["torch_rng"])
+        np.random.set_state(st["numpy_rng"])
+        random.setstate(st["python_rng"])
+        spent = st["spent"]
+        log(f"[{method} seed {seed}] resumed after task {st['next_task']}/{K} from {spath}")
+        rundir.log_event(out_dir, "job_resumed", method=method, seed=seed, next_task=st["next_task"] + 1)
+    else:
+        seed_everything(seed)
+        p = cfg.policy
+        policy, _ = load_checkpoint(pretrained, expect={  # refuse a checkpoint made for other observations
+            "obs_shapes": bench.obs_shapes(p.obs_mode, p.image_size), "action_dim": bench.action_dim,
+            "lang_dim": lang_dim(p.language, bench)})
+        learner = get_learner(method)(policy, cfg)
+        rng = np.random.default_rng(seed)
+        rows = {"S": [[None] * K for _ in range(K)], "curves": [], "selected": [], "drift": []}
+        spent = {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
+    S, curves, selected, drift = rows["S"], rows["curves"], rows["selected"], rows["drift"]
+    keys = list(learner.policy.obs_shapes)
+    start = len(curves)  # tasks finished before this call
 
     def evaluate(j: int) -> float:
         t = time.time()
@@ -180,7 +207,8 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         spent["eval_s"] += time.time() - t
         return sr
 
-    for k, task in enumerate(tasks):
+    for k in range(start, K):
+        task = tasks[k]
         data = learner.training_data(k, demo_list, lang, cfg.policy.history, keys)
         learner.start_task(k, data)
         evals = sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
@@ -190,18 +218,23 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         for epoch in bar:
             learner.start_epoch(epoch)
             t = time.time()
+            losses = []
             for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
                 try:
                     info = learner.observe(batch)
                 except NonFiniteLoss as e:
                     raise NonFiniteLoss(f"{method} seed {seed}, task {k + 1} ({task}), epoch {epoch}: {e}; "
                                         f"no results written") from None
+                losses.append(info["loss"])
             spent["train_s"] += time.time() - t
+            event = {"method": method, "seed": seed, "task": k + 1, "epoch": epoch, "loss": float(np.mean(losses))}
             if epoch in evals:
                 sr = evaluate(k)
                 curve.append(sr)
+                event["success"] = sr
                 if sr >= best:  # keep the best checkpoint; on ties the later (more trained) one
                     best, snap = sr, learner.snapshot()
+            rundir.log_event(out_dir, "epoch", **event)
             bar.set_postfix(loss=f"{info['loss']:.3f}", sr=f"{curve[-1]:.2f}")
         bar.close()
         learner.restore(snap)
@@ -216,10 +249,17 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         drift.append(learner.router_drift())
         log(f"[{method} seed {seed}] after task {k + 1}/{K} ({task}): curve {np.round(curve, 2).tolist()}, "
             f"selected {best:.2f}, row {np.round(S[k][:k + 1], 2).tolist()}")
+        if spath is not None:  # everything the next task depends on, RNG states included
+            spent_now = dict(spent, wall_s=spent["wall_s"] + time.time() - t0)
+            rundir.save_state(spath, {"tasks": tasks, "next_task": k + 1, "learner": learner, "rng": rng,
+                                      "rows": rows, "spent": spent_now, "torch_rng": torch.get_rng_state(),
+                                      "numpy_rng": np.random.get_state(), "python_rng": random.getstate()})
+            rundir.log_event(out_dir, "task", method=method, seed=seed, task=k + 1, name=task, curve=curve,
+                             selected=best, row=S[k][:k + 1], wall_s=round(spent_now["wall_s"], 1))
     if out_dir is not None:
         save_checkpoint(learner.policy, out_dir / method / f"seed{seed}", learner.adapter_spec(),
                         benchmark=bench.name, tasks=tasks, stage="lifelong", method=method)
-    return {
+    record = {
         "tasks": tasks,
         "success_matrix": S,
         "curves": curves,
@@ -229,10 +269,15 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "trainable_params": learner.trainable_params(),
         "total_params": learner.total_params(),
         "replay_bytes_per_task": learner.replay_bytes_per_task(),
-        "wall_s": round(time.time() - t0, 1),
+        "wall_s": round(spent["wall_s"] + time.time() - t0, 1),  # over every part of a resumed job
         "train_s": round(spent["train_s"], 1),  # optimisation steps
         "eval_s": round(spent["eval_s"], 1),  # rollouts (curves and rows)
     }
+    if out_dir is not None:
+        rundir.write_record(out_dir, method, seed, record)
+        rundir.log_event(out_dir, "job_done", method=method, seed=seed, metrics=record["metrics"],
+                         wall_s=record["wall_s"])
+    return record
 
 
 def _same_weights(a: dict, b: dict) -> bool:
@@ -293,66 +338,76 @@ def _lifelong_job(cfg_dict: dict, method: str, seed: int, ckpt: str, out: str) -
         evaluator.close()
 
 
-def run(cfg: RunConfig, out: Path, pretrained: Path | None = None) -> dict:
+def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool = False) -> dict:
     """The whole experiment. With cfg.jobs > 1 the (seed, backbone) pre-trainings and the
     (seed, method) lifelong runs are independent jobs on a pool of that many processes, each with
     one torch thread and in-process evaluation (a policy of this size is per-op-overhead bound, so
     processes scale where threads do not); the results equal those of a cfg.jobs = 1 run with
     cfg.threads = 1 and cfg.eval.workers = 1, whatever the number of jobs. `pretrained`: a run
     directory whose pretrain/<backbone>-seed<s> checkpoints of the same settings are used instead
-    of pre-training again."""
+    of pre-training again. `out` is laid out first (limode.rundir); resume=True continues the run
+    stopped there (finished pre-trainings, tasks and jobs are not redone) with the results an
+    uninterrupted run gives."""
     out = Path(out)
-    torch.set_num_threads(cfg.threads)
     bench = get_benchmark(cfg.benchmark)
     for m in cfg.methods:
         get_learner(m)  # fail fast on an unknown method name
+    options = {"pretrained": str(pretrained) if pretrained is not None else None}
+    if resume:
+        rundir.check_resumed(out, "run", cfg.to_dict())
+    else:
+        rundir.start_run(out, "run", cfg.to_dict(), options)
+    route_mujoco_log(out / "mujoco.log")
+    torch.set_num_threads(cfg.threads)
     t0 = time.time()
     base = prepare_demos(cfg, bench, cfg.base_tasks, strict=False)
     life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
     per_method: dict[str, list] = {m: [] for m in cfg.methods}
     backbones = sorted({backbone_of(m, cfg) for m in cfg.methods})
     reused = {}
-    if pretrained is not None:
+    for root in ([pretrained] if pretrained is not None else []) + ([out] if resume else []):
         for s in cfg.seeds:
             for b in backbones:
-                ck = reusable_pretrain(cfg, bench, b, s, list(base), pretrained)
+                ck = None if (s, b) in reused else reusable_pretrain(cfg, bench, b, s, list(base), root)
                 if ck is not None:
                     reused[(s, b)] = ck
                     log(f"pre-trained {b} seed {s}: reusing {ck}")
+    done = {(s, m): rec for s in cfg.seeds for m in cfg.methods
+            if (rec := rundir.read_record(out, m, s)) is not None}
+    if done:
+        log(f"resumed: {len(done)} of {len(cfg.seeds) * len(cfg.methods)} (seed, method) jobs already finished")
     if cfg.jobs > 1:
-        import concurrent.futures as cf
-        import multiprocessing as mp
-
         d = cfg.to_dict()
-        with cf.ProcessPoolExecutor(cfg.jobs, mp_context=mp.get_context("spawn"), initializer=_job_init) as pool:
-            def fail(e):  # a failed job: drop the queued ones instead of running them for nothing
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise e
-
+        pool = spawn_pool(cfg.jobs, _job_init)
+        try:
             pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out), list(base)) for s in cfg.seeds
-                   for b in backbones if (s, b) not in reused}
+                   for b in backbones if (s, b) not in reused
+                   and any((s, m) not in done and backbone_of(m, cfg) == b for m in cfg.methods)}
             futs = {}
             for s in cfg.seeds:
                 for m in cfg.methods:
+                    if (s, m) in done:
+                        continue
                     key = (s, backbone_of(m, cfg))
-                    try:
-                        ckpt = str(reused[key]) if key in reused else pre[key].result()
-                    except Exception as e:
-                        fail(e)
+                    ckpt = str(reused[key]) if key in reused else pre[key].result()
                     futs[(s, m)] = pool.submit(_lifelong_job, d, m, s, ckpt, str(out))
             for s in cfg.seeds:
                 for m in cfg.methods:
-                    try:
-                        per_method[m].append(futs[(s, m)].result())
-                    except Exception as e:
-                        fail(e)
+                    per_method[m].append(done[(s, m)] if (s, m) in done else futs[(s, m)].result())
+        except BaseException:  # a failed job or Ctrl-C: drop the queued jobs and stop the running ones
+            stop_pool(pool)
+            raise
+        pool.shutdown()
     else:
         evaluator = Evaluator.from_config(bench, cfg)
         try:
             for seed in cfg.seeds:
-                ckpts = {b: reused.get((seed, b)) or pretrain(cfg, bench, b, seed, base, out) for b in backbones}
+                todo = [m for m in cfg.methods if (seed, m) not in done]
+                ckpts = {b: reused.get((seed, b)) or pretrain(cfg, bench, b, seed, base, out) for b in backbones
+                         if any(backbone_of(m, cfg) == b for m in todo)}
                 for m in cfg.methods:
-                    per_method[m].append(lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
+                    per_method[m].append(done.get((seed, m)) or
+                                         lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
         finally:
             evaluator.close()
     results = {
@@ -364,11 +419,14 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None) -> dict:
         "config": cfg.to_dict(),
         "provenance": provenance(),
     }
+    if resume:
+        results["resumed"] = True
     from limode.eval.plots import success_heatmap
 
     for m, rec in results["methods"].items():
         success_heatmap(rec["success_matrix"], rec["tasks"], f"{m} ({cfg.name})", out / f"heatmap_{m}.png")
     write_json_atomic(out / "results.json", results)
+    rundir.log_event(out, "done", wall_s=results["wall_s"])
     return results
 
 

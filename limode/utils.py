@@ -1,6 +1,7 @@
 """Small shared helpers: atomic file writes, seeding, cache paths."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -65,17 +66,29 @@ def provenance() -> dict:
     return out
 
 
-def write_json_atomic(path: Path, obj) -> None:
+@contextlib.contextmanager
+def atomic_write(path: Path):
+    """`with atomic_write(path) as tmp:` write the file `tmp` (any writer: json, h5py, torch,
+    safetensors, matplotlib); when the block ends it is synced and renamed over `path`, and when
+    the block raises it is removed, so `path` is either its old self or complete, never half-written."""
+    path = Path(path)
     tmp = atomic_path(path)
     try:
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
+        yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    with atomic_write(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=1))
 
 
 def seed_everything(seed: int) -> None:
@@ -104,3 +117,87 @@ def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: fl
                             f"{opt.param_groups[0]['lr']:g})")
     opt.step()
     return value
+
+
+# ------------------------------------------------------------------------------ worker processes
+def _pool_init(parent: int, mujoco_log: str | None, fn, args) -> None:
+    """Every pool worker: die with the parent (Linux: the kernel sends SIGKILL when it dies, even
+    by SIGKILL, so no worker outlives it), leave Ctrl-C to the parent (which stops the pool), send
+    MuJoCo's warnings where the parent's go, then the pool's own initializer."""
+    import signal
+    import sys
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(1)
+    route_mujoco_log(mujoco_log)
+    if fn is not None:
+        fn(*args)
+
+
+def spawn_pool(workers: int, initializer=None, initargs: tuple = ()):
+    """A ProcessPoolExecutor of `spawn`ed workers that die with this process (see _pool_init)."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+
+    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_pool_init,
+                                  initargs=(os.getpid(), _MUJOCO_LOG[0], initializer, initargs))
+
+
+def stop_pool(pool) -> None:
+    """Stop a pool now: queued work cancelled, running workers killed (shutdown alone waits for them)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.kill()
+    for p in procs:
+        p.join(10)
+
+
+class worker_pool:
+    """`with worker_pool(n) as pool:` a spawn_pool that is shut down normally at the end of the
+    block and stopped at once (workers killed) when the block raises, Ctrl-C included."""
+
+    def __init__(self, workers: int, initializer=None, initargs: tuple = ()):
+        self.pool = spawn_pool(workers, initializer, initargs)
+
+    def __enter__(self):
+        return self.pool
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.pool.shutdown()
+        else:
+            stop_pool(self.pool)
+        return False
+
+
+_MUJOCO_LOG: list = [None]  # where this process sends MuJoCo's warnings (None: stderr)
+
+
+def route_mujoco_log(path: str | Path | None) -> None:
+    """Send MuJoCo's warnings to `path` (appended), or to stderr when None, instead of its default
+    of printing them and writing MUJOCO_LOG.TXT into the working directory. Worker pools made
+    afterwards (spawn_pool) do the same."""
+    _MUJOCO_LOG[0] = str(path) if path is not None else None
+    try:
+        import mujoco
+    except ImportError:
+        return
+
+    def warn(msg: str) -> None:
+        if _MUJOCO_LOG[0] is None:
+            import sys
+
+            print(f"MuJoCo warning: {msg}", file=sys.stderr)
+            return
+        with open(_MUJOCO_LOG[0], "a") as f:
+            f.write(f"{msg}\n")
+
+    mujoco.set_mju_user_warning(warn)

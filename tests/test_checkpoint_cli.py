@@ -52,6 +52,32 @@ def test_checkpoint_from_another_config_is_refused(tmp_path):
         load_checkpoint(tmp_path / "ck")
 
 
+def test_a_checkpoint_with_non_finite_weights_is_refused(tmp_path, capsys):
+    from limode.benchmarks import get_benchmark
+    from limode.trainer import make_policy
+
+    cfg = get_preset("smoke")
+    pol = make_policy(cfg, get_benchmark("metaworld"), "dense")
+    with torch.no_grad():
+        pol.head.logit.bias[0] = float("nan")
+    save_checkpoint(pol, tmp_path / "ck", benchmark="metaworld", tasks=list(cfg.lifelong_tasks))
+    with pytest.raises(ValueError, match="NaN or inf.*head.logit.bias"):
+        load_checkpoint(tmp_path / "ck")
+    assert main(["eval", "--checkpoint", str(tmp_path / "ck"), "--preset", "smoke", "--episodes", "1"]) == 2
+    assert "diverged checkpoint is not loaded" in capsys.readouterr().err
+
+
+def test_eval_names_an_unknown_task_on_a_one_hot_checkpoint(tmp_path, capsys):
+    from limode.benchmarks import get_benchmark
+    from limode.trainer import make_policy
+
+    cfg = get_preset("smoke")  # language="onehot"
+    save_checkpoint(make_policy(cfg, get_benchmark("metaworld"), "dense"), tmp_path / "ck", benchmark="metaworld")
+    assert main(["eval", "--checkpoint", str(tmp_path / "ck"), "--preset", "smoke", "--tasks", "hammer-v2"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown Meta-World task 'hammer-v2'" in err and "hammer-v3" in err
+
+
 def test_cli_rejects_bad_names(tmp_path, capsys):
     assert main(["run", "--preset", "smoke", "--methods", "limode,ewc", "--out", str(tmp_path / "r")]) == 2
     assert "unknown method 'ewc'" in capsys.readouterr().err

@@ -6,14 +6,13 @@ Generation is resumable (a task whose file already holds >= n demos is skipped) 
 from __future__ import annotations
 
 import concurrent.futures as cf
-import multiprocessing as mp
 import time
 from pathlib import Path
 
 import numpy as np
 
 from limode.data.hdf5 import Demos, Episode, count_demos, recorded_by_limode, write_demos
-from limode.utils import cache_dir
+from limode.utils import cache_dir, worker_pool
 
 
 def demo_path(data_dir: str | Path | None, bench, task: str, obs_mode: str, image_size: int,
@@ -117,9 +116,8 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
                 raise ValueError(f"{p} holds {c} demos, fewer than the {n} asked for, and limode did not record it, "
                                  f"so it is not replaced: {fix}give a --data-dir without it to record new demos")
     if todo:
-        ctx = mp.get_context("spawn")
         workers = bench.max_workers(max(1, min(workers, len(todo))))
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        with worker_pool(workers) as pool:
             futs = {pool.submit(record_task, benchmark_name, t, n, str(paths[t]), obs_mode, image_size, extra_steps,
                                 action_noise=noise): t
                     for t in todo}

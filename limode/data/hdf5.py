@@ -13,14 +13,13 @@ Files are written to a temporary sibling and renamed, so a crash never leaves a 
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from limode.utils import atomic_path
+from limode.utils import atomic_write
 
 
 @dataclass
@@ -45,32 +44,26 @@ RECORDED_BY = "limode"
 
 def write_demos(path: Path, demos: Demos, benchmark: str, attrs: dict | None = None) -> None:
     path = Path(path)
-    tmp = atomic_path(path)
-    try:
-        with h5py.File(tmp, "w") as f:
-            g = f.create_group("data")
-            g.attrs["instruction"] = demos.instruction
-            g.attrs["task"] = demos.task
-            g.attrs["benchmark"] = benchmark
-            g.attrs["problem_info"] = json.dumps({"language_instruction": demos.instruction})
-            g.attrs["recorded_by"] = RECORDED_BY  # a file without it is a user's: never replaced
-            for k, v in (attrs or {}).items():
-                g.attrs[k] = v
-            total = 0
-            for i, ep in enumerate(demos.episodes):
-                d = g.create_group(f"demo_{i}")
-                d.attrs["num_samples"] = len(ep)
-                for k, v in ep.obs.items():
-                    d.create_dataset(f"obs/{k}", data=v, compression="gzip" if v.dtype == np.uint8 else None)
-                d.create_dataset("actions", data=ep.actions.astype(np.float32))
-                if ep.states is not None:
-                    d.create_dataset("states", data=ep.states)
-                total += len(ep)
-            g.attrs["total"] = total
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_write(path) as tmp, h5py.File(tmp, "w") as f:
+        g = f.create_group("data")
+        g.attrs["instruction"] = demos.instruction
+        g.attrs["task"] = demos.task
+        g.attrs["benchmark"] = benchmark
+        g.attrs["problem_info"] = json.dumps({"language_instruction": demos.instruction})
+        g.attrs["recorded_by"] = RECORDED_BY  # a file without it is a user's: never replaced
+        for k, v in (attrs or {}).items():
+            g.attrs[k] = v
+        total = 0
+        for i, ep in enumerate(demos.episodes):
+            d = g.create_group(f"demo_{i}")
+            d.attrs["num_samples"] = len(ep)
+            for k, v in ep.obs.items():
+                d.create_dataset(f"obs/{k}", data=v, compression="gzip" if v.dtype == np.uint8 else None)
+            d.create_dataset("actions", data=ep.actions.astype(np.float32))
+            if ep.states is not None:
+                d.create_dataset("states", data=ep.states)
+            total += len(ep)
+        g.attrs["total"] = total
 
 
 def read_demos(path: Path, obs_keys: dict[str, tuple[int, ...]] | None = None, action_dim: int | None = None) -> Demos:

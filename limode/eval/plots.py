@@ -1,12 +1,11 @@
 """PNG figures: the success-matrix heatmap of a method."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
-from limode.utils import atomic_path
+from limode.utils import atomic_write
 
 
 def success_heatmap(matrix, tasks, title: str, path: Path) -> Path:
@@ -29,12 +28,9 @@ def success_heatmap(matrix, tasks, title: str, path: Path) -> Path:
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, fraction=0.046, label="success rate")
     fig.tight_layout()
-    tmp = atomic_path(Path(path))
     try:
-        fig.savefig(tmp, format="png", dpi=110)
-        os.replace(tmp, path)
+        with atomic_write(path) as tmp:
+            fig.savefig(tmp, format="png", dpi=110)
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
     return Path(path)

@@ -9,12 +9,12 @@ the task it is evaluating and runs a longer chunk in several lock-step rounds.
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import io
-import multiprocessing as mp
 
 import numpy as np
 import torch
+
+from limode.utils import spawn_pool, stop_pool
 
 _ENVS: dict = {}
 
@@ -112,8 +112,7 @@ class Evaluator:
 
     def _get_pool(self):
         if self._pool is None and self.workers > 1:
-            self._pool = cf.ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                                initializer=_init_worker)
+            self._pool = spawn_pool(self.workers, _init_worker)
         return self._pool
 
     def evaluate(self, policy, task: str, lang: np.ndarray, max_steps: int | None = None) -> float:
@@ -135,7 +134,12 @@ class Evaluator:
                 chunks = [c.tolist() for c in np.array_split(seeds, self.workers) if len(c)]
                 futs = [pool.submit(_worker_job, blob, self.bench.name, task, c, lang, max_steps,
                                     self.obs_mode, self.image_size, max_envs) for c in chunks]
-                results = [r for f in futs for r in f.result()]
+                try:
+                    results = [r for f in futs for r in f.result()]
+                except BaseException:  # a failed worker or Ctrl-C: stop the others now
+                    stop_pool(pool)
+                    self._pool = None
+                    raise
         finally:
             policy.train(was_training)
         return float(np.mean(results))

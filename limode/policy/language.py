@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from limode.utils import atomic_path, cache_dir
+from limode.utils import atomic_write, cache_dir
 
 MINILM_DIM = 384
 
@@ -21,6 +21,8 @@ def lang_dim(kind: str, benchmark) -> int:
 
 def task_embeddings(benchmark, tasks, kind: str) -> np.ndarray:
     """(len(tasks), D) float32 embeddings of the tasks' instructions."""
+    for t in tasks:
+        benchmark.check_task(t)  # an unknown name: the benchmark's error, with close matches
     if kind == "onehot":
         eye = np.eye(len(benchmark.tasks), dtype=np.float32)
         return eye[[benchmark.tasks.index(t) for t in tasks]]
@@ -42,10 +44,8 @@ def _minilm_table(benchmark) -> dict[str, np.ndarray]:
             return table
     emb = embed_minilm(texts)
     table = {_key(t): e for t, e in zip(texts, emb)}
-    tmp = atomic_path(path.with_suffix(".npz"))
-    with open(tmp, "wb") as f:
+    with atomic_write(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **table)
-    os.replace(tmp, path)
     return table
 
 

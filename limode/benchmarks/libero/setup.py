@@ -56,8 +56,9 @@ def ensure_libero() -> Path:
                "assets": str(assets)}
         path = cfg_dir / "config.yaml"
         if not path.exists() or yaml.safe_load(path.read_text()) != cfg:
-            tmp = path.with_suffix(".tmp")
-            tmp.write_text(yaml.safe_dump(cfg))
-            os.replace(tmp, path)
+            from limode.utils import atomic_write
+
+            with atomic_write(path) as tmp:
+                tmp.write_text(yaml.safe_dump(cfg))
     _READY = True
     return root

@@ -1,0 +1,136 @@
+"""A run directory: what `limode run` and `limode lifelong` write, and how a stopped run resumes.
+
+    DIR/run.json                        the command, its options and resolved config (written first)
+    DIR/log.jsonl                       one JSON line per epoch, evaluation, task and job
+    DIR/mujoco.log                      the simulator's warnings (not MUJOCO_LOG.TXT in the cwd)
+    DIR/pretrain/<backbone>-seed<s>/    stage-1 checkpoints (config.json written last: complete ones are reused)
+    DIR/state/<method>-seed<s>.pt       a lifelong job's state after its last finished task
+    DIR/records/<method>-seed<s>.json   a finished job's record (its state file is then removed)
+    DIR/<method>/seed<s>/               final checkpoints;  DIR/results.json, DIR/heatmap_*.png
+
+Every file is written atomically, so a run killed at any moment (SIGKILL included) leaves each
+file whole or absent, and `--resume DIR` continues from the last finished (seed, method, task).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+
+from limode.utils import atomic_write, write_json_atomic
+
+RUN_FILE = "run.json"
+
+
+def _check_out(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file; a run needs a directory")
+
+
+def start_run(out: Path, command: str, config: dict, options: dict) -> None:
+    """Lay out `out` for a new run: run.json before any work. Refuses a file, a directory that
+    holds a run (finished or not: --resume continues it) and a non-empty directory without one."""
+    out = Path(out)
+    _check_out(out)
+    spec_path = out / RUN_FILE
+    if spec_path.exists():
+        state = "a finished" if (out / "results.json").exists() else "an unfinished"
+        raise ValueError(f"--out {out} already holds {state} run ({spec_path}); continue it with "
+                         f"`limode {command} --resume {out}`, or choose another --out")
+    if out.is_dir() and any(out.iterdir()):
+        raise ValueError(f"--out {out} is not empty and holds no limode run ({RUN_FILE}); choose a new or empty "
+                         f"directory (nothing in it is overwritten)")
+    write_json_atomic(spec_path, {"command": command, "options": options, "config": config})
+    log_event(out, "start", command=command)
+
+
+def read_run(out: Path, command: str) -> tuple[dict, dict]:
+    """(config dict, options) of the run in `out`, for --resume."""
+    out = Path(out)
+    _check_out(out)
+    spec_path = out / RUN_FILE
+    if not spec_path.exists():
+        raise ValueError(f"--resume {out}: no {RUN_FILE} there, so no run to continue "
+                         f"(start one with `limode {command} --out {out}`)")
+    try:
+        spec = json.loads(spec_path.read_text())
+        stored, cfg, opts = spec["command"], spec["config"], spec["options"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{spec_path}: not a limode run file ({type(e).__name__}: {e})") from None
+    if stored != command:
+        raise ValueError(f"--resume {out}: that directory holds a `limode {stored}` run; "
+                         f"continue it with `limode {stored} --resume {out}`")
+    return cfg, opts
+
+
+def check_resumed(out: Path, command: str, config: dict) -> None:
+    """A resumed run must have the configuration it started with."""
+    stored, _ = read_run(out, command)
+    if json.loads(json.dumps(config)) != stored:
+        diff = sorted(k for k in set(stored) | set(config) if json.loads(json.dumps(config.get(k))) != stored.get(k))
+        raise ValueError(f"{Path(out) / RUN_FILE}: the run was started with other settings ({', '.join(diff)} "
+                         f"differ); resume it with its own (`limode {command} --resume {out}`)")
+    log_event(out, "resume", command=command)
+
+
+def log_event(out: Path | None, event: str, **fields) -> None:
+    """Append one line to out/log.jsonl (one write on an O_APPEND file: lines of parallel jobs
+    do not interleave). No-op without a run directory."""
+    if out is None:
+        return
+    path = Path(out) / "log.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    line = json.dumps({"time": round(time.time(), 3), "event": event, **fields}) + "\n"
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+    try:
+        os.write(fd, line.encode())
+    finally:
+        os.close(fd)
+
+
+def job_name(method: str, seed: int) -> str:
+    return f"{method}-seed{seed}"
+
+
+def state_path(out: Path, method: str, seed: int) -> Path:
+    return Path(out) / "state" / f"{job_name(method, seed)}.pt"
+
+
+def record_path(out: Path, method: str, seed: int) -> Path:
+    return Path(out) / "records" / f"{job_name(method, seed)}.json"
+
+
+def save_state(path: Path, state: dict) -> None:
+    """torch.save(state) to a temporary sibling, then renamed over `path`."""
+    with atomic_write(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_state(path: Path) -> dict:
+    """A state file this run wrote (a pickle: the learner with its policy, memories and
+    optimiser, the RNG states and the rows so far). Only this run's own files are loaded."""
+    try:
+        return torch.load(path, weights_only=False)
+    except Exception as e:  # a pickle error names no file
+        raise ValueError(f"{path}: unreadable resume state ({type(e).__name__}: {e}); delete it to redo that "
+                         f"job from its first task") from None
+
+
+def read_record(out: Path, method: str, seed: int) -> dict | None:
+    path = record_path(out, method, seed)
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e}); delete it to redo that job") from None
+
+
+def write_record(out: Path, method: str, seed: int, record: dict) -> None:
+    write_json_atomic(record_path(out, method, seed), record)
+    state = state_path(out, method, seed)
+    if state.exists():
+        state.unlink()

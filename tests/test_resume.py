@@ -1,0 +1,166 @@
+"""Kill a real `limode run` with SIGKILL at several points, resume it, and compare with an
+uninterrupted run field by field (weights included); no worker outlives its killed parent."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from limode.cli import main
+
+ARGS = ["run", "--preset", "smoke", "--methods", "limode,er,tail", "--jobs", "2"]
+TIMING = {"wall_s", "train_s", "eval_s"}
+
+
+def _descendants(pid: int) -> set[int]:
+    kids: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(d.name))
+    out, todo = set(), [pid]
+    while todo:
+        for c in kids.get(todo.pop(), []):
+            out.add(c)
+            todo.append(c)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _run_and_kill(out: Path, when, timeout: float = 300) -> None:
+    """Start `limode run`, SIGKILL the parent alone once when(out) holds, check its workers die."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "limode.cli", *ARGS, "--out", str(out)], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while not when(out):
+        assert proc.poll() is None, f"the run ended before the kill point: {proc.stderr.read().decode()[-2000:]}"
+        assert time.time() - t0 < timeout
+        time.sleep(0.02)
+    workers = _descendants(proc.pid)
+    proc.kill()
+    proc.wait()
+    proc.stderr.close()
+    deadline = time.time() + 30
+    while any(_alive(p) for p in workers) and time.time() < deadline:
+        time.sleep(0.1)
+    assert not [p for p in workers if _alive(p)], "workers outlived their SIGKILLed parent"
+
+
+def _strip(obj):
+    if isinstance(obj, dict):
+        return {k: _strip(v) for k, v in obj.items() if k not in TIMING}
+    if isinstance(obj, list):
+        return [_strip(v) for v in obj]
+    return obj
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "run"
+    assert main(ARGS + ["--out", str(out)]) == 0
+    return out
+
+
+KILL_POINTS = {
+    "during pre-training": lambda out: (out / "log.jsonl").exists() and "pretrain_epoch" in (out / "log.jsonl").read_text(),
+    "after a task, mid-job": lambda out: (out / "state" / "limode-seed0.pt").exists(),
+    "after a finished job": lambda out: (out / "records" / "er-seed0.json").exists(),
+}
+
+
+@pytest.mark.parametrize("point", list(KILL_POINTS))
+def test_killed_run_resumes_to_the_uninterrupted_results(reference, tmp_path, point):
+    out = tmp_path / "run"
+    _run_and_kill(out, KILL_POINTS[point])
+    assert not (out / "results.json").exists()
+    assert main(ARGS + ["--out", str(out)]) == 2  # an unfinished run is not overwritten
+    assert main(["run", "--resume", str(out)]) == 0
+    got, want = (json.loads((d / "results.json").read_text()) for d in (out, reference))
+    assert got["resumed"] is True
+    for m in want["methods"]:
+        assert _strip(got["methods"][m]) == _strip(want["methods"][m]), m
+        a, b = (load_file(d / m / "seed0" / "model.safetensors") for d in (out, reference))
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]), f"{m}: {k} differs after resuming"
+    assert got["config"] == want["config"]
+    events = [json.loads(line)["event"] for line in (out / "log.jsonl").read_text().splitlines()]
+    assert events[0] == "start" and "resume" in events and events[-1] == "done"
+    assert not list(out.rglob(".*.tmp")) and not list(out.glob("state/*.pt"))
+
+
+def test_run_directory_rules(reference, tmp_path, capsys):
+    assert main(ARGS + ["--out", str(reference)]) == 2  # a finished run is not overwritten either
+    assert "already holds a finished run" in capsys.readouterr().err
+    (tmp_path / "file").write_text("mine")
+    assert main(ARGS + ["--out", str(tmp_path / "file")]) == 2
+    assert "is a file" in capsys.readouterr().err
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "notes.txt").write_text("mine")
+    assert main(ARGS + ["--out", str(tmp_path / "full")]) == 2
+    assert "not empty" in capsys.readouterr().err and (tmp_path / "full" / "notes.txt").read_text() == "mine"
+    assert main(["run", "--resume", str(tmp_path / "nothing")]) == 2
+    assert "no run.json" in capsys.readouterr().err
+    assert main(["run", "--resume", str(reference), "--set", "lifelong.epochs=3"]) == 2
+    assert "drop --set" in capsys.readouterr().err
+    # resuming a finished run redoes nothing and gives its results again
+    before = json.loads((reference / "results.json").read_text())
+    assert main(["run", "--resume", str(reference)]) == 0
+    after = json.loads((reference / "results.json").read_text())
+    assert _strip(after["methods"]) == _strip(before["methods"])
+    assert not Path("MUJOCO_LOG.TXT").exists()
+
+
+def test_lifelong_command_resumes_from_its_saved_state(reference, tmp_path):
+    """`limode lifelong --out D`, its state after the first task kept and everything after it
+    removed (as a kill there leaves it), then `--resume D`: the uninterrupted job's record."""
+    import shutil
+
+    ck = reference / "pretrain" / "dymoes-seed0"
+    common = ["lifelong", "--preset", "smoke", "--method", "limode", "--checkpoint", str(ck)]
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert main(common + ["--out", str(full)]) == 0
+    assert main(common + ["--out", str(full)]) == 2  # not overwritten
+    # a copy of the run as it stood after task 1: state saved, no record, no results
+    assert main(common + ["--out", str(cut), "--tasks", "hammer-v3"]) == 0
+    assert main(["lifelong", "--resume", str(cut)]) == 0  # a finished one: redone from its record
+    shutil.rmtree(cut)
+    import limode.rundir as rd
+
+    saved = {}
+    real = rd.save_state
+
+    def keep_first(path, state):
+        real(path, state)
+        if not saved:
+            saved["bytes"] = Path(path).read_bytes()
+
+    rd.save_state = keep_first
+    try:
+        assert main(common + ["--out", str(cut)]) == 0
+    finally:
+        rd.save_state = real
+    for p in ("records", "results.json", "limode"):
+        shutil.rmtree(cut / p) if (cut / p).is_dir() else (cut / p).unlink()
+    rd.state_path(cut, "limode", 0).write_bytes(saved["bytes"])
+    assert main(["lifelong", "--resume", str(cut)]) == 0
+    got, want = (json.loads((d / "results.json").read_text()) for d in (cut, full))
+    assert _strip(got["methods"]) == _strip(want["methods"])
