@@ -31,14 +31,14 @@ from limode.utils import worker_pool, write_json_atomic
 ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": ("dymoes", ()),
     "dense": ("dense", ()),
-    "no-replay": ("dymoes", ("experts.replay=false",)),
-    "replay-1": ("dymoes", ("experts.replay_epochs=1",)),
-    "top1": ("dymoes", ("experts.top_k=1",)),
-    "top3": ("dymoes", ("experts.top_k=3",)),
-    "rank16": ("dymoes", ("experts.rank=16",)),
-    "rank32": ("dymoes", ("experts.rank=32",)),
-    "random-init": ("dymoes", ("experts.query_init=random",)),
-    "frozen-router": ("dymoes", ("experts.frozen_router=true",)),
+    "no-replay": ("dymoes", ("limode.replay=false",)),
+    "replay-1": ("dymoes", ("limode.replay_epochs=1",)),
+    "top1": ("dymoes", ("limode.top_k=1",)),
+    "top3": ("dymoes", ("limode.top_k=3",)),
+    "rank16": ("dymoes", ("limode.rank=16",)),
+    "rank32": ("dymoes", ("limode.rank=32",)),
+    "random-init": ("dymoes", ("limode.query_init=random",)),
+    "frozen-router": ("dymoes", ("limode.frozen_router=true",)),
 }
 # the rows of the paper's Tab. 4a / 5 that our switches reach (the default of `limode ablate`)
 PAPER_ROWS = ("default", "dense", "no-replay", "top1", "rank32", "random-init", "top3", "rank16")

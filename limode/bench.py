@@ -26,8 +26,8 @@ from contextlib import nullcontext
 import numpy as np
 import torch
 
-from limode.config import DyMoESConfig, LifelongExpertConfig, PolicyConfig, RunConfig, get_preset
-from limode.learners import get_learner
+from limode.config import DyMoESConfig, PolicyConfig, RunConfig, get_preset
+from limode.learners import make_learner
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 
@@ -77,7 +77,7 @@ def setup(preset: str, clip: str | None = None) -> BenchSetup:
             policy=PolicyConfig(obs_mode="image", vision="clip", clip=clip, embed_dim=256, n_layers=6, n_heads=8,
                                 history=10, dropout=0.0, image_size=128, clip_blocks_adapted=4),
             # 64 router inputs per layer and task: ~5 MB at these widths (256 would be ~20 MB)
-            experts=LifelongExpertConfig(rank=8, top_k=2, replay_tokens=64))
+            learners={"limode": {"rank": 8, "top_k": 2, "replay_tokens": 64}, "tail": {"rank": 8}})
         shapes = {"proprio": (12,), "agentview_rgb": (128, 128, 3)}  # LIBERO proprio + static camera
         return BenchSetup(cfg, shapes, 7, clip, pretrained)
     raise ValueError(f"unknown bench preset {preset!r}; available: {', '.join(BENCH_PRESETS)}")
@@ -89,7 +89,7 @@ def _policy(pcfg: PolicyConfig, shapes, action_dim: int, moe: bool) -> Policy:
 
 def _adapted(learner_name: str, cfg: RunConfig, pol: Policy, n_tasks: int):
     """The policy as that learner adapts it after `n_tasks` tasks: the learners' own placement."""
-    learner = get_learner(learner_name)(pol, cfg)
+    learner = make_learner(learner_name, pol, cfg)
     for k in range(n_tasks):
         learner.start_task(k)
     with torch.no_grad():  # finished experts are non-zero after training; so make them here
@@ -274,7 +274,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
     # coefficient replay memory of one task: replay_tokens router inputs per layer, fp16
     pol, lb = models["limode_stage2_10"]
     for b in lb:
-        b.remember(torch.randn(s.cfg.experts.replay_tokens, b.base.in_features))
+        b.remember(torch.randn(s.cfg.learners["limode"].replay_tokens, b.base.in_features))
     replay = sum(b.memory_bytes()[0] for b in lb)
     def ratio(name, key):  # per round against TAIL's time in the same round, then the median over rounds
         per = [a / b for a, b in zip(timed[name][key], timed["tail"][key])]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from safetensors.torch import load_file, save_file
 
-from limode.config import LifelongExpertConfig, _from_dict, PolicyConfig
+from limode.config import PolicyConfig, _from_dict
 from limode.policy.model import Policy
 from limode.utils import atomic_write, write_json_atomic
 
@@ -52,20 +52,12 @@ def build_policy(spec: dict, source: str = "config") -> Policy:
     policy = Policy(cfg, {k: tuple(v) for k, v in spec["obs_shapes"].items()}, spec["action_dim"], spec["lang_dim"])
     ad = spec.get("adapters")
     if ad:
-        from limode.moe import attach_adapters
+        from limode.moe import rebuild_adapters
 
         try:
-            e = LifelongExpertConfig(rank=ad["rank"], top_k=ad.get("top_k", 2),
-                                     shared_expert=ad.get("shared_expert", False),
-                                     scopes=tuple(ad["scopes"]), targets=tuple(ad["targets"]))
-            layers = attach_adapters(policy, ad["kind"], e)
-        except KeyError as err:
-            raise ValueError(f"{source}: 'adapters' lacks key {err}") from None
-        except ValueError as err:
-            raise ValueError(f"{source}: adapters: {err}") from None
-        for b in layers:
-            for _ in range(ad["n_experts"]):
-                b.add_expert()
+            rebuild_adapters(policy, ad)
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"{source}: {err}") from None
     return policy
 
 

@@ -2,7 +2,8 @@
 
 Every command starts from a preset (`--preset`, default `quick`) and maps its flags onto the
 RunConfig fields; `--set section.field=value` reaches any other field (e.g. the ablations:
-`--set dymoes.routing=top_k`, `--set experts.frozen_router=true`).
+`--set dymoes.routing=top_k`, `--set limode.frozen_router=true`; a learner's own settings are the
+section named after it: `--set er.memories_per_task=500`, `--set tail.rank=16`).
 """
 from __future__ import annotations
 
@@ -101,7 +102,7 @@ def cmd_demos(args) -> None:
 
     cfg = build_config(args)
     bench = get_benchmark(args.benchmark)
-    split = args.split or ("cw10" if bench.name == "metaworld" else "libero_object")
+    split = args.split or bench.default_split
     suite = bench.split(split)
     def pick(t: str) -> str:  # a task name, or its index in the split
         if not t.isdigit():
@@ -206,7 +207,7 @@ def cmd_eval(args) -> None:
     from limode.benchmarks import get_benchmark
     from limode.checkpoint import load_checkpoint
     from limode.eval.rollout import Evaluator
-    from limode.moe import TaskLoRA, banks
+    from limode.moe import needs_task_id, select_task
     from limode.policy.language import task_embeddings
 
     cfg = build_config(args)
@@ -220,17 +221,16 @@ def cmd_eval(args) -> None:
         bench.check_task(t)
     lang = task_embeddings(bench, tasks, policy.cfg.language)
     ev = Evaluator.from_config(bench, cfg, policy.cfg.obs_mode, policy.cfg.image_size, args.max_steps)
-    lora = banks(policy, TaskLoRA)
+    by_id = needs_task_id(policy)  # TAIL: the oracle task id, the task's position in the checkpoint's sequence
     ckpt_tasks = list(spec.get("tasks", ()))
+    for t in tasks if by_id else ():
+        if t not in ckpt_tasks:
+            raise ValueError(f"{args.checkpoint} picks its adapters by task id and has none for {t!r}; it "
+                             f"learned {ckpt_tasks}")
     rows = {}
     try:
         for t, l in zip(tasks, lang):
-            if lora:  # TAIL needs the oracle task id: the task's position in the checkpoint's sequence
-                if t not in ckpt_tasks:
-                    raise ValueError(f"TAIL checkpoint has no adapter for task {t!r}; it learned {ckpt_tasks}")
-                for b in lora:
-                    b.active = ckpt_tasks.index(t)
-            rows[t] = ev.evaluate(policy, t, l)
+            rows[t] = ev.evaluate(select_task(policy, ckpt_tasks.index(t)) if by_id else policy, t, l)
             print(f"{t:<28} success {rows[t]:.2f}")
     finally:
         ev.close()

@@ -71,59 +71,6 @@ class PolicyConfig(_Typed):
 
 
 @dataclass
-class LifelongExpertConfig(_Typed):
-    """Stage-2 adapters: LiMoEAM experts (paper Sec. III-B) and TAIL's task LoRA.
-
-    Fields:
-        rank: rank of each lifelong expert / task LoRA.
-        top_k: k of C(x) = softmax(TopK(W^T x)) (paper: 2).
-        frozen_router: ablation, router queries receive no gradient.
-        shared_expert: ablation, one expert shared by all tasks (coefficient 1, no router).
-        query_init: "task" (the new query points at the new task's mean router input, scaled to win
-            the top-k on most of its tokens; see LiMoEAM.init_query_from) or "random" (the paper
-            does not say how q_n is initialised).
-        replay: coefficient replay (L_RS) on or off.
-        replay_tokens: router inputs stored per layer per task for coefficient replay.
-        replay_weight: weight of L_RS.
-        replay_epochs: how many of each task's first training epochs carry L_RS on the stored
-            coefficients of the earlier tasks (paper: "replay for 10 epochs after each task" with
-            10 epochs per task, Tab. 5's 100 %; capped at the epochs per task; 0 = no replay).
-        scopes: the policy's sub-modules that get adapters: "encoders" (observation encoders and
-            their FiLM layers: TAIL's spatial-encoder adapters), "transformer" (the temporal
-            decoder), "head" (every linear of the GMM head: without it the pre-trained head's
-            near-deterministic mixtures (std ~1e-3) give a new task NLLs of ~1e5 that features
-            alone are slow to undo).
-        targets: linear-layer names adapted inside those scopes: "qkv", "proj" (attention, FiLM),
-            "fc1", "fc2" (FFN / base expert, state encoders), "out" (image encoder projection).
-    """
-
-    rank: int = 8
-    top_k: int = 2
-    frozen_router: bool = False
-    shared_expert: bool = False
-    query_init: str = "task"
-    replay: bool = True
-    replay_tokens: int = 256
-    replay_weight: float = 1.0
-    replay_epochs: int = 10
-    scopes: tuple[str, ...] = ("encoders", "transformer", "head")
-    targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
-
-    def validate(self):
-        for name in ("rank", "top_k", "replay_tokens"):
-            _at_least(self, name, 1)
-        _at_least(self, "replay_weight", 0)
-        _at_least(self, "replay_epochs", 0)
-        _check_choice("LifelongExpertConfig.query_init", self.query_init, ("task", "random"))
-        bad = set(self.targets) - {"qkv", "proj", "fc1", "fc2", "out"}
-        if bad:
-            raise ValueError(f"LifelongExpertConfig.targets: unknown {sorted(bad)}; expected qkv, proj, fc1, fc2, out")
-        bad = set(self.scopes) - {"encoders", "transformer", "head"}
-        if bad:
-            raise ValueError(f"LifelongExpertConfig.scopes: unknown {sorted(bad)}; expected encoders, transformer, head")
-
-
-@dataclass
 class TrainConfig(_Typed):
     """Optimisation of one stage (paper stage 2: AdamW 1e-4, batch 32, 10 epochs, eval every 2)."""
 
@@ -203,12 +150,12 @@ class RunConfig(_Typed):
     seeds: tuple[int, ...] = (0,)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     dymoes: DyMoESConfig = field(default_factory=DyMoESConfig)
-    experts: LifelongExpertConfig = field(default_factory=LifelongExpertConfig)
+    # one section per learner with settings of its own, named after it (its `Config`, in its file)
+    learners: dict = field(default_factory=dict)
     data: DataConfig = field(default_factory=DataConfig)
     pretrain: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20, lr=1e-3, eval_every=0))
     lifelong: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
-    er_memories_per_task: int = 1000  # stored sequences per old task for ER (LIBERO default)
     # backbone the baselines start from: "dense" (the paper's TAIL-style comparison) or "dymoes"
     # (every method on LiMoDE's pre-trained weights; one pre-training instead of two)
     baseline_backbone: str = "dense"
@@ -217,8 +164,12 @@ class RunConfig(_Typed):
     # lifelong runs; each job uses 1 torch thread and evaluates in its own process
     jobs: int = 1
 
+    def __post_init__(self):
+        self.learners = learner_sections(self.learners)
+        super().__post_init__()
+
     def validate(self):
-        for name, low in (("jobs", 1), ("threads", 1), ("er_memories_per_task", 1)):
+        for name, low in (("jobs", 1), ("threads", 1)):
             _at_least(self, name, low)
         if not self.seeds:
             raise ValueError("RunConfig.seeds must name at least one seed")
@@ -229,7 +180,50 @@ class RunConfig(_Typed):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
-        return _from_dict(cls, d)
+        return _from_dict(cls, _migrate(d))
+
+
+def learner_sections(given: dict) -> dict:
+    """{learner name: its Config} for every registered learner that has one: given sections
+    (a Config, or a dict of its fields) checked, the others at their defaults."""
+    from limode.learners import LEARNERS, available
+
+    if not isinstance(given, dict):
+        raise ValueError(f"RunConfig.learners: expected a mapping of learner name to settings, got {given!r}")
+    own = {n: LEARNERS[n].Config for n in available() if LEARNERS[n].Config is not None}
+    unknown = set(given) - set(own)
+    if unknown:
+        raise ValueError(f"RunConfig.learners: no learner {sorted(unknown)} with settings; "
+                         f"learners with settings: {', '.join(own)}")
+    out = {}
+    for name, cls in own.items():
+        v = given.get(name)
+        if v is None:
+            out[name] = cls()
+        elif isinstance(v, cls):
+            v.__post_init__()
+            out[name] = v
+        elif isinstance(v, dict):
+            out[name] = _from_dict(cls, v)
+        else:
+            raise ValueError(f"RunConfig.learners.{name}: expected a {cls.__name__} mapping, got {v!r}")
+    return out
+
+
+def _migrate(d: dict) -> dict:
+    """A config written before learners owned their settings (`experts`, `er_memories_per_task`)."""
+    if not isinstance(d, dict) or ("experts" not in d and "er_memories_per_task" not in d):
+        return d
+    d = dict(d)
+    learners = dict(d.get("learners") or {})
+    e = d.pop("experts", None)
+    if e is not None:
+        learners.setdefault("limode", dict(e))
+        learners.setdefault("tail", {k: e[k] for k in ("rank", "scopes", "targets") if k in e})
+    if "er_memories_per_task" in d:
+        learners.setdefault("er", {"memories_per_task": d.pop("er_memories_per_task")})
+    d["learners"] = learners
+    return d
 
 
 def apply_set(cfg: "RunConfig", assignment: str) -> None:
@@ -240,9 +234,13 @@ def apply_set(cfg: "RunConfig", assignment: str) -> None:
         raise ValueError(f"--set expects section.field=value, got {assignment!r}")
     path, raw = assignment.split("=", 1)
     obj, parts = cfg, path.split(".")
-    for p in parts[:-1]:
-        if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
-            raise ValueError(f"--set {path}: {p!r} is not a config section")
+    for i, p in enumerate(parts[:-1]):
+        if i == 0 and p in cfg.learners:  # a learner's own section: `limode.top_k`, `er.memories_per_task`
+            obj = cfg.learners[p]
+            continue
+        if not dataclasses.is_dataclass(obj) or not hasattr(obj, p) or p == "learners":
+            raise ValueError(f"--set {assignment}: {p!r} is not a config section (learner sections: "
+                             f"{', '.join(cfg.learners)})")
         obj = getattr(obj, p)
     field = parts[-1]
     if not dataclasses.is_dataclass(obj) or field not in {f.name for f in dataclasses.fields(obj)}:
@@ -300,12 +298,12 @@ def smoke() -> RunConfig:
         lifelong_tasks=CW10[:2],
         methods=("limode", "seqft", "er", "tail", "multitask"),
         policy=PolicyConfig(embed_dim=32, n_layers=2, n_heads=2, history=4, language="onehot"),
-        experts=LifelongExpertConfig(rank=4, replay_tokens=32, replay_epochs=2),
+        learners={"limode": {"rank": 4, "replay_tokens": 32, "replay_epochs": 2}, "tail": {"rank": 4},
+                  "er": {"memories_per_task": 64}},
         data=DataConfig(demos_per_task=3),
         pretrain=TrainConfig(epochs=2, lr=1e-3, eval_every=0, max_steps_per_epoch=10),
         lifelong=TrainConfig(epochs=2, lr=1e-3, eval_every=1, max_steps_per_epoch=5),
         eval=EvalConfig(episodes=2, max_steps=40, workers=2),
-        er_memories_per_task=64,
     )
 
 
@@ -330,8 +328,7 @@ def quick() -> RunConfig:
         pretrain=TrainConfig(epochs=6, lr=1e-3, eval_every=0, max_steps_per_epoch=250),
         lifelong=TrainConfig(epochs=6, lr=1e-3, eval_every=3, max_steps_per_epoch=50),
         eval=EvalConfig(episodes=10, max_steps=500, max_steps_factor=1.5, workers=2),
-        experts=LifelongExpertConfig(replay_epochs=10),
-        er_memories_per_task=1000,
+        learners={"limode": {"replay_epochs": 10}, "er": {"memories_per_task": 1000}},
         baseline_backbone="dense",
         threads=1,
         jobs=2,
@@ -362,8 +359,8 @@ def evidence() -> RunConfig:
         pretrain=TrainConfig(epochs=10, lr=1e-3, eval_every=0, max_steps_per_epoch=500),
         lifelong=TrainConfig(epochs=16, lr=1e-3, eval_every=4, max_steps_per_epoch=75),
         eval=EvalConfig(episodes=20, max_steps=500, max_steps_factor=1.5, workers=1),
-        experts=LifelongExpertConfig(replay_epochs=16),  # L_RS in every epoch: the paper's 100 % (Tab. 5)
-        er_memories_per_task=1000,
+        # L_RS in every epoch: the paper's 100 % (Tab. 5)
+        learners={"limode": {"replay_epochs": 16}, "er": {"memories_per_task": 1000}},
         baseline_backbone="dense",
         threads=1,
         jobs=2,
@@ -452,8 +449,8 @@ def libero_quick() -> RunConfig:
     # 20 demos are ~100 batches an epoch: 16 epochs ~ 1,650 steps, evaluated twice per task
     cfg.lifelong = TrainConfig(epochs=16, lr=1e-3, eval_every=8)
     cfg.eval = EvalConfig(episodes=5, workers=2)  # LIBERO-Object's own cap, 280 steps
-    cfg.experts = LifelongExpertConfig(replay_epochs=10)
-    cfg.er_memories_per_task = 500
+    cfg.learners["limode"].replay_epochs = 10
+    cfg.learners["er"].memories_per_task = 500
     cfg.baseline_backbone = "dymoes"
     return cfg
 

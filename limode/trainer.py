@@ -21,7 +21,7 @@ from limode.config import RunConfig
 from limode.data import WindowDataset, ensure_demos, load_task_demos
 from limode.eval.metrics import lifelong_metrics
 from limode.eval.rollout import Evaluator
-from limode.learners import get_learner
+from limode.learners import get_learner, make_learner
 from limode.policy.language import lang_dim, task_embeddings
 from limode.policy.model import Policy
 from limode import rundir
@@ -193,7 +193,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         policy, _ = load_checkpoint(pretrained, expect={  # refuse a checkpoint made for other observations
             "obs_shapes": bench.obs_shapes(p.obs_mode, p.image_size), "action_dim": bench.action_dim,
             "lang_dim": lang_dim(p.language, bench)})
-        learner = get_learner(method)(policy, cfg)
+        learner = make_learner(method, policy, cfg)
         rng = np.random.default_rng(seed)
         rows = {"S": [[None] * K for _ in range(K)], "curves": [], "selected": [], "drift": []}
         spent = {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
@@ -210,40 +210,10 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     for k in range(start, K):
         task = tasks[k]
         data = learner.training_data(k, demo_list, lang, cfg.policy.history, keys)
-        learner.start_task(k, data)
-        evals = sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
-        curve = [evaluate(k)]  # epoch 0
-        best, snap = curve[0], learner.snapshot()
-        bar = tqdm(range(1, tc.epochs + 1), desc=f"{method} s{seed} task {k + 1}/{K} {task}", unit="ep", **_BARS)
-        for epoch in bar:
-            learner.start_epoch(epoch)
-            t = time.time()
-            losses = []
-            for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
-                try:
-                    info = learner.observe(batch)
-                except NonFiniteLoss as e:
-                    raise NonFiniteLoss(f"{method} seed {seed}, task {k + 1} ({task}), epoch {epoch}: {e}; "
-                                        f"no results written") from None
-                losses.append(info["loss"])
-            spent["train_s"] += time.time() - t
-            event = {"method": method, "seed": seed, "task": k + 1, "epoch": epoch, "loss": float(np.mean(losses))}
-            if epoch in evals:
-                sr = evaluate(k)
-                curve.append(sr)
-                event["success"] = sr
-                if sr >= best:  # keep the best checkpoint; on ties the later (more trained) one
-                    best, snap = sr, learner.snapshot()
-            rundir.log_event(out_dir, "epoch", **event)
-            bar.set_postfix(loss=f"{info['loss']:.3f}", sr=f"{curve[-1]:.2f}")
-        bar.close()
-        learner.restore(snap)
-        learner.end_task(k, data)
-        # rollouts are deterministic: when end_task left the restored weights as they were, task
-        # k's entry is the success just measured on them (the other entries are re-measured)
-        same = _same_weights(learner.policy.state_dict(), snap)
-        for j in range(k + 1):
-            S[k][j] = best if (j == k and same) else evaluate(j)
+        tag = {"method": method, "seed": seed, "task": k + 1}
+        curve, best, unchanged = learn_task(learner, k, data, tc, rng, evaluate, spent, tag, out_dir,
+                                            desc=f"{method} seed {seed}, task {k + 1}/{K} ({task})")
+        S[k][:k + 1] = evaluate_row(k, best, unchanged, evaluate)
         curves.append(curve)
         selected.append(best)  # the restored checkpoint's success, before end_task
         drift.append(learner.router_drift())
@@ -278,6 +248,50 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         rundir.log_event(out_dir, "job_done", method=method, seed=seed, metrics=record["metrics"],
                          wall_s=record["wall_s"])
     return record
+
+
+def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict, out_dir: Path | None = None,
+               desc: str = "") -> tuple[list[float], float, bool]:
+    """Train `learner` on task k for tc.epochs, evaluating after epochs 0, eval_every, ... and the
+    last; the best checkpoint (the later one on ties) is restored, then end_task runs. Returns the
+    success curve, the restored checkpoint's success and whether end_task left its weights as
+    they were. Training time is added to spent["train_s"]."""
+    learner.start_task(k, data)
+    evals = sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
+    curve = [evaluate(k)]  # epoch 0
+    best, snap = curve[0], learner.snapshot()
+    bar = tqdm(range(1, tc.epochs + 1), desc=desc, unit="ep", **_BARS)
+    for epoch in bar:
+        learner.start_epoch(epoch)
+        t = time.time()
+        losses = []
+        for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
+            try:
+                info = learner.observe(batch)
+            except NonFiniteLoss as e:
+                raise NonFiniteLoss(f"{desc}, epoch {epoch}: {e}; no results written") from None
+            losses.append(info["loss"])
+        spent["train_s"] += time.time() - t
+        event = {**tag, "epoch": epoch, "loss": float(np.mean(losses))}
+        if epoch in evals:
+            sr = evaluate(k)
+            curve.append(sr)
+            event["success"] = sr
+            if sr >= best:  # keep the best checkpoint; on ties the later (more trained) one
+                best, snap = sr, learner.snapshot()
+        rundir.log_event(out_dir, "epoch", **event)
+        bar.set_postfix(loss=f"{info['loss']:.3f}", sr=f"{curve[-1]:.2f}")
+    bar.close()
+    learner.restore(snap)
+    learner.end_task(k, data)
+    return curve, best, _same_weights(learner.policy.state_dict(), snap)
+
+
+def evaluate_row(k: int, best: float, unchanged: bool, evaluate) -> list[float]:
+    """Row k of the success matrix: every task so far on the policy after task k. Rollouts are
+    deterministic, so when end_task left the restored weights as they were, task k's entry is the
+    success just measured on them; the other entries (and a changed task k) are rolled out."""
+    return [best if (j == k and unchanged) else evaluate(j) for j in range(k + 1)]
 
 
 def _same_weights(a: dict, b: dict) -> bool:

@@ -15,7 +15,7 @@ def test_ablate_reruns_limode_with_one_switch_per_row(tmp_path, capsys):
     out = json.loads((run / "ablations.json").read_text())
     assert out["tasks"] == ["hammer-v3"] and list(out["rows"]) == ["default", "dense", "top1"]
     assert out["pending"] == []
-    assert out["rows"]["top1"]["sets"] == ["experts.top_k=1"] and out["rows"]["dense"]["backbone"] == "dense"
+    assert out["rows"]["top1"]["sets"] == ["limode.top_k=1"] and out["rows"]["dense"]["backbone"] == "dense"
     # each row's final checkpoint: the dense row's LiMoEAM sits on the dense FFNs, top1 keeps its k
     dense = json.loads((run / "ablations" / "dense" / "limode" / "seed0" / "config.json").read_text())
     top1 = json.loads((run / "ablations" / "top1" / "limode" / "seed0" / "config.json").read_text())

@@ -4,14 +4,14 @@ import json
 import pytest
 
 from limode.cli import main
-from limode.config import LifelongExpertConfig, PolicyConfig, RunConfig
+from limode.config import PolicyConfig, RunConfig
 
 
 def test_bench_small_policy_writes_ratios(tmp_path):
     from limode.bench import run_bench
 
     cfg = RunConfig(policy=PolicyConfig(embed_dim=32, n_layers=2, n_heads=2, history=4),
-                    experts=LifelongExpertConfig(rank=4, replay_tokens=16))
+                    learners={"limode": {"rank": 4, "replay_tokens": 16}, "tail": {"rank": 4}})
     res = run_bench("small", repeats=3, warmup=1, cfg=cfg, throughput=False)
     assert set(res["models"]) == {"dense", "tail", "limode_stage1", "limode_stage2_1", "limode_stage2_5",
                                   "limode_stage2_10"}

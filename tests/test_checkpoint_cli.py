@@ -8,7 +8,7 @@ import torch
 from limode.checkpoint import load_checkpoint, save_checkpoint
 from limode.cli import main
 from limode.config import DyMoESConfig, PolicyConfig, RunConfig, get_preset
-from limode.learners import get_learner
+from limode.learners import make_learner
 from limode.metrics import lifelong_metrics
 from limode.policy import Policy
 
@@ -22,7 +22,7 @@ def _obs():
 
 def test_checkpoint_round_trip_with_lifelong_experts(tmp_path):
     pcfg = PolicyConfig(embed_dim=16, n_layers=2, n_heads=2, history=3, language="onehot", moe=DyMoESConfig())
-    learner = get_learner("limode")(Policy(pcfg, SHAPES, 4, 3), RunConfig(policy=pcfg))
+    learner = make_learner("limode", Policy(pcfg, SHAPES, 4, 3), RunConfig(policy=pcfg))
     for k in range(3):
         learner.start_task(k)
     with torch.no_grad():

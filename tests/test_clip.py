@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from limode.config import DyMoESConfig, PolicyConfig, RunConfig
-from limode.learners import get_learner
+from limode.learners import make_learner
 from limode.moe import LiMoEAM, TaskLoRA, banks
 from limode.policy.clip import CLIPEncoder, load_clip_vision
 from limode.policy.model import Policy
@@ -39,7 +39,7 @@ def test_clip_policy_trains_with_the_tower_frozen():
 def test_adapters_go_into_the_last_clip_layers_only(method, kind):
     pol = clip_policy(DyMoESConfig() if method == "limode" else None)
     cfg = RunConfig(policy=pol.cfg)
-    learner = get_learner(method)(pol, cfg)
+    learner = make_learner(method, pol, cfg)
     learner.start_task(0)
     layers = pol.encoders["agentview_rgb"].vision.vision_model.encoder.layers
     assert not banks(layers[0], kind)  # earlier CLIP layers stay untouched

@@ -17,20 +17,20 @@ def test_every_preset_round_trips_through_its_dict():
 
 def test_set_converts_text_to_the_fields_types():
     cfg = get_preset("smoke")
-    for a in ("experts.replay=False", "base_tasks=push-v3", "seeds=0,1,2", "lifelong.lr=3e-4",
+    for a in ("limode.replay=False", "base_tasks=push-v3", "seeds=0,1,2", "lifelong.lr=3e-4",
               "policy.moe=none", "data.data_dir=1e-3", "eval.max_steps=none", "dymoes.ranks=[4,8]",
-              "experts.scopes=transformer,head"):
+              "tail.scopes=transformer,head"):
         apply_set(cfg, a)
-    assert cfg.experts.replay is False  # not the truthy string 'False'
+    assert cfg.learners["limode"].replay is False  # not the truthy string 'False'
     assert cfg.base_tasks == ("push-v3",)  # not split into characters
     assert cfg.seeds == (0, 1, 2) and cfg.lifelong.lr == 3e-4 and cfg.policy.moe is None
     assert cfg.data.data_dir == "1e-3"  # a text field keeps its text
     assert cfg.eval.max_steps is None and cfg.dymoes.ranks == (4, 8)
-    assert cfg.experts.scopes == ("transformer", "head")
-    for a in ("experts.replay=1", "seeds=3", 'policy.clip="tiny"', "eval.max_steps_factor=0",
+    assert cfg.learners["tail"].scopes == ("transformer", "head")
+    for a in ("limode.replay=1", "seeds=3", 'policy.clip="tiny"', "eval.max_steps_factor=0",
               "lifelong.grad_clip=Infinity"):
         apply_set(cfg, a)
-    assert cfg.experts.replay is True and cfg.seeds == (3,) and cfg.policy.clip == "tiny"
+    assert cfg.learners["limode"].replay is True and cfg.seeds == (3,) and cfg.policy.clip == "tiny"
     assert cfg.eval.max_steps_factor == 0 and cfg.lifelong.grad_clip == float("inf")
     import numpy as np
 
@@ -45,7 +45,10 @@ def test_set_converts_text_to_the_fields_types():
     ("lifelong.lr=fast", "TrainConfig.lr: expected a number"),
     ("lifelong.lr=nan", "TrainConfig.lr must be a finite number > 0"),
     ("lifelong.max_steps_per_epoch=0", "TrainConfig.max_steps_per_epoch must be >= 1"),
-    ("experts.replay=maybe", "LifelongExpertConfig.replay: expected true or false"),
+    ("limode.replay=maybe", "LiMoDEConfig.replay: expected true or false"),
+    ("er.memories_per_task=0", "ERConfig.memories_per_task must be >= 1"),
+    ("tail.targets=qkv,mlp", "TAILConfig.targets: unknown ['mlp']"),
+    ("nolearner.rank=4", "'nolearner' is not a config section"),
     ("eval.episodes=-1", "EvalConfig.episodes must be >= 1"),
     ("threads=0", "RunConfig.threads must be >= 1"),
 ])
@@ -90,14 +93,14 @@ def test_diverged_pretraining_stops_with_a_message_and_writes_no_checkpoint(tmp_
 
 
 def test_diverged_lifelong_training_stops_before_the_weights_change():
-    from limode.learners import get_learner
+    from limode.learners import make_learner
     from limode.policy import Policy
     from limode.utils import NonFiniteLoss
 
     cfg = get_preset("smoke")
     cfg.lifelong.lr = 1e12
     pol = Policy(cfg.policy, {"proprio": (4,), "object": (35,)}, 4, 2)
-    learner = get_learner("seqft")(pol, cfg)
+    learner = make_learner("seqft", pol, cfg)
     learner.start_task(0)
     batch = {"obs": {"proprio": torch.randn(4, 4, 4), "object": torch.randn(4, 4, 35)}, "lang": torch.eye(2)[[0, 0, 1, 1]],
              "actions": torch.rand(4, 4, 4) * 2 - 1, "valid": torch.ones(4, 4, dtype=torch.bool)}
@@ -105,3 +108,15 @@ def test_diverged_lifelong_training_stops_before_the_weights_change():
         for _ in range(20):
             learner.observe(batch)
     assert all(torch.isfinite(p).all() for p in pol.parameters())  # the step that would write NaN did not run
+
+
+def test_a_results_file_from_before_learner_sections_still_loads():
+    """Configs written when LiMoDE/TAIL shared `experts` and ER's knob sat on the run config."""
+    from pathlib import Path
+
+    d = json.loads((Path(__file__).parent.parent / "results" / "evidence-b1d1718.json").read_text())["config"]
+    assert "experts" in d and "er_memories_per_task" in d
+    cfg = RunConfig.from_dict(d)
+    assert cfg == get_preset("evidence")
+    assert cfg.learners["limode"].replay_epochs == 16 and cfg.learners["er"].memories_per_task == 1000
+    assert set(cfg.to_dict()["learners"]) == {"limode", "tail", "er"}

@@ -3,9 +3,9 @@ import numpy as np
 import pytest
 import torch
 
-from limode.config import DyMoESConfig, LifelongExpertConfig, PolicyConfig, RunConfig, TrainConfig
+from limode.config import DyMoESConfig, PolicyConfig, RunConfig, TrainConfig
 from limode.data import Demos, Episode, WindowDataset
-from limode.learners import available, get_learner
+from limode.learners import available, get_learner, make_learner
 from limode.moe import LiMoEAM, TaskLoRA, banks
 from limode.policy import Policy
 
@@ -21,8 +21,9 @@ def demos(seed):
 
 def cfg():
     return RunConfig(policy=PolicyConfig(embed_dim=16, n_layers=2, n_heads=2, history=3, language="onehot"),
-                     experts=LifelongExpertConfig(rank=2, replay_tokens=16, replay_epochs=2),
-                     lifelong=TrainConfig(epochs=1, lr=1e-2), er_memories_per_task=8)
+                     learners={"limode": {"rank": 2, "replay_tokens": 16, "replay_epochs": 2}, "tail": {"rank": 2},
+                               "er": {"memories_per_task": 8}},
+                     lifelong=TrainConfig(epochs=1, lr=1e-2))
 
 
 def make(name):
@@ -30,7 +31,7 @@ def make(name):
     cls = get_learner(name)
     pcfg = c.policy if cls.backbone == "dense" else PolicyConfig(**{**c.policy.__dict__, "moe": DyMoESConfig()})
     torch.manual_seed(0)
-    return cls(Policy(pcfg, SHAPES, 4, 3), c), c
+    return make_learner(name, Policy(pcfg, SHAPES, 4, 3), c), c
 
 
 def test_registry_lists_all_methods():
@@ -77,13 +78,13 @@ def test_multitask_trains_on_the_union():
     ds = [demos(i) for i in range(3)]
     lang = np.eye(3, dtype=np.float32)
     assert len(learner.training_data(2, ds, lang, 3, list(SHAPES))) == 3 * 3 * 12
-    assert len(get_learner("seqft")(learner.policy, c).training_data(2, ds, lang, 3, list(SHAPES))) == 3 * 12
+    assert len(make_learner("seqft", learner.policy, c).training_data(2, ds, lang, 3, list(SHAPES))) == 3 * 12
 
 
 def _limode_two_tasks(replay_epochs, perturb=False, epochs=3):
     """LiMoDE over two tasks; returns (learner, task-0 drift after task 1, outputs before/after end_task)."""
     learner, c = make("limode")
-    c.experts.replay_epochs = replay_epochs
+    c.learners["limode"].replay_epochs = replay_epochs
     ds = [demos(i) for i in range(2)]
     lang = np.eye(3, dtype=np.float32)[:2]
     outs = []

@@ -147,6 +147,8 @@ class MetaWorldBenchmark:
     # DART-style recording (see data/demos.py): with it every method improved on `quick` (README)
     demo_action_noise = 0.1
     light_envs = True  # ~100 MB each: rollout workers keep every task's envs
+    lockstep_envs = 1 << 30  # so every episode of a worker's chunk runs in lock-step
+    default_split = "cw10"
 
     def max_steps(self, task: str) -> int:
         return 500  # Meta-World's max_path_length
@@ -191,9 +193,6 @@ class MetaWorldBenchmark:
         from pathlib import Path
 
         return Path(data_dir) / self.demo_filename(task)
-
-    def envs_per_worker(self, workers: int) -> int:
-        return 1 << 30  # ~100 MB per env: every episode of a worker's chunk runs in lock-step
 
     def max_workers(self, wanted: int) -> int:
         return wanted

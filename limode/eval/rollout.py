@@ -4,7 +4,7 @@ A persistent pool of `spawn`ed workers (one torch thread each) lives for the who
 evaluation ships the policy (pickled, CPU) and a chunk of held-out seeds to every worker; a
 worker steps its envs in lock-step and runs one batched policy forward per step for all its
 envs. Envs are cached per worker. Memory decides how many: Meta-World envs are light and cached
-for every task; a LIBERO env holds ~1.9 GB, so a worker keeps at most `envs_per_worker` envs of
+for every task; a LIBERO env holds ~1.9 GB, so a worker keeps at most `lockstep_envs` envs of
 the task it is evaluating and runs a longer chunk in several lock-step rounds.
 """
 from __future__ import annotations
@@ -45,7 +45,7 @@ def run_episodes(policy, benchmark_name: str, task: str, seeds: list[int], lang:
     from limode.benchmarks import get_benchmark
 
     bench = get_benchmark(benchmark_name)
-    max_envs = max_envs or bench.envs_per_worker(1)
+    max_envs = max_envs or bench.lockstep_envs
     out = []
     for i in range(0, len(seeds), max_envs):
         out += _lockstep(policy, bench, task, seeds[i:i + max_envs], lang, max_steps, obs_mode, image_size,
@@ -119,7 +119,7 @@ class Evaluator:
         seeds = [self.bench.eval_seed(task, i) for i in range(self.episodes)]
         cap = self.max_steps or self.bench.max_steps(task)
         max_steps = min(max_steps or cap, cap)
-        max_envs = self.bench.envs_per_worker(self.workers)
+        max_envs = self.bench.lockstep_envs
         was_training = policy.training
         policy.eval()
         pool = self._get_pool()

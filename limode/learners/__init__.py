@@ -33,6 +33,11 @@ def get_learner(name: str):
     return LEARNERS[name]
 
 
+def make_learner(name: str, policy, cfg):
+    """Learner `name` on `policy` with its section of the run config `cfg` and the lifelong TrainConfig."""
+    return get_learner(name)(policy, cfg.lifelong, cfg.learners.get(name))
+
+
 def available() -> list[str]:
     _load_all()
     return sorted(LEARNERS)

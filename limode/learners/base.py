@@ -8,6 +8,10 @@ A learner owns a policy and its optimiser. The shared trainer (`limode.trainer`)
     learner.end_task(k, data)                             memories, replay
     learner.policy_for_task(j)                            the policy to evaluate on task j
 The base class is sequential full fine-tuning; other learners override only what differs.
+
+A learner with settings of its own declares them as a typed dataclass `Config` in its file; the
+run config holds one section per such learner, named after it (`--set er.memories_per_task=500`,
+`--set limode.top_k=1`), and the learner receives only that section and the lifelong TrainConfig.
 """
 from __future__ import annotations
 
@@ -16,7 +20,7 @@ import copy
 import numpy as np
 import torch
 
-from limode.config import RunConfig
+from limode.config import TrainConfig
 from limode.data.dataset import WindowDataset
 from limode.utils import optimizer_step
 
@@ -24,10 +28,15 @@ from limode.utils import optimizer_step
 class Learner:
     name = "base"
     backbone = "dense"  # which pre-trained backbone the learner starts from: "dense" or "dymoes"
+    Config: type | None = None  # the learner's own settings (a typed dataclass), if it has any
 
-    def __init__(self, policy, cfg: RunConfig):
-        self.policy, self.cfg = policy, cfg
-        self.train_cfg = cfg.lifelong
+    def __init__(self, policy, train: TrainConfig | None = None, config=None):
+        self.policy = policy
+        self.train_cfg = train if train is not None else TrainConfig()
+        self.config = config if config is not None or self.Config is None else self.Config()
+        if not isinstance(self.train_cfg, TrainConfig) or (self.Config and not isinstance(self.config, self.Config)):
+            raise TypeError(f"{type(self).__name__}(policy, train: TrainConfig, config: {getattr(self.Config, '__name__', None)}); "
+                            f"from a RunConfig use limode.learners.make_learner(name, policy, cfg)")
         self.opt: torch.optim.Optimizer | None = None
         self.task = -1
 
@@ -84,4 +93,6 @@ class Learner:
 
     def adapter_spec(self) -> dict | None:
         """How to rebuild the adapted policy from a checkpoint (None: plain policy)."""
-        return None
+        from limode.moe import adapter_spec
+
+        return adapter_spec(self.policy)

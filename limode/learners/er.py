@@ -1,11 +1,28 @@
 """ER (LIBERO-style experience replay): stored sequences of old tasks mixed into every batch."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 from limode.learners import register
 from limode.learners.base import Learner
+from limode.typed import _at_least, _Typed
+
+
+@dataclass
+class ERConfig(_Typed):
+    """ER's settings (run config section `er`).
+
+    Fields:
+        memories_per_task: stored training windows per finished task (LIBERO's default 1000).
+    """
+
+    memories_per_task: int = 1000
+
+    def validate(self):
+        _at_least(self, "memories_per_task", 1)
 
 
 def _cat(a, b):
@@ -29,9 +46,10 @@ def _nbytes(batch) -> int:
 @register("er")
 class ER(Learner):
     name = "er"
+    Config = ERConfig
 
-    def __init__(self, policy, cfg):
-        super().__init__(policy, cfg)
+    def __init__(self, policy, train=None, config=None):
+        super().__init__(policy, train, config)
         self.memory = None  # one batch dict holding every stored window
         self.bytes_per_task: list[int] = []
         self.rng = np.random.default_rng(torch.initial_seed() + 1)  # the run's seed (seed_everything)
@@ -44,7 +62,7 @@ class ER(Learner):
         return self.policy(batch)
 
     def end_task(self, k, data):
-        n = min(self.cfg.er_memories_per_task, len(data))
+        n = min(self.config.memories_per_task, len(data))
         stored = data.batch(self.rng.choice(len(data), n, replace=False))
         self.bytes_per_task.append(_nbytes(stored))
         self.memory = stored if self.memory is None else _cat(self.memory, stored)

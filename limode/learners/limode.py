@@ -18,30 +18,83 @@ changed its success after selection (measured: the closing note of issue 9).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import LiMoEAM, attach_adapters
+from limode.moe import LiMoEAM, attach_adapters, check_placement
+from limode.typed import _at_least, _check_choice, _Typed
+
+
+@dataclass
+class LiMoDEConfig(_Typed):
+    """LiMoDE's stage 2, LiMoEAM (paper Sec. III-B); run config section `limode`.
+
+    Fields:
+        rank: rank of each lifelong expert.
+        top_k: k of C(x) = softmax(TopK(W^T x)) (paper: 2).
+        frozen_router: ablation, router queries receive no gradient.
+        shared_expert: ablation, one expert shared by all tasks (coefficient 1, no router).
+        query_init: "task" (the new query points at the new task's mean router input, scaled to win
+            the top-k on most of its tokens; see LiMoEAM.init_query_from) or "random" (the paper
+            does not say how q_n is initialised).
+        replay: coefficient replay (L_RS) on or off.
+        replay_tokens: router inputs stored per layer per task for coefficient replay.
+        replay_weight: weight of L_RS.
+        replay_epochs: how many of each task's first training epochs carry L_RS on the stored
+            coefficients of the earlier tasks (paper: "replay for 10 epochs after each task" with
+            10 epochs per task, Tab. 5's 100 %; capped at the epochs per task; 0 = no replay).
+        scopes: the policy's sub-modules that get experts: "encoders" (observation encoders and
+            their FiLM layers), "transformer" (the temporal decoder), "head" (every linear of the
+            GMM head: without it the pre-trained head's near-deterministic mixtures (std ~1e-3)
+            give a new task NLLs of ~1e5 that features alone are slow to undo).
+        targets: linear-layer names adapted inside those scopes: "qkv", "proj" (attention, FiLM),
+            "fc1", "fc2" (FFN / base expert, state encoders), "out" (image encoder projection).
+    """
+
+    rank: int = 8
+    top_k: int = 2
+    frozen_router: bool = False
+    shared_expert: bool = False
+    query_init: str = "task"
+    replay: bool = True
+    replay_tokens: int = 256
+    replay_weight: float = 1.0
+    replay_epochs: int = 10
+    scopes: tuple[str, ...] = ("encoders", "transformer", "head")
+    targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
+
+    def validate(self):
+        for name in ("rank", "top_k", "replay_tokens"):
+            _at_least(self, name, 1)
+        _at_least(self, "replay_weight", 0)
+        _at_least(self, "replay_epochs", 0)
+        _check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "random"))
+        check_placement(type(self).__name__, self.scopes, self.targets)
 
 
 @register("limode")
 class LiMoDE(Learner):
     name = "limode"
     backbone = "dymoes"
+    Config = LiMoDEConfig
 
-    def __init__(self, policy, cfg):
-        super().__init__(policy, cfg)
-        e = cfg.experts
+    def __init__(self, policy, train=None, config=None):
+        super().__init__(policy, train, config)
+        e = self.config
         for p in policy.parameters():
             p.requires_grad_(False)  # all stage-1 weights, DyMoES included, stay frozen
-        self.banks: list[LiMoEAM] = attach_adapters(policy, "limoeam", e)
+        self.banks: list[LiMoEAM] = attach_adapters(policy, "limoeam", e.scopes, e.targets, rank=e.rank,
+                                                    top_k=e.top_k, frozen_router=e.frozen_router,
+                                                    shared_expert=e.shared_expert)
         self.epoch = 0
 
     def start_task(self, k, data=None):
         self.task, self.epoch = k, 0
-        init = data is not None and self.cfg.experts.query_init == "task" and self.banks[0].n_experts > 0
+        init = data is not None and self.config.query_init == "task" and self.banks[0].n_experts > 0
         # the new task's router inputs under the model learned so far, before its query exists
         inputs = self.router_inputs(data) if init else None
         for b in self.banks:
@@ -55,7 +108,7 @@ class LiMoDE(Learner):
         self.epoch = epoch
 
     def replay_active(self) -> bool:
-        e = self.cfg.experts
+        e = self.config
         return e.replay and bool(self.banks[0].memory) and self.epoch <= e.replay_epochs
 
     def replay_loss(self) -> torch.Tensor:
@@ -66,13 +119,13 @@ class LiMoDE(Learner):
         if self.replay_active():
             rs = self.replay_loss()
             info["l_rs"] = float(rs.detach())
-            loss = loss + self.cfg.experts.replay_weight * rs
+            loss = loss + self.config.replay_weight * rs
         return loss, info
 
     @torch.no_grad()
     def router_inputs(self, data) -> list[torch.Tensor]:
         """Router inputs (m, C_in) of every layer, sampled from a batch of this task's windows."""
-        m = self.cfg.experts.replay_tokens
+        m = self.config.replay_tokens
         rng = torch.Generator().manual_seed(1000 + self.task)
         idx = torch.randperm(len(data), generator=rng)[: max(1, min(len(data), 4 * m // self.policy.cfg.history + 1))]
         seen: dict[int, torch.Tensor] = {}  # keyed by layer: forward order need not be module order
@@ -96,7 +149,7 @@ class LiMoDE(Learner):
         return [seen[id(b)][torch.randperm(seen[id(b)].shape[0], generator=rng)[:m]].clone() for b in self.banks]
 
     def end_task(self, k, data):
-        e = self.cfg.experts
+        e = self.config
         if not e.replay or e.shared_expert:
             return
         for b, inputs in zip(self.banks, self.router_inputs(data)):
@@ -122,8 +175,3 @@ class LiMoDE(Learner):
     def replay_bytes_per_task(self):
         per_layer = [b.memory_bytes() for b in self.banks]
         return [sum(layer[j] for layer in per_layer) for j in range(len(per_layer[0]))] if per_layer else []
-
-    def adapter_spec(self):
-        e = self.cfg.experts
-        return {"kind": "limoeam", "n_experts": self.banks[0].n_experts, "rank": e.rank, "top_k": e.top_k,
-                "shared_expert": e.shared_expert, "scopes": list(e.scopes), "targets": list(e.targets)}

@@ -1,18 +1,43 @@
 """TAIL: a task-specific LoRA per task on the frozen backbone; the oracle task id picks it at evaluation."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import attach_adapters
+from limode.moe import attach_adapters, check_placement, select_task
+from limode.typed import _at_least, _Typed
+
+
+@dataclass
+class TAILConfig(_Typed):
+    """TAIL's settings (run config section `tail`).
+
+    Fields:
+        rank: rank of each task's LoRA.
+        scopes / targets: where the LoRAs go (limode.moe.check_placement lists the names).
+    """
+
+    rank: int = 8
+    scopes: tuple[str, ...] = ("encoders", "transformer", "head")
+    targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
+
+    def validate(self):
+        _at_least(self, "rank", 1)
+        check_placement(type(self).__name__, self.scopes, self.targets)
 
 
 @register("tail")
 class TAIL(Learner):
     name = "tail"
+    Config = TAILConfig
 
-    def __init__(self, policy, cfg):
-        super().__init__(policy, cfg)
+    def __init__(self, policy, train=None, config=None):
+        super().__init__(policy, train, config)
         for p in policy.parameters():
             p.requires_grad_(False)
-        self.banks = attach_adapters(policy, "tasklora", cfg.experts)
+        e = self.config
+        self.banks = attach_adapters(policy, "tasklora", e.scopes, e.targets, rank=e.rank)
 
     def start_task(self, k, data=None):
         for b in self.banks:
@@ -21,14 +46,8 @@ class TAIL(Learner):
         super().start_task(k, data)
 
     def policy_for_task(self, j):
-        for b in self.banks:
-            b.active = j  # oracle task identifier
-        return self.policy
+        return select_task(self.policy, j)  # the oracle task identifier
 
     def trainable_params(self):
         """Every task's LoRA."""
         return sum(b.A_new.numel() + b.B_new.numel() for b in self.banks) * self.banks[0].n_experts
-
-    def adapter_spec(self):
-        return {"kind": "tasklora", "n_experts": self.banks[0].n_experts, "rank": self.cfg.experts.rank,
-                "scopes": list(self.cfg.experts.scopes), "targets": list(self.cfg.experts.targets)}

@@ -5,6 +5,8 @@
 * `LiMoEAM(linear, rank, top_k)`: wraps a frozen nn.Linear with lifelong experts and a router.
 * `TaskLoRA(linear, rank)`: TAIL's per-task LoRA on the same bank.
 * `attach(module, factory, targets)`: swap the named linears under a module for banks.
+* `ADAPTERS` / `attach_adapters` / `adapter_spec` / `rebuild_adapters`: the stage-2 adapter kinds,
+  attached by a learner and rebuilt from a checkpoint's spec by the same code.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from limode.moe.dymoes import FFN, DyMoES, DyMoESConfig, lowrank_mix
 from limode.moe.limoeam import ExpertBank, LiMoEAM, TaskLoRA
 
 __all__ = ["DyMoES", "DyMoESConfig", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "attach_scoped",
-           "attach_adapters", "banks"]
+           "ADAPTERS", "SCOPES", "TARGETS", "check_placement", "attach_adapters", "adapter_spec", "rebuild_adapters", "needs_task_id", "select_task", "banks"]
 
 
 def attach(root: nn.Module, factory, targets=("qkv", "proj", "fc1", "fc2"), skip=()) -> list[ExpertBank]:
@@ -54,18 +56,69 @@ def attach_scoped(policy: nn.Module, factory, scopes, targets) -> list[ExpertBan
     return made
 
 
-def attach_adapters(policy: nn.Module, kind: str, e) -> list[ExpertBank]:
-    """Stage-2 adapters on the linears `e` (a LifelongExpertConfig) scopes: "limoeam" (LiMoDE's
-    lifelong experts + router) or "tasklora" (TAIL). Learners and checkpoint loading both use it,
-    so a reloaded policy has exactly the layers it was trained with."""
-    if kind == "limoeam":
-        attach_scoped(policy, lambda lin: LiMoEAM(lin, e.rank, e.top_k, e.frozen_router, e.shared_expert),
-                      e.scopes, e.targets)
-        return banks(policy, LiMoEAM)
-    if kind == "tasklora":
-        attach_scoped(policy, lambda lin: TaskLoRA(lin, e.rank), e.scopes, e.targets)
-        return banks(policy, TaskLoRA)
-    raise ValueError(f"unknown adapter kind {kind!r} (expected limoeam or tasklora)")
+ADAPTERS: dict[str, type[ExpertBank]] = {"limoeam": LiMoEAM, "tasklora": TaskLoRA}
+SCOPES = ("encoders", "transformer", "head")
+TARGETS = ("qkv", "proj", "fc1", "fc2", "out")
+
+
+def check_placement(owner: str, scopes, targets) -> None:
+    """Adapter placement names: policy sub-modules in `scopes`, linear names in `targets`."""
+    for what, given, known in (("scopes", scopes, SCOPES), ("targets", targets, TARGETS)):
+        bad = set(given) - set(known)
+        if bad:
+            raise ValueError(f"{owner}.{what}: unknown {sorted(bad)}; expected {', '.join(known)}")
+
+
+def attach_adapters(policy: nn.Module, kind: str, scopes, targets, **options) -> list[ExpertBank]:
+    """Stage-2 adapters of `kind` (a key of ADAPTERS) on the linears `targets` inside `scopes`,
+    each built as ADAPTERS[kind](linear, **options). The placement and options are kept on the
+    policy, so `adapter_spec` writes them and `rebuild_adapters` makes the same layers again."""
+    if kind not in ADAPTERS:
+        raise ValueError(f"unknown adapter kind {kind!r} (expected one of {', '.join(ADAPTERS)})")
+    cls = ADAPTERS[kind]
+    attach_scoped(policy, lambda lin: cls(lin, **options), scopes, targets)
+    policy._adapter_spec = {"kind": kind, "scopes": list(scopes), "targets": list(targets), **options}
+    return banks(policy, cls)
+
+
+def adapter_spec(policy: nn.Module) -> dict | None:
+    """How to rebuild the adapters of `policy` (None: it has none): kind, placement, options and
+    the number of experts (tasks) each bank holds."""
+    spec = getattr(policy, "_adapter_spec", None)
+    if spec is None:
+        return None
+    return {**spec, "n_experts": banks(policy, ADAPTERS[spec["kind"]])[0].n_experts}
+
+
+def rebuild_adapters(policy: nn.Module, spec: dict) -> list[ExpertBank]:
+    """The adapters `adapter_spec` described, with their experts (weights still to be loaded).
+    Options a spec lacks (older checkpoints) take the layer's defaults."""
+    import inspect
+
+    try:
+        cls = ADAPTERS[spec["kind"]]
+        known = set(inspect.signature(cls.__init__).parameters) - {"self", "base"}
+        layers = attach_adapters(policy, spec["kind"], spec["scopes"], spec["targets"],
+                                 **{k: v for k, v in spec.items() if k in known})
+        for b in layers:
+            for _ in range(spec["n_experts"]):
+                b.add_expert()
+    except KeyError as err:
+        raise ValueError(f"adapters: spec lacks key {err} (has {sorted(spec)})") from None
+    return layers
+
+
+def needs_task_id(policy: nn.Module) -> bool:
+    """Whether the policy's adapters pick a task's weights by its id (TAIL's task LoRA)."""
+    return any(getattr(b, "needs_task_id", False) for b in banks(policy))
+
+
+def select_task(policy: nn.Module, j: int) -> nn.Module:
+    """Point the adapters that need a task id at task j's weights; returns the policy."""
+    for b in banks(policy):
+        if getattr(b, "needs_task_id", False):
+            b.active = j
+    return policy
 
 
 def banks(root: nn.Module, kind=ExpertBank) -> list:

@@ -252,6 +252,8 @@ class LiMoEAM(ExpertBank):
 class TaskLoRA(ExpertBank):
     """TAIL: a task-specific LoRA per task, selected by the oracle task id `active`."""
 
+    needs_task_id = True
+
     def __init__(self, base: nn.Linear, rank: int = 8):
         super().__init__(base, rank)
         self.active = 0

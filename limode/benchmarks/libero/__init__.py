@@ -201,6 +201,10 @@ class LiberoBenchmark:
     default_image_size = 128
     demo_action_noise = 0.1  # DART-style recording: clean demos gave 0/10, these 4/10 (data/demos.py)
     light_envs = False  # ~1.9 GB each: rollout workers keep only the current task's envs
+    # one env per rollout worker, its episodes one after another: building a LIBERO env costs
+    # more than an episode, and lock-stepped envs would step one after another anyway
+    lockstep_envs = 1
+    default_split = "libero_object"
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -301,12 +305,6 @@ class LiberoBenchmark:
         name = self.demo_filename(task)
         nested = Path(data_dir) / task_table()[task].suite / name
         return nested if nested.exists() else Path(data_dir) / name
-
-    def envs_per_worker(self, workers: int) -> int:
-        """One env per rollout worker, its episodes run one after another: building a LIBERO env
-        (5-9 s) costs more than an episode, and lock-stepped envs would step one after another
-        anyway; only the policy forward would batch."""
-        return 1
 
     def max_workers(self, wanted: int) -> int:
         """Worker processes that fit in the memory available now (~1.9 GB per env + headroom)."""
