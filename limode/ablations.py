@@ -24,7 +24,8 @@ import time
 from pathlib import Path
 
 from limode.config import RunConfig, apply_set
-from limode.trainer import _job_init, _lifelong_job, aggregate, reusable_pretrain
+from limode.eval.report import aggregate
+from limode.trainer import _job_init, _lifelong_job, reusable_pretrain
 from limode.utils import worker_pool, write_json_atomic
 
 # row -> (pre-trained backbone, --set assignments)

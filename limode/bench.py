@@ -26,7 +26,7 @@ from contextlib import nullcontext
 import numpy as np
 import torch
 
-from limode.config import DyMoESConfig, PolicyConfig, RunConfig, get_preset
+from limode.config import PolicyConfig, RunConfig, get_preset
 from limode.learners import make_learner
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
@@ -83,8 +83,8 @@ def setup(preset: str, clip: str | None = None) -> BenchSetup:
     raise ValueError(f"unknown bench preset {preset!r}; available: {', '.join(BENCH_PRESETS)}")
 
 
-def _policy(pcfg: PolicyConfig, shapes, action_dim: int, moe: bool) -> Policy:
-    return Policy(dataclasses.replace(pcfg, moe=DyMoESConfig() if moe else None), shapes, action_dim, MINILM_DIM)
+def _policy(cfg: RunConfig, shapes, action_dim: int, backbone: str) -> Policy:
+    return Policy(cfg.backbone_policy(backbone), shapes, action_dim, MINILM_DIM)
 
 
 def _adapted(learner_name: str, cfg: RunConfig, pol: Policy, n_tasks: int):
@@ -99,12 +99,12 @@ def _adapted(learner_name: str, cfg: RunConfig, pol: Policy, n_tasks: int):
 
 
 def build_models(s: BenchSetup) -> dict[str, tuple[Policy, list]]:
-    pcfg, cfg = s.cfg.policy, s.cfg
-    models = {"dense": (_policy(pcfg, s.shapes, s.action_dim, False), []),
-              "tail": _adapted("tail", cfg, _policy(pcfg, s.shapes, s.action_dim, False), 10),
-              "limode_stage1": (_policy(pcfg, s.shapes, s.action_dim, True), [])}
+    cfg = s.cfg
+    models = {"dense": (_policy(cfg, s.shapes, s.action_dim, "dense"), []),
+              "tail": _adapted("tail", cfg, _policy(cfg, s.shapes, s.action_dim, "dense"), 10),
+              "limode_stage1": (_policy(cfg, s.shapes, s.action_dim, "dymoes"), [])}
     for n in (1, 5, 10):
-        models[f"limode_stage2_{n}"] = _adapted("limode", cfg, _policy(pcfg, s.shapes, s.action_dim, True), n)
+        models[f"limode_stage2_{n}"] = _adapted("limode", cfg, _policy(cfg, s.shapes, s.action_dim, "dymoes"), n)
     return models
 
 

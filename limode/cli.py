@@ -80,7 +80,8 @@ def resumed_config(args) -> tuple[RunConfig, dict]:
 
 
 def cmd_run(args) -> None:
-    from limode.trainer import format_table, run
+    from limode.eval.report import format_table
+    from limode.trainer import run
 
     if args.resume:
         cfg, options = resumed_config(args)
@@ -160,7 +161,8 @@ def cmd_lifelong(args) -> None:
 
     from limode.benchmarks import get_benchmark
     from limode.eval.rollout import Evaluator
-    from limode.trainer import aggregate, format_table, lifelong, prepare_demos
+    from limode.eval.report import aggregate, format_table
+    from limode.trainer import lifelong, prepare_demos
     from limode.utils import write_json_atomic
 
     from limode import rundir
@@ -174,6 +176,10 @@ def cmd_lifelong(args) -> None:
     else:
         if not args.checkpoint:
             raise ValueError("--checkpoint is required (a pre-trained checkpoint directory from `limode pretrain`)")
+        for a in args.set:  # settings of the stage that made --checkpoint: they would be silently ignored
+            if a.split("=", 1)[0].split(".")[0] in ("dymoes", "pretrain", "base_tasks", "baseline_backbone"):
+                raise ValueError(f"--set {a}: pre-training settings do not apply to `limode lifelong`; the backbone "
+                                 f"comes from --checkpoint (its config.json); set them on `limode pretrain` / `run`")
         cfg = build_config(args)
         if args.tasks:
             cfg.lifelong_tasks = _csv(args.tasks)

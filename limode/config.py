@@ -175,6 +175,12 @@ class RunConfig(_Typed):
             raise ValueError("RunConfig.seeds must name at least one seed")
         _check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes"))
 
+    def backbone_policy(self, backbone: str) -> PolicyConfig:
+        """The policy config of a backbone: "dymoes" puts this run's DyMoES section into it (the
+        one home of those settings; a checkpoint then carries them), "dense" has no MoE."""
+        _check_choice("backbone", backbone, ("dense", "dymoes"))
+        return dataclasses.replace(self.policy, moe=self.dymoes if backbone == "dymoes" else None)
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -267,10 +273,7 @@ def apply_set(cfg: "RunConfig", assignment: str) -> None:
 
 # GMM std floor for scripted demonstrations (LIBERO and Meta-World presets). The scripted demos
 # are nearly noise-free, and with TAIL's 1e-4 the NLL is won by shrinking the stds of the easy
-# dimensions while the means of the hard ones stay off: on LIBERO-Object task 0 the mean |error|
-# of the z action was 0.20 (1e-4) against 0.06 (0.05), the level a plain MSE regressor reaches;
-# 1e-4 policies never closed the gripper on the object. On Meta-World `quick` it improved every
-# method (README).
+# dimensions while the means of the hard ones stay off (README, Measured).
 SCRIPTED_MIN_STD = 0.05
 
 PRESETS: dict[str, Callable[[], RunConfig]] = {}
@@ -321,7 +324,7 @@ def quick() -> RunConfig:
         base_tasks=BASE_TASKS[::4],
         lifelong_tasks=CW10[:5],
         methods=("limode", "seqft", "er", "tail"),
-        # dropout off: on 2 CPU cores its masks cost ~25% of a training step
+        # dropout off: its masks are a large share of a small policy's step on a CPU
         policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0,
                             gmm_min_std=SCRIPTED_MIN_STD),
         data=DataConfig(demos_per_task=30),

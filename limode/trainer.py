@@ -20,6 +20,7 @@ from limode.checkpoint import load_checkpoint, save_checkpoint
 from limode.config import RunConfig
 from limode.data import WindowDataset, ensure_demos, load_task_demos
 from limode.eval.metrics import lifelong_metrics
+from limode.eval.report import aggregate
 from limode.eval.rollout import Evaluator
 from limode.learners import get_learner, make_learner
 from limode.policy.language import lang_dim, task_embeddings
@@ -61,7 +62,7 @@ def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True) -> dict:
 
 
 def make_policy(cfg: RunConfig, bench, backbone: str) -> Policy:
-    pcfg = dataclasses.replace(cfg.policy, moe=cfg.dymoes if backbone == "dymoes" else None)
+    pcfg = cfg.backbone_policy(backbone)
     return Policy(pcfg, bench.obs_shapes(pcfg.obs_mode, pcfg.image_size), bench.action_dim,
                   lang_dim(pcfg.language, bench))
 
@@ -134,7 +135,7 @@ def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: li
     if not (ckpt / "config.json").exists() or not (ckpt / "model.safetensors").exists():
         return None
     spec = read_spec(ckpt)
-    pcfg = dataclasses.replace(cfg.policy, moe=cfg.dymoes if backbone == "dymoes" else None)
+    pcfg = cfg.backbone_policy(backbone)
     if tasks is None:
         tasks = [t for t in cfg.base_tasks if t in set(spec.get("tasks") or ())]
     want = {"policy": dataclasses.asdict(pcfg), "benchmark": bench.name, "tasks": list(tasks), "backbone": backbone,
@@ -304,27 +305,6 @@ def backbone_of(method: str, cfg: RunConfig) -> str:
     return "dymoes" if get_learner(method).backbone == "dymoes" else cfg.baseline_backbone
 
 
-def aggregate(per_seed: list[dict], seeds) -> dict:
-    """One method's record: seed 0's layout when one seed, means (and stds) over seeds otherwise."""
-    first = per_seed[0]
-    rec = {k: first[k] for k in ("tasks", "trainable_params", "total_params", "replay_bytes_per_task")}
-    if len(per_seed) == 1:
-        rec.update(success_matrix=first["success_matrix"], curves=first["curves"], selected=first["selected"],
-                   metrics=first["metrics"])
-    else:
-        K = len(first["tasks"])
-        rec["success_matrix"] = [[float(np.mean([r["success_matrix"][k][j] for r in per_seed])) if j <= k else None
-                                  for j in range(K)] for k in range(K)]
-        rec["curves"] = [np.mean([r["curves"][k] for r in per_seed], axis=0).tolist() for k in range(K)]
-        rec["selected"] = np.mean([r["selected"] for r in per_seed], axis=0).tolist()
-        rec["metrics"] = {m: float(np.mean([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
-        rec["metrics_std"] = {m: float(np.std([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
-    rec["per_seed"] = [dict(seed=s, **{k: r.get(k) for k in ("success_matrix", "curves", "selected", "router_drift",
-                                                       "metrics", "wall_s", "train_s", "eval_s")})
-                       for s, r in zip(seeds, per_seed)]
-    return rec
-
-
 def _job_init():
     import warnings
 
@@ -442,22 +422,3 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
     write_json_atomic(out / "results.json", results)
     rundir.log_event(out, "done", wall_s=results["wall_s"])
     return results
-
-
-def format_table(results: dict) -> str:
-    """Method x FWT / NBT / AUC (mean ± std over seeds when several), the per-seed AUCs, and the
-    largest drop from a task's selected checkpoint to its entry in the row after it (what the
-    learner's end_task did; 0 when it changes nothing)."""
-    rows = [f"{'method':<10} {'FWT':>11} {'NBT':>11} {'AUC':>11} {'trainable':>10} {'replay/task':>12} "
-            f"{'max drop':>8}  per-seed AUC"]
-    for m, rec in results["methods"].items():
-        mt, sd = rec["metrics"], rec.get("metrics_std")
-        fmt = (lambda k: f"{mt[k]:.3f}") if sd is None else (lambda k: f"{mt[k]:.3f}±{sd[k]:.3f}")
-        rb = rec["replay_bytes_per_task"]
-        replay = f"{np.mean(rb) / 2**20:.2f} MB" if rb else "-"
-        drops = [sel - r["success_matrix"][k][k] for r in rec["per_seed"] for k, sel in enumerate(r.get("selected") or [])]
-        drop = f"{max(drops):.2f}" if drops else "-"
-        seeds = " / ".join(f"{r['metrics']['auc']:.3f}" for r in rec["per_seed"])
-        rows.append(f"{m:<10} {fmt('fwt'):>11} {fmt('nbt'):>11} {fmt('auc'):>11} {rec['trainable_params']:>10,} "
-                    f"{replay:>12} {drop:>8}  {seeds}")
-    return "\n".join(rows)

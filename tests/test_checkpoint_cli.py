@@ -9,7 +9,6 @@ from limode.checkpoint import load_checkpoint, save_checkpoint
 from limode.cli import main
 from limode.config import DyMoESConfig, PolicyConfig, RunConfig, get_preset
 from limode.learners import make_learner
-from limode.metrics import lifelong_metrics
 from limode.policy import Policy
 
 SHAPES = {"proprio": (4,), "object": (35,)}
@@ -108,7 +107,13 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
         S = rec["success_matrix"]
         assert len(S) == 2 and S[0][1] is None and S[1][0] is not None
         assert len(rec["curves"]) == 2 and len(rec["curves"][0]) == 3  # epoch 0, 1, 2
-        assert rec["metrics"] == lifelong_metrics(S, rec["curves"])
+        held = [np.array(c, float) for c in rec["curves"]]  # LIBERO: held at its best from the best evaluation on
+        for h in held:
+            h[h.argmax():] = h.max()
+        fwt = np.mean([h.mean() for h in held])
+        nbt = np.mean([np.mean([S[k][k] - S[t][k] for t in range(k + 1, 2)]) if k < 1 else 0.0 for k in range(2)])
+        auc = np.mean([(held[k].mean() + sum(S[t][k] for t in range(k + 1, 2))) / (2 - k) for k in range(2)])
+        assert rec["metrics"] == pytest.approx({"fwt": fwt, "nbt": nbt, "auc": auc})
         # the diagonal is the selected checkpoint's success: end_task (memories, LiMoDE's
         # coefficient record) leaves the weights as they are (tests/test_learners.py checks it
         # tensor by tensor), so S[k][k] is not measured twice (rollouts are seeded)

@@ -120,3 +120,10 @@ def test_a_results_file_from_before_learner_sections_still_loads():
     assert cfg == get_preset("evidence")
     assert cfg.learners["limode"].replay_epochs == 16 and cfg.learners["er"].memories_per_task == 1000
     assert set(cfg.to_dict()["learners"]) == {"limode", "tail", "er"}
+
+
+def test_lifelong_refuses_pre_training_settings_it_would_ignore(tmp_path, capsys):
+    code = main(["lifelong", "--preset", "smoke", "--checkpoint", str(tmp_path / "ck"), "--set", "dymoes.top_k=3",
+                 "--out", str(tmp_path / "out")])
+    assert code == 2 and "do not apply to `limode lifelong`" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -40,7 +40,7 @@ def test_lifelong_metrics_rejects_incomplete_matrix():
 
 
 def test_seeds_are_aggregated_as_mean_and_std():
-    from limode.trainer import aggregate
+    from limode.eval.report import aggregate
 
     def record(s00, s11, curve0):
         S = [[s00, None], [0.5, s11]]

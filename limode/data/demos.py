@@ -43,9 +43,8 @@ def record_task(benchmark_name: str, task: str, n: int, path: str, obs_mode: str
     action_noise > 0 records DART-style (Laskey et al., 2017): the env executes the expert's action
     plus Gaussian noise of that std on the pose dimensions (not the gripper), the file keeps the
     expert's clean action as the label. The closed-loop expert then corrects the perturbation, so
-    the demos show how to get back on track, which plain scripted demos never do (measured on
-    LIBERO-Object task 0, 20 demos, one dense policy, 2,100 steps: 0/10 successes clean, 4/10
-    with 0.1; the README's Measured section has the commands)."""
+    the demos show how to get back on track, which plain scripted demos never do (the README's
+    Measured section has what it changed)."""
     from limode.benchmarks import get_benchmark
 
     bench = get_benchmark(benchmark_name)

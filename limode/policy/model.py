@@ -70,7 +70,7 @@ class Policy(nn.Module):
     def set_normalizer(self, stats: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> None:
         """Fit on the pre-training data. Dimensions that never vary there (e.g. a second object
         absent from every base task) keep unit scale: dividing by a ~0 std would blow up the
-        values a later task puts there (seen: |z| ~ 1000 on hammer's second object)."""
+        values a later task puts there."""
         for k, (mean, std) in stats.items():
             std = torch.as_tensor(std, dtype=torch.float32)
             getattr(self, f"mean_{k}").copy_(torch.as_tensor(mean))
