@@ -78,8 +78,8 @@ def test_eval_names_an_unknown_task_on_a_one_hot_checkpoint(tmp_path, capsys):
 
 
 def test_cli_rejects_bad_names(tmp_path, capsys):
-    assert main(["run", "--preset", "smoke", "--methods", "limode,ewc", "--out", str(tmp_path / "r")]) == 2
-    assert "unknown method 'ewc'" in capsys.readouterr().err
+    assert main(["run", "--preset", "smoke", "--methods", "limode,nope", "--out", str(tmp_path / "r")]) == 2
+    assert "unknown method 'nope'" in capsys.readouterr().err
     assert main(["demos", "--tasks", "push-v2", "--out", str(tmp_path / "d")]) == 2
     assert "unknown Meta-World task 'push-v2'" in capsys.readouterr().err
     assert main(["run", "--preset", "smoke", "--set", "dymoes.routing=nope", "--out", str(tmp_path / "r")]) == 2

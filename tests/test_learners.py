@@ -1,4 +1,6 @@
 """Every registered learner meets the same contract on a real policy and real demo windows."""
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -22,7 +24,7 @@ def demos(seed):
 def cfg():
     return RunConfig(policy=PolicyConfig(embed_dim=16, n_layers=2, n_heads=2, history=3, language="onehot"),
                      learners={"limode": {"rank": 2, "replay_tokens": 16, "replay_epochs": 2}, "tail": {"rank": 2},
-                               "er": {"memories_per_task": 8}},
+                               "er": {"memories_per_task": 8}, "packnet": {"post_prune_epochs": 1}},
                      lifelong=TrainConfig(epochs=1, lr=1e-2))
 
 
@@ -36,8 +38,8 @@ def make(name):
 
 def test_registry_lists_all_methods():
     assert set(available()) >= {"seqft", "er", "tail", "limode", "multitask"}
-    with pytest.raises(ValueError, match="unknown method 'ewc'"):
-        get_learner("ewc")
+    with pytest.raises(ValueError, match="unknown method 'no-such-method'"):
+        get_learner("no-such-method")
 
 
 @pytest.mark.parametrize("name", available())  # every registered learner, a new one included
@@ -71,6 +73,72 @@ def test_learner_contract(name):
     if name in ("er", "limode"):
         rb = learner.replay_bytes_per_task()
         assert len(rb) == 2 and all(b > 0 for b in rb)
+
+
+def _train(learner, data, k, epochs=3, seed=0):
+    learner.start_task(k, data)
+    rng = np.random.default_rng(seed)
+    for epoch in range(1, epochs + 1):
+        learner.start_epoch(epoch)
+        for batch in data.epoch(8, rng):
+            learner.observe(batch)
+    learner.end_task(k, data)
+
+
+def test_ewc_penalty_pulls_towards_the_old_weights():
+    ds = [demos(i) for i in range(2)]
+    lang = np.eye(3, dtype=np.float32)[:2]
+    ewc, c = make("ewc")
+    c.learners["ewc"].weight = 1e4
+    data0 = ewc.training_data(0, ds, lang, 3, list(SHAPES))
+    _train(ewc, data0, 0)
+    assert float(ewc.penalty().detach()) == 0.0  # at the anchor
+    assert all(bool((f >= 0).all()) for f in ewc.fisher.values()) and any(float(f.sum()) > 0 for f in ewc.fisher.values())
+    # its gradient points back to the anchor wherever the Fisher is non-zero
+    name, p = next((n, p) for n, p in ewc.policy.named_parameters() if float(ewc.fisher[n].max()) > 0)
+    with torch.no_grad():
+        p.add_(0.1)
+    ewc.policy.zero_grad()
+    ewc.penalty().backward()
+    nz = ewc.fisher[name] > 0
+    assert bool((p.grad[nz] > 0).all())  # descent moves p down, towards anchor = p - 0.1
+    with torch.no_grad():
+        p.sub_(0.1)
+    # from the same start, task 1 moves the important weights less under EWC than under SeqFT
+    seq = make_learner("seqft", copy.deepcopy(ewc.policy), c)
+    anchor, fisher = ewc.anchor, ewc.fisher
+    data1 = ewc.training_data(1, ds, lang, 3, list(SHAPES))
+    torch.manual_seed(1)
+    _train(ewc, data1, 1)
+    torch.manual_seed(1)
+    _train(seq, data1, 1)
+
+    def moved(pol):
+        return sum(float((fisher[n] * (q.detach() - anchor[n]) ** 2).sum()) for n, q in pol.named_parameters())
+
+    assert moved(ewc.policy) < 0.5 * moved(seq.policy)
+
+
+def test_packnet_old_tasks_outputs_stay_bit_identical():
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    pn, c = make("packnet")
+    batch = WindowDataset([ds[0]], lang[:1], 3, list(SHAPES)).batch(np.arange(10))
+    outs = []
+    for k in range(3):
+        _train(pn, pn.training_data(k, ds, lang, 3, list(SHAPES)), k, epochs=2, seed=k)
+        with torch.no_grad():
+            outs.append(pn.policy_for_task(0).eval().distribution(batch["obs"], batch["lang"]))
+        owned = sum(int((o == k + 1).sum()) for o in pn.owner.values())
+        free_before = sum(int((o == 0).sum()) + int((o == k + 1).sum()) for o in pn.owner.values())
+        # 75 % of the task's weights freed again (more when weights it never moved tie at 0)
+        assert 0 < owned / free_before <= 0.26 and (k > 0 or abs(owned / free_before - 0.25) < 0.01)
+    for later in outs[1:]:
+        for x, y in zip(outs[0], later):
+            assert torch.equal(x, y)  # task 0 as it was learned, after tasks 1 and 2
+    with torch.no_grad():  # the full network (every task's weights) is not what task 0 was evaluated with
+        full = pn.policy.eval().distribution(batch["obs"], batch["lang"])
+    assert not torch.equal(full[0], outs[0][0])
 
 
 def test_multitask_trains_on_the_union():

@@ -95,6 +95,9 @@ def rebuild_adapters(policy: nn.Module, spec: dict) -> list[ExpertBank]:
     Options a spec lacks (older checkpoints) take the layer's defaults."""
     import inspect
 
+    if spec.get("kind") not in ADAPTERS:
+        raise ValueError(f"adapters of kind {spec.get('kind')!r} cannot be rebuilt (known: {', '.join(ADAPTERS)})"
+                         + (f": {spec['note']}" if "note" in spec else ""))
     try:
         cls = ADAPTERS[spec["kind"]]
         known = set(inspect.signature(cls.__init__).parameters) - {"self", "base"}

@@ -1,0 +1,133 @@
+"""PackNet (Mallya & Lazebnik, 2018) as LIBERO runs it: per-task weight masks, the task id at evaluation.
+
+Every weight of a Linear or Conv2d layer belongs to at most one task (`owner`: 0 = free, k + 1 =
+task k). A task trains only the free weights (they become its own); at its end the smallest
+`prune` fraction of them by magnitude are zeroed and freed for the next tasks, and the kept ones
+are fine-tuned for `post_prune_epochs` epochs. Task j is evaluated with the weights owned by tasks
+0..j only (the later tasks' and the free ones zeroed), so its outputs never change once it is
+learned. Biases, norms and embeddings are not trained in stage 2 (LIBERO fixes biases and
+norms; the embeddings are fixed here too, so that old tasks' outputs stay bit for bit).
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from limode.learners import register
+from limode.learners.base import Learner
+from limode.typed import _at_least, _Typed
+
+
+@dataclass
+class PackNetConfig(_Typed):
+    """PackNet's settings (run config section `packnet`).
+
+    Fields:
+        prune: fraction of a finished task's weights freed for later tasks (LIBERO: 0.75).
+        post_prune_epochs: fine-tuning epochs on the kept weights after pruning, at the lifelong
+            learning rate and batch budget (LIBERO fine-tunes after pruning and does not count
+            those epochs' evaluations; how many is our choice).
+    """
+
+    prune: float = 0.75
+    post_prune_epochs: int = 2
+
+    def validate(self):
+        if not 0 <= self.prune < 1:
+            raise ValueError(f"PackNetConfig.prune must be in [0, 1), got {self.prune}")
+        _at_least(self, "post_prune_epochs", 0)
+
+
+def _masked_layers(policy: nn.Module) -> dict[str, nn.Module]:
+    return {n: m for n, m in policy.named_modules() if isinstance(m, (nn.Linear, nn.Conv2d))}
+
+
+@register("packnet")
+class PackNet(Learner):
+    name = "packnet"
+    Config = PackNetConfig
+
+    def __init__(self, policy, train=None, config=None):
+        super().__init__(policy, train, config)
+        self.layers = _masked_layers(policy)
+        for p in policy.parameters():
+            p.requires_grad_(False)
+        for m in self.layers.values():
+            m.weight.requires_grad_(True)
+        self.owner = {n: torch.zeros_like(m.weight, dtype=torch.int16) for n, m in self.layers.items()}
+        self._hooks: list = []
+        self._fixed: dict[str, torch.Tensor] = {}
+
+    def _own(self) -> dict[str, torch.Tensor]:
+        return {n: o == self.task + 1 for n, o in self.owner.items()}
+
+    def start_task(self, k, data=None):
+        self.task = k
+        for o in self.owner.values():
+            o[o == 0] = k + 1  # the free weights are this task's
+        self._freeze_others()
+        super().start_task(k, data)
+
+    def _freeze_others(self):
+        """Gradients only on this task's weights; every other weight is put back after each step
+        (AdamW's decay would otherwise move them)."""
+        for h in self._hooks:
+            h.remove()
+        own = self._own()
+        self._own_masks = own
+        self._fixed = {n: m.weight.detach().clone() for n, m in self.layers.items()}
+        self._hooks = [m.weight.register_hook(lambda g, keep=own[n]: g * keep) for n, m in self.layers.items()]
+
+    def observe(self, batch):
+        info = super().observe(batch)
+        with torch.no_grad():
+            for n, m in self.layers.items():
+                m.weight.copy_(torch.where(self._own_masks[n], m.weight, self._fixed[n]))
+        return info
+
+    def end_task(self, k, data):
+        with torch.no_grad():  # prune: the smallest `prune` fraction of this task's weights go free
+            for n, m in self.layers.items():
+                own = self.owner[n] == k + 1
+                vals = m.weight[own].abs()
+                cut = int(round(self.config.prune * vals.numel()))
+                if cut == 0:
+                    continue
+                thresh = vals.kthvalue(cut).values
+                drop = own & (m.weight.abs() <= thresh)
+                m.weight[drop] = 0.0
+                self.owner[n][drop] = 0
+        self._freeze_others()
+        if self.config.post_prune_epochs:
+            self.opt = self.make_optimizer()
+            rng = np.random.default_rng(3000 + k)
+            tc = self.train_cfg
+            for _ in range(self.config.post_prune_epochs):
+                for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
+                    self.observe(batch)
+        for h in self._hooks:
+            h.remove()
+        self._hooks = []
+
+    def policy_for_task(self, j: int):
+        """The network as task j saw it: the weights of tasks 0..j, the others zeroed."""
+        pol = copy.deepcopy(self.policy)
+        layers = _masked_layers(pol)
+        with torch.no_grad():
+            for n, m in layers.items():
+                o = self.owner[n]
+                m.weight[(o == 0) | (o > j + 1)] = 0.0
+        return pol
+
+    def trainable_params(self):
+        """The Linear / Conv2d weights (each owned by one task in the end)."""
+        return sum(m.weight.numel() for m in self.layers.values())
+
+    def adapter_spec(self):
+        return {"kind": "packnet", "note": "PackNet's per-task masks are not saved: this checkpoint holds every "
+                "task's weights at once, which no task was evaluated with (its success per task is in the "
+                "run's results.json)"}
