@@ -1,4 +1,4 @@
-"""Command line: `limode run | demos | pretrain | lifelong | eval`.
+"""Command line: `limode run | demos | pretrain | lifelong | eval | ablate | report | bench`.
 
 Every command starts from a preset (`--preset`, default `quick`) and maps its flags onto the
 RunConfig fields; `--set section.field=value` reaches any other field (e.g. the ablations:
@@ -256,6 +256,20 @@ def cmd_ablate(args) -> None:
     print(f"wall time {out['wall_s']:.0f} s; written {Path(args.run_dir) / 'ablations.json'}")
 
 
+def cmd_report(args) -> None:
+    from limode.eval.html import write_report
+
+    dirs = [Path(d) for d in args.run_dirs]
+    if args.out:
+        out = Path(args.out)
+    elif len(dirs) == 1:
+        out = dirs[0] / "report"
+    else:
+        raise ValueError("several run directories: say where the report goes with --out DIR")
+    path = write_report(dirs, out)
+    print(f"written {path} (and its figures as PNG in {out})")
+
+
 def cmd_bench(args) -> None:
     import torch
 
@@ -346,6 +360,12 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", type=int, help="run every row on the first N lifelong tasks only")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes, 1 torch thread each (default 2)")
     p.set_defaults(fn=cmd_ablate)
+
+    p = sub.add_parser("report", help="an HTML report (figures embedded, PNGs beside it) of one or several "
+                       "finished runs: metric table, bars, success matrices, learning curves, configs")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories holding results.json")
+    p.add_argument("--out", help="output folder (default: RUN_DIR/report for one run; required for several)")
+    p.set_defaults(fn=cmd_report)
 
     p = sub.add_parser("bench", help="parameters, FLOPs, latency and training-step time of TAIL, the dense "
                        "backbone and LiMoDE (stage 1, stage 2 with 1/5/10 experts), ratios against TAIL")

@@ -1,0 +1,145 @@
+"""`limode report`: one self-contained HTML page (figures embedded) and the PNGs beside it.
+
+For one or several run directories (an ablation or seed sweep side by side): the metric table
+(mean ± std over seeds, the per-seed values), FWT / NBT / AUC bars, trainable parameters and
+replay memory, per method its success matrix and learning curves (the selected checkpoint
+marked), and each run's config, versions and wall times. The page counts its figures once loaded
+and says so at the top (a figure that failed to load is visible, and tests read the count).
+"""
+from __future__ import annotations
+
+import base64
+import html
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from limode.eval import plots
+from limode.utils import atomic_write
+
+
+def _load(run_dir: Path) -> dict:
+    path = Path(run_dir) / "results.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: `limode report` reads finished runs (limode run / lifelong)")
+    try:
+        res = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(res.get("methods"), dict) or not res["methods"]:
+        raise ValueError(f"{path}: no 'methods' records")
+    return res
+
+
+def _eval_epochs(res: dict) -> list[int] | None:
+    """The epochs a task's curve was measured at (0, eval_every, ..., epochs), from the run's config."""
+    life = (res.get("config") or {}).get("lifelong")
+    if not life:
+        return None
+    e, every = int(life["epochs"]), int(life.get("eval_every") or 0)
+    return sorted(set(range(0, e + 1, every or e or 1)) | {e})
+
+
+def _fmt(m: dict, sd: dict | None, key: str) -> str:
+    return f"{m[key]:.3f}" + (f" ± {sd[key]:.3f}" if sd else "")
+
+
+def _label(run_dir: Path, res: dict, n_runs: int) -> str:
+    return Path(run_dir).name if n_runs > 1 else (res.get("preset") or Path(run_dir).name)
+
+
+def write_report(run_dirs: list[Path], out: Path) -> Path:
+    """Write out/report.html and out/*.png for the finished runs in `run_dirs`; returns the HTML path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = [(Path(d), _load(d)) for d in run_dirs]
+    figs: list[tuple[str, Path]] = []
+    rows, bars, costs = [], [], []
+    for i, (d, res) in enumerate(runs):
+        label = _label(d, res, len(runs))
+        epochs = _eval_epochs(res)
+        for m, rec in res["methods"].items():
+            name = f"{label} / {m}" if len(runs) > 1 else m
+            mt, sd = rec["metrics"], rec.get("metrics_std")
+            per = rec.get("per_seed") or []
+            rb = rec.get("replay_bytes_per_task") or []
+            wall = [p["wall_s"] for p in per if p.get("wall_s") is not None]
+            rows.append({"run": label, "method": m, "fwt": _fmt(mt, sd, "fwt"), "nbt": _fmt(mt, sd, "nbt"),
+                         "auc": _fmt(mt, sd, "auc"),
+                         "per_seed": " / ".join(f"{p['metrics']['auc']:.3f}" for p in per if p.get("metrics")),
+                         "trainable": f"{rec['trainable_params']:,}",
+                         "replay": f"{np.mean(rb) / 2**20:.2f} MB" if rb else "-",
+                         "wall": f"{np.mean(wall):.0f} s" if wall else "-"})
+            bars.append((name, mt, sd))
+            costs.append((name, rec["trainable_params"], float(np.mean(rb)) / 2**20 if rb else 0.0))
+            stem = f"run{i}_{m}"
+            figs.append((f"{name}: success matrix (row k: after learning task k)",
+                         plots.success_heatmap(rec["success_matrix"], rec["tasks"], name, out / f"{stem}_matrix.png")))
+            figs.append((f"{name}: success while each task trains (star: the selected checkpoint)",
+                         plots.learning_curves(rec["curves"], rec["selected"], rec["tasks"],
+                                               epochs or list(range(len(rec["curves"][0]))), name,
+                                               out / f"{stem}_curves.png")))
+    figs.insert(0, ("trainable parameters and replay memory", plots.cost_bars(costs, out / "costs.png")))
+    figs.insert(0, ("FWT / NBT / AUC", plots.metric_bars(bars, out / "metrics.png")))
+    page = _page(runs, rows, figs)
+    path = out / "report.html"
+    with atomic_write(path) as tmp:
+        tmp.write_text(page)
+    return path
+
+
+def _img(path: Path) -> str:
+    data = base64.b64encode(Path(path).read_bytes()).decode()
+    return f'<img alt="{html.escape(path.name)}" src="data:image/png;base64,{data}">'
+
+
+def _page(runs, rows, figs) -> str:
+    e = html.escape
+    cols = [("run", "run"), ("method", "method"), ("fwt", "FWT"), ("nbt", "NBT"), ("auc", "AUC"),
+            ("per_seed", "AUC per seed"), ("trainable", "trainable params"), ("replay", "replay / task"),
+            ("wall", "wall time per seed")]
+    head = "".join(f"<th>{e(t)}</th>" for _, t in cols)
+    body = "".join("<tr>" + "".join(f"<td>{e(str(r[k]))}</td>" for k, _ in cols) + "</tr>" for r in rows)
+    figures = "".join(f"<figure>{_img(p)}<figcaption>{e(c)}</figcaption></figure>" for c, p in figs)
+    details = []
+    for d, res in runs:
+        prov = res.get("provenance") or {}
+        info = (f"benchmark {res.get('benchmark')}, preset {res.get('preset')}, seeds {res.get('seeds')}, "
+                f"wall time {res.get('wall_s', '-')} s" + (", resumed" if res.get("resumed") else ""))
+        details.append(f"<h3>{e(str(d))}</h3><p>{e(info)}</p><p>versions: {e(json.dumps(prov))}</p>"
+                       f"<details><summary>config</summary><pre>{e(json.dumps(res.get('config'), indent=1))}</pre>"
+                       f"</details>")
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>limode report</title>
+<style>
+body {{ font-family: sans-serif; margin: 2em; max-width: 1200px; }}
+table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 3px 8px; text-align: right; }}
+td:nth-child(-n+2), th:nth-child(-n+2) {{ text-align: left; }}
+figure {{ display: inline-block; margin: 1em; vertical-align: top; }} img {{ max-width: 100%; }}
+figcaption {{ font-size: 0.85em; color: #444; }} #figures-status.bad {{ color: #b00; font-weight: bold; }}
+</style></head>
+<body>
+<h1>limode report</h1>
+<p>{e(str(len(runs)))} run(s), generated {e(time.strftime('%Y-%m-%d %H:%M:%S'))}.
+<span id="figures-status">figures: loading</span></p>
+<h2>Metrics</h2>
+<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>
+<p>FWT, NBT and AUC as LIBERO computes them; NBT is forgetting (lower is better).</p>
+<h2>Figures</h2>
+{figures}
+<h2>Runs</h2>
+{''.join(details)}
+<script>
+window.addEventListener("load", () => {{
+  const imgs = [...document.images];
+  const ok = imgs.filter(i => i.complete && i.naturalWidth > 0).length;
+  const s = document.getElementById("figures-status");
+  s.textContent = `figures: ${{ok}} of ${{imgs.length}} loaded`;
+  if (ok < imgs.length) s.className = "bad";
+  document.body.dataset.figures = `${{ok}}/${{imgs.length}}`;
+}});
+</script>
+</body></html>
+"""
