@@ -285,7 +285,7 @@ def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict,
     bar.close()
     learner.restore(snap)
     learner.end_task(k, data)
-    return curve, best, _same_weights(learner.policy.state_dict(), snap)
+    return curve, best, learner.same_as(snap)
 
 
 def evaluate_row(k: int, best: float, unchanged: bool, evaluate) -> list[float]:
@@ -293,10 +293,6 @@ def evaluate_row(k: int, best: float, unchanged: bool, evaluate) -> list[float]:
     deterministic, so when end_task left the restored weights as they were, task k's entry is the
     success just measured on them; the other entries (and a changed task k) are rolled out."""
     return [best if (j == k and unchanged) else evaluate(j) for j in range(k + 1)]
-
-
-def _same_weights(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[n], b[n]) for n in a)
 
 
 # ------------------------------------------------------------------------------ everything

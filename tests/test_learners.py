@@ -141,6 +141,37 @@ def test_packnet_old_tasks_outputs_stay_bit_identical():
     assert not torch.equal(full[0], outs[0][0])
 
 
+def test_l2m_selects_its_key_from_the_instruction_alone():
+    import io
+
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    l2m, c = make("l2m")
+    for k in range(3):
+        _train(l2m, l2m.training_data(k, ds, lang, 3, list(SHAPES)), k, epochs=2, seed=k)
+    # every task's instruction picks that task's modulator; policy_for_task ignores the id
+    assert [l2m.selected(lang[j]) for j in range(3)] == [0, 1, 2]
+    near = lang[1] + 0.3 * lang[2]  # an instruction nearest task 1's
+    assert l2m.selected(near) == 1
+    batch = WindowDataset([ds[2]], lang[2:3], 3, list(SHAPES)).batch(np.arange(6))
+    pol = l2m.policy_for_task(0).eval()
+    with torch.no_grad():
+        got = pol.distribution(batch["obs"], batch["lang"])
+        assert all(b.active == 2 for b in l2m.banks)  # chosen by the query, not by the id passed
+        for b in l2m.banks:
+            b.active = 0
+        l2m.selector.force = 0
+        forced = pol.distribution(batch["obs"], batch["lang"])
+        l2m.selector.force = None
+    assert not torch.equal(got[0], forced[0])
+    buf = io.BytesIO()  # rollout workers receive the pickled policy: it selects there too
+    torch.save(pol, buf)
+    buf.seek(0)
+    other = torch.load(buf, weights_only=False)
+    with torch.no_grad():
+        torch.testing.assert_close(other.distribution(batch["obs"], batch["lang"])[0], got[0], rtol=0, atol=0)
+
+
 def test_multitask_trains_on_the_union():
     learner, c = make("multitask")
     ds = [demos(i) for i in range(3)]

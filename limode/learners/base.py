@@ -77,6 +77,11 @@ class Learner:
     def restore(self, snap) -> None:
         self.policy.load_state_dict(snap)
 
+    def same_as(self, snap) -> bool:
+        """Whether the learner's weights are still those of `snap` (tensor by tensor)."""
+        state = self.policy.state_dict()
+        return state.keys() == snap.keys() and all(torch.equal(state[n], snap[n]) for n in state)
+
     def trainable_params(self) -> int:
         """Parameters trained during the lifelong stage (all tasks together)."""
         return sum(p.numel() for p in self.policy.parameters())

@@ -1,0 +1,146 @@
+"""L2M, learning to modulate (Schmied et al., 2023): a pool of modulators chosen by key, no task id.
+
+The pre-trained policy stays frozen; each task adds one modulator (a low-rank adapter on the same
+linears as TAIL's) with a learned key. A batch's query is its instruction embedding (the mean over
+the batch: every batch of the protocol holds one task's windows); the modulator whose key is
+nearest the query by cosine similarity is applied at evaluation. Our reading for a pool that
+grows by one entry per task: while task k trains, its own new modulator is the one trained; its
+key starts at the task's mean query and is trained by the key loss 1 - cos(q, key_k) (as L2P / L2M
+train keys); at evaluation nothing but the query chooses, so a task is served by the modulator
+whose key it is nearest.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from limode.learners import register
+from limode.learners.base import Learner
+from limode.moe import attach_adapters, check_placement
+from limode.typed import _at_least, _Typed
+
+
+@dataclass
+class L2MConfig(_Typed):
+    """L2M's settings (run config section `l2m`).
+
+    Fields:
+        rank: rank of each modulator.
+        key_weight: weight of the key-query loss 1 - cos(q, key).
+        scopes / targets: where the modulators go (as TAIL's LoRAs).
+    """
+
+    rank: int = 8
+    key_weight: float = 1.0
+    scopes: tuple[str, ...] = ("encoders", "transformer", "head")
+    targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
+
+    def validate(self):
+        _at_least(self, "rank", 1)
+        _at_least(self, "key_weight", 0)
+        check_placement(type(self).__name__, self.scopes, self.targets)
+
+
+class KeySelector:
+    """Forward pre-hook on the observation encoders (they receive the instruction embedding):
+    points every modulator bank at the entry whose key is nearest the batch's query, unless
+    `force` names one (training of the current task). Picklable, so rollout workers select too."""
+
+    def __init__(self, banks):
+        self.banks = banks
+        self.keys = torch.zeros(0, 0)  # (n, D), set by the learner
+        self.force: int | None = None
+
+    def select(self, lang: torch.Tensor) -> int:
+        q = lang.reshape(-1, lang.shape[-1]).float().mean(0)
+        return int(F.cosine_similarity(self.keys, q[None], dim=-1).argmax())
+
+    def __call__(self, module, args):
+        if self.force is None and not len(self.keys):
+            return  # no modulator yet
+        j = self.force if self.force is not None else self.select(args[1].detach())
+        for b in self.banks:
+            b.active = j
+
+
+@register("l2m")
+class L2M(Learner):
+    name = "l2m"
+    Config = L2MConfig
+
+    def __init__(self, policy, train=None, config=None):
+        super().__init__(policy, train, config)
+        e = self.config
+        for p in policy.parameters():
+            p.requires_grad_(False)
+        self.banks = attach_adapters(policy, "tasklora", e.scopes, e.targets, rank=e.rank)
+        self.old_keys = torch.zeros(0, policy.lang_dim)
+        self.key: torch.nn.Parameter | None = None
+        self.selector = KeySelector(self.banks)
+        self._hooks = [enc.register_forward_pre_hook(self.selector) for enc in policy.encoders.values()]
+
+    def keys(self) -> torch.Tensor:
+        return torch.cat([self.old_keys, self.key[None]]) if self.key is not None else self.old_keys
+
+    def start_task(self, k, data=None):
+        if self.key is not None:
+            self.old_keys = self.keys().detach()
+        if data is not None:  # the key starts at the task's mean query (cf. LiMoDE's query init)
+            init = data.lang[torch.from_numpy(data.task)].mean(0)
+        else:
+            init = torch.randn(self.policy.lang_dim, generator=torch.Generator().manual_seed(4000 + k))
+        self.key = torch.nn.Parameter(init.clone())
+        for b in self.banks:
+            b.add_expert()
+        super().start_task(k, data)
+
+    def make_optimizer(self):
+        params = [p for p in self.policy.parameters() if p.requires_grad] + [self.key]
+        return torch.optim.AdamW(params, lr=self.train_cfg.lr, weight_decay=self.train_cfg.weight_decay, fused=True)
+
+    def loss(self, batch):
+        self.selector.force = self.task  # the task's own modulator trains
+        loss, info = self.policy(batch)
+        q = batch["lang"].reshape(-1, batch["lang"].shape[-1]).float().mean(0)
+        key_loss = 1 - F.cosine_similarity(self.key, q, dim=0)
+        info["key"] = float(key_loss.detach())
+        return loss + self.config.key_weight * key_loss, info
+
+    def observe(self, batch):
+        info = super().observe(batch)
+        self.selector.keys = self.keys().detach()
+        return info
+
+    def policy_for_task(self, j: int):
+        """No task id: the query chooses (`j` is not used)."""
+        self.selector.keys = self.keys().detach()
+        self.selector.force = None
+        return self.policy
+
+    def selected(self, lang: torch.Tensor) -> int:
+        """The modulator the query `lang` (D,) or (B, D) picks."""
+        self.selector.keys = self.keys().detach()
+        return self.selector.select(torch.as_tensor(lang))
+
+    def snapshot(self):
+        return {"policy": super().snapshot(), "key": self.key.detach().clone()}
+
+    def restore(self, snap) -> None:
+        super().restore(snap["policy"])
+        with torch.no_grad():
+            self.key.copy_(snap["key"])
+        self.selector.keys = self.keys().detach()
+
+    def same_as(self, snap) -> bool:
+        return super().same_as(snap["policy"]) and torch.equal(self.key.detach(), snap["key"])
+
+    def trainable_params(self):
+        """Every task's modulator and key."""
+        n = self.banks[0].n_experts
+        return (sum(b.A_new.numel() + b.B_new.numel() for b in self.banks) + self.policy.lang_dim) * n
+
+    def adapter_spec(self):
+        return {"kind": "l2m", "note": "L2M's keys live in the run, not in this checkpoint; its success per task "
+                "is in the run's results.json"}
