@@ -1,4 +1,4 @@
-"""Command line: `limode run | demos | pretrain | lifelong | eval | ablate | report | bench`.
+"""Command line: `limode run | demos | pretrain | lifelong | eval | ablate | analyze | report | bench`.
 
 Every command starts from a preset (`--preset`, default `quick`) and maps its flags onto the
 RunConfig fields; `--set section.field=value` reaches any other field (e.g. the ablations:
@@ -256,6 +256,19 @@ def cmd_ablate(args) -> None:
     print(f"wall time {out['wall_s']:.0f} s; written {Path(args.run_dir) / 'ablations.json'}")
 
 
+def cmd_analyze(args) -> None:
+    import torch
+
+    from limode.analyze import analyze, format_summary
+
+    torch.set_num_threads(args.threads or 1)
+    out = Path(args.out or Path(args.checkpoint) / "analysis")
+    summary = analyze(Path(args.checkpoint), _csv(args.task) if args.task else None, args.episodes, out,
+                      args.max_steps)
+    print(format_summary(summary))
+    print(f"figures and routing.json in {out}")
+
+
 def cmd_report(args) -> None:
     from limode.eval.html import write_report
 
@@ -360,6 +373,16 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", type=int, help="run every row on the first N lifelong tasks only")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes, 1 torch thread each (default 2)")
     p.set_defaults(fn=cmd_ablate)
+
+    p = sub.add_parser("analyze", help="how a DyMoES / LiMoDE checkpoint routes while it acts: threshold and "
+                       "K per phase, expert activation, LiMoEAM coefficients per task, K against visual dynamics")
+    p.add_argument("checkpoint", help="checkpoint directory (a DyMoES pre-training or a LiMoDE lifelong one)")
+    p.add_argument("--task", help="comma-separated tasks (default: those the checkpoint learned)")
+    p.add_argument("--episodes", type=int, default=3, help="episodes per task (default 3)")
+    p.add_argument("--max-steps", type=int, help="step cap per episode (default: the benchmark's)")
+    p.add_argument("--threads", type=int, help="torch threads (default 1)")
+    p.add_argument("--out", help="output folder (default: CHECKPOINT/analysis)")
+    p.set_defaults(fn=cmd_analyze)
 
     p = sub.add_parser("report", help="an HTML report (figures embedded, PNGs beside it) of one or several "
                        "finished runs: metric table, bars, success matrices, learning curves, configs")
