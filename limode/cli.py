@@ -1,4 +1,4 @@
-"""Command line: `limode run | demos | pretrain | lifelong | eval | ablate | analyze | report | bench`.
+"""Command line: `limode run | demos | pretrain | lifelong | eval | ablate | sweep | analyze | report | bench`.
 
 Every command starts from a preset (`--preset`, default `quick`) and maps its flags onto the
 RunConfig fields; `--set section.field=value` reaches any other field (e.g. the ablations:
@@ -269,6 +269,24 @@ def cmd_analyze(args) -> None:
     print(f"figures and routing.json in {out}")
 
 
+def cmd_sweep(args) -> None:
+    from limode.sweep import GRIDS, format_sweep, sweep
+
+    axes = list(args.grid)
+    for name in _csv(args.table) if args.table else ():
+        if name not in GRIDS:
+            raise ValueError(f"--table {name}: unknown; available: {', '.join(GRIDS)}")
+        axes += GRIDS[name]
+    if not axes:
+        raise ValueError("nothing to sweep: give --grid section.field=v1,v2 or --table NAME")
+    out = Path(args.out or f"runs/sweep-{args.preset or 'quick'}")
+    res = sweep(args.preset or "quick", axes, out, _ints(args.seeds) if args.seeds else None,
+                _csv(args.methods) if args.methods else None, args.address, args.cpus,
+                progress=lambda m: print(m, flush=True))
+    print(format_sweep(res))
+    print(f"written {out / 'sweep.json'} and {out / 'report' / 'report.html'}")
+
+
 def cmd_report(args) -> None:
     from limode.eval.html import write_report
 
@@ -373,6 +391,20 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", type=int, help="run every row on the first N lifelong tasks only")
     p.add_argument("--jobs", type=int, default=2, help="parallel processes, 1 torch thread each (default 2)")
     p.set_defaults(fn=cmd_ablate)
+
+    p = sub.add_parser("sweep", help="a grid of config changes x seeds, one run directory per cell, cells in "
+                       "parallel on Ray (local by default), then one table and one report")
+    p.add_argument("--preset", choices=sorted(PRESETS), help="preset every cell starts from (default: quick)")
+    p.add_argument("--grid", action="append", default=[], metavar="SECTION.FIELD=V1,V2",
+                   help="an axis of the grid (repeat for more; cells are their product)")
+    p.add_argument("--table", help="named grids, comma-separated: tab4a-routing, tab4a-threshold, tab4a-ranks, "
+                   "tab4b-router, tab5-topk, tab5-rank, tab5-replay, tab5-history")
+    p.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
+    p.add_argument("--methods", help="comma-separated methods (default: the preset's)")
+    p.add_argument("--address", help="an existing Ray cluster (default: start a local one)")
+    p.add_argument("--cpus", type=int, help="CPUs of the local Ray instance, one cell each (default 2)")
+    p.add_argument("--out", help="sweep directory (default: runs/sweep-<preset>)")
+    p.set_defaults(fn=cmd_sweep)
 
     p = sub.add_parser("analyze", help="how a DyMoES / LiMoDE checkpoint routes while it acts: threshold and "
                        "K per phase, expert activation, LiMoEAM coefficients per task, K against visual dynamics")

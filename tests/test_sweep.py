@@ -1,0 +1,40 @@
+"""`limode sweep` on a real local Ray cluster: the smoke preset, 2 cells x 2 seeds."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from limode.cli import main
+from limode.sweep import cell_name, parse_grid
+
+
+def test_grid_cells_are_the_product_of_the_axes():
+    cells = parse_grid(["limode.top_k=1,2", "dymoes.ranks=[8,8,8,8],[4,8,16,32]"])
+    assert cells == [["limode.top_k=1", "dymoes.ranks=[8,8,8,8]"], ["limode.top_k=1", "dymoes.ranks=[4,8,16,32]"],
+                     ["limode.top_k=2", "dymoes.ranks=[8,8,8,8]"], ["limode.top_k=2", "dymoes.ranks=[4,8,16,32]"]]
+    assert len({cell_name(c) for c in cells}) == 4
+    with pytest.raises(ValueError, match="section.field"):
+        parse_grid(["limode.top_k"])
+
+
+def test_sweep_runs_cells_on_ray_and_skips_finished_ones(tmp_path, capsys):
+    out = tmp_path / "sw"
+    args = ["sweep", "--preset", "smoke", "--grid", "limode.top_k=1,2", "--seeds", "0,1", "--methods", "limode",
+            "--out", str(out)]
+    assert main(args + ["--grid", "limode.rank=zero"]) == 2  # a bad value: refused before Ray starts
+    assert "LiMoDEConfig.rank" in capsys.readouterr().err and not out.exists()
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    res = json.loads((out / "sweep.json").read_text())
+    assert [r["cell"] for r in res["rows"]] == ["limode.top_k=1", "limode.top_k=2"]
+    for r in res["rows"]:
+        cell = json.loads((out / r["cell"] / "results.json").read_text())
+        assert cell["seeds"] == [0, 1] and len(r["per_seed_auc"]) == 2
+        assert cell["config"]["learners"]["limode"]["top_k"] == int(r["cell"][-1])
+        assert r["metrics"] == cell["methods"]["limode"]["metrics"] and "metrics_std" in cell["methods"]["limode"]
+    assert "limode.top_k=2" in printed and (out / "report" / "report.html").exists()
+    stamp = (out / "limode.top_k=1" / "results.json").stat().st_mtime_ns
+    assert main(args) == 0  # a rerun: both cells finished, nothing redone
+    assert "finished, skipped" in capsys.readouterr().out
+    assert (out / "limode.top_k=1" / "results.json").stat().st_mtime_ns == stamp
