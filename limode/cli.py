@@ -282,7 +282,7 @@ def cmd_sweep(args) -> None:
     out = Path(args.out or f"runs/sweep-{args.preset or 'quick'}")
     res = sweep(args.preset or "quick", axes, out, _ints(args.seeds) if args.seeds else None,
                 _csv(args.methods) if args.methods else None, args.address, args.cpus,
-                progress=lambda m: print(m, flush=True))
+                progress=lambda m: print(m, flush=True), common=args.set)
     print(format_sweep(res))
     print(f"written {out / 'sweep.json'} and {out / 'report' / 'report.html'}")
 
@@ -403,6 +403,8 @@ def main(argv=None) -> int:
     p.add_argument("--methods", help="comma-separated methods (default: the preset's)")
     p.add_argument("--address", help="an existing Ray cluster (default: start a local one)")
     p.add_argument("--cpus", type=int, help="CPUs of the local Ray instance, one cell each (default 2)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="a setting for every cell (as in `limode run --set`)")
     p.add_argument("--out", help="sweep directory (default: runs/sweep-<preset>)")
     p.set_defaults(fn=cmd_sweep)
 

@@ -61,7 +61,7 @@ def cell_name(cell: list[str]) -> str:
     return keep or "default"
 
 
-def cell_config(preset: str, cell: list[str], seeds, methods):
+def cell_config(preset: str, cell: list[str], seeds, methods, common=()):
     from limode.config import apply_set, get_preset
 
     cfg = get_preset(preset)
@@ -69,7 +69,7 @@ def cell_config(preset: str, cell: list[str], seeds, methods):
         cfg.seeds = tuple(seeds)
     if methods:
         cfg.methods = tuple(methods)
-    for a in cell:
+    for a in list(common) + cell:
         apply_set(cfg, a)
     cfg.jobs, cfg.threads, cfg.eval.workers = 1, 1, 1  # one Ray CPU per cell
     cfg.__post_init__()
@@ -92,7 +92,8 @@ def _run_cell(cfg_dict: dict, out: str) -> dict:
 
 
 def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, address: str | None = None,
-          num_cpus: int | None = None, progress=print) -> dict:
+          num_cpus: int | None = None, progress=print, common=()) -> dict:
+    """Run every cell of the grid `axes` (with the assignments `common` applied to all) into out/<cell>/."""
     import json
 
     import ray
@@ -102,7 +103,7 @@ def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, add
 
     out = Path(out)
     cells = parse_grid(axes)
-    cfgs = {cell_name(c): (c, cell_config(preset, c, seeds, methods)) for c in cells}  # all checked before work
+    cfgs = {cell_name(c): (c, cell_config(preset, c, seeds, methods, common)) for c in cells}  # all checked before work
     todo = {n: v for n, v in cfgs.items() if not (out / n / "results.json").exists()}
     if todo:  # demos recorded once, here, rather than by cells racing for the same files
         from limode.benchmarks import get_benchmark
