@@ -62,7 +62,7 @@ def record_episode(policy, bench, task: str, seed: int, lang: np.ndarray, max_st
     from limode.eval.rollout import _envs
 
     policy.eval()
-    env = _envs(bench, task, 1, policy.cfg.obs_mode, policy.cfg.image_size, keep_other_tasks=True)[0]
+    env = _envs(bench, task, 1, policy.cfg.obs_mode, policy.cfg.image_size, keep_other_tasks=bench.light_envs)[0]
     keys = list(policy.obs_shapes)
     lang_t = torch.as_tensor(lang, dtype=torch.float32)[None]
     moe = policy.transformer.moe_layers()

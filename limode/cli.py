@@ -184,8 +184,11 @@ def cmd_lifelong(args) -> None:
         if args.tasks:
             cfg.lifelong_tasks = _csv(args.tasks)
         get_learner(args.method)  # an unknown method fails before the directory is laid out
+        from limode.checkpoint import read_spec
+
+        read_spec(Path(args.checkpoint))  # a wrong path fails before the directory is laid out
         out = Path(args.out or f"runs/{cfg.name}-lifelong")
-        opts = {"method": args.method, "seed": args.seed, "checkpoint": str(args.checkpoint)}
+        opts = {"method": args.method, "seed": args.seed, "checkpoint": str(Path(args.checkpoint).resolve())}
         rundir.start_run(out, "lifelong", cfg.to_dict(), opts)
     args.resume_hint = f"limode lifelong --resume {out}"
     method, seed = opts["method"], opts["seed"]

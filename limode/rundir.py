@@ -73,6 +73,8 @@ def check_resumed(out: Path, command: str, config: dict) -> None:
         diff = sorted(k for k in set(stored) | set(config) if json.loads(json.dumps(config.get(k))) != stored.get(k))
         raise ValueError(f"{Path(out) / RUN_FILE}: the run was started with other settings ({', '.join(diff)} "
                          f"differ); resume it with its own (`limode {command} --resume {out}`)")
+    for tmp in Path(out).rglob(".*.tmp"):  # a killed session's half-written temporaries (atomic_write)
+        tmp.unlink()
     log_event(out, "resume", command=command)
 
 
@@ -119,18 +121,43 @@ def load_state(path: Path) -> dict:
                          f"job from its first task") from None
 
 
-def read_record(out: Path, method: str, seed: int) -> dict | None:
+def job_fingerprint(config: dict, method: str, seed: int, tasks, pretrained) -> str:
+    """What a job's saved state and record depend on: the run's settings (less those that do not
+    change results: the method list, processes, threads), method, seed, tasks, the backbone."""
+    import hashlib
+
+    keep = {k: v for k, v in config.items() if k not in ("methods", "jobs", "threads", "name")}
+    keep["eval"] = {k: v for k, v in keep.get("eval", {}).items() if k != "workers"}
+    blob = json.dumps({"config": keep, "method": method, "seed": seed, "tasks": list(tasks),
+                       "pretrained": str(Path(pretrained).resolve()) if pretrained is not None else None},
+                      sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def check_fingerprint(path: Path, have: str | None, want: str) -> None:
+    if have != want:
+        raise ValueError(f"{path} was saved by a job with other settings (tasks, config or backbone); delete it "
+                         f"to redo that job, or use another output directory")
+
+
+def read_record(out: Path, method: str, seed: int, fingerprint: str | None = None) -> dict | None:
+    """The finished job's record, or None; with `fingerprint`, one saved with other settings is refused."""
     path = record_path(out, method, seed)
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text())
+        rec = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e}); delete it to redo that job") from None
+    if fingerprint is not None:
+        check_fingerprint(path, rec.pop("fingerprint", None), fingerprint)
+    else:
+        rec.pop("fingerprint", None)
+    return rec
 
 
-def write_record(out: Path, method: str, seed: int, record: dict) -> None:
-    write_json_atomic(record_path(out, method, seed), record)
+def write_record(out: Path, method: str, seed: int, record: dict, fingerprint: str | None = None) -> None:
+    write_json_atomic(record_path(out, method, seed), {**record, "fingerprint": fingerprint})
     state = state_path(out, method, seed)
     if state.exists():
         state.unlink()

@@ -11,6 +11,7 @@ cell and method: mean ± std over seeds) and OUT/report/report.html over every c
 from __future__ import annotations
 
 import itertools
+import json
 import time
 from pathlib import Path
 
@@ -94,16 +95,24 @@ def _run_cell(cfg_dict: dict, out: str) -> dict:
 def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, address: str | None = None,
           num_cpus: int | None = None, progress=print, common=()) -> dict:
     """Run every cell of the grid `axes` (with the assignments `common` applied to all) into out/<cell>/."""
-    import json
-
     import ray
 
     from limode.eval.html import write_report
     from limode.utils import write_json_atomic
 
-    out = Path(out)
+    from limode.rundir import read_run
+
+    out = Path(out).resolve()  # Ray workers (on other nodes too) get an absolute path
     cells = parse_grid(axes)
     cfgs = {cell_name(c): (c, cell_config(preset, c, seeds, methods, common)) for c in cells}  # all checked before work
+    if len(cfgs) < len(cells):
+        raise ValueError(f"two cells of the grid map to one directory name: {[cell_name(c) for c in cells]}")
+    for n, (_, cfg) in cfgs.items():  # a cell directory from an earlier sweep must hold this cell's run
+        if (out / n / "run.json").exists():
+            stored, _ = read_run(out / n, "run")
+            if json.loads(json.dumps(cfg.to_dict())) != stored:
+                raise ValueError(f"{out / n}: holds a run with other settings than this sweep's cell {n} (seeds, "
+                                 f"methods, --set or preset changed); use another --out")
     todo = {n: v for n, v in cfgs.items() if not (out / n / "results.json").exists()}
     if todo:  # demos recorded once, here, rather than by cells racing for the same files
         from limode.benchmarks import get_benchmark

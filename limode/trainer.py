@@ -167,10 +167,11 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     With `out_dir` (a run directory) the job's state is saved there after every task and its
     record when it ends; called again on the same directory it continues after the last saved
     task (or returns the finished record), with the results an uninterrupted job gives."""
-    if out_dir is not None and (done := rundir.read_record(out_dir, method, seed)) is not None:
+    tasks = list(demos)
+    fp = rundir.job_fingerprint(cfg.to_dict(), method, seed, tasks, pretrained)
+    if out_dir is not None and (done := rundir.read_record(out_dir, method, seed, fp)) is not None:
         return done
     t0 = time.time()
-    tasks = list(demos)
     lang = task_embeddings(bench, tasks, cfg.policy.language)
     demo_list = [demos[t] for t in tasks]
     tc = cfg.lifelong
@@ -179,8 +180,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     spath = rundir.state_path(out_dir, method, seed) if out_dir is not None else None
     if spath is not None and spath.exists():
         st = rundir.load_state(spath)
-        if st["tasks"] != tasks:
-            raise ValueError(f"{spath}: saved for tasks {st['tasks']}, this run has {tasks}")
+        rundir.check_fingerprint(spath, st.get("fingerprint"), fp)
         learner, rng, rows = st["learner"], st["rng"], st["rows"]
         torch.set_rng_state(st["torch_rng"])
         np.random.set_state(st["numpy_rng"])
@@ -222,7 +222,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
             f"selected {best:.2f}, row {np.round(S[k][:k + 1], 2).tolist()}")
         if spath is not None:  # everything the next task depends on, RNG states included
             spent_now = dict(spent, wall_s=spent["wall_s"] + time.time() - t0)
-            rundir.save_state(spath, {"tasks": tasks, "next_task": k + 1, "learner": learner, "rng": rng,
+            rundir.save_state(spath, {"fingerprint": fp, "tasks": tasks, "next_task": k + 1, "learner": learner, "rng": rng,
                                       "rows": rows, "spent": spent_now, "torch_rng": torch.get_rng_state(),
                                       "numpy_rng": np.random.get_state(), "python_rng": random.getstate()})
             rundir.log_event(out_dir, "task", method=method, seed=seed, task=k + 1, name=task, curve=curve,
@@ -245,7 +245,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "eval_s": round(spent["eval_s"], 1),  # rollouts (curves and rows)
     }
     if out_dir is not None:
-        rundir.write_record(out_dir, method, seed, record)
+        rundir.write_record(out_dir, method, seed, record, fp)
         rundir.log_event(out_dir, "job_done", method=method, seed=seed, metrics=record["metrics"],
                          wall_s=record["wall_s"])
     return record
@@ -342,7 +342,7 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
     bench = get_benchmark(cfg.benchmark)
     for m in cfg.methods:
         get_learner(m)  # fail fast on an unknown method name
-    options = {"pretrained": str(pretrained) if pretrained is not None else None}
+    options = {"pretrained": str(Path(pretrained).resolve()) if pretrained is not None else None}
     if resume:
         rundir.check_resumed(out, "run", cfg.to_dict())
     else:

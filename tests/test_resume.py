@@ -164,3 +164,27 @@ def test_lifelong_command_resumes_from_its_saved_state(reference, tmp_path):
     assert main(["lifelong", "--resume", str(cut)]) == 0
     got, want = (json.loads((d / "results.json").read_text()) for d in (cut, full))
     assert _strip(got["methods"]) == _strip(want["methods"])
+
+
+def test_a_saved_job_with_other_settings_is_refused(reference, tmp_path):
+    """A record or state in a job directory (ablation rows reuse theirs) is only taken back by a
+    job with the same settings: other tasks, say, are an error instead of stale results."""
+    from limode.benchmarks import get_benchmark
+    from limode.config import get_preset
+    from limode.eval.rollout import Evaluator
+    from limode.trainer import lifelong, prepare_demos
+
+    cfg = get_preset("smoke")
+    cfg.lifelong.epochs, cfg.eval.workers, cfg.eval.episodes, cfg.eval.max_steps = 1, 1, 1, 5
+    bench = get_benchmark(cfg.benchmark)
+    demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+    ck = reference / "pretrain" / "dense-seed0"
+    ev = Evaluator.from_config(bench, cfg)
+    try:
+        first = lifelong(cfg, bench, "seqft", 0, ck, demos, ev, tmp_path)
+        assert lifelong(cfg, bench, "seqft", 0, ck, demos, ev, tmp_path) == first  # same settings: the record
+        one = {t: demos[t] for t in list(demos)[:1]}
+        with pytest.raises(ValueError, match="saved by a job with other settings"):
+            lifelong(cfg, bench, "seqft", 0, ck, one, ev, tmp_path)
+    finally:
+        ev.close()

@@ -8,6 +8,12 @@ grows by one entry per task: while task k trains, its own new modulator is the o
 key starts at the task's mean query and is trained by the key loss 1 - cos(q, key_k) (as L2P / L2M
 train keys); at evaluation nothing but the query chooses, so a task is served by the modulator
 whose key it is nearest.
+
+What this amounts to here: the query is the instruction embedding, one per task, and a key
+starts at it, so the key loss is ~0 and selection is an exact lookup of the instruction: L2M then
+behaves as TAIL with the instruction in place of the task id (it differs where instructions are
+close or a task is evaluated with another instruction). The paper's L2M pools the frozen model's
+state embeddings into the query; that variant is not built.
 """
 from __future__ import annotations
 

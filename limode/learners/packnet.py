@@ -43,7 +43,9 @@ class PackNetConfig(_Typed):
 
 
 def _masked_layers(policy: nn.Module) -> dict[str, nn.Module]:
-    return {n: m for n, m in policy.named_modules() if isinstance(m, (nn.Linear, nn.Conv2d))}
+    """The Linear / Conv2d layers PackNet packs; a frozen tower (CLIP with clip_frozen) stays out."""
+    return {n: m for n, m in policy.named_modules()
+            if isinstance(m, (nn.Linear, nn.Conv2d)) and m.weight.requires_grad}
 
 
 @register("packnet")
