@@ -119,7 +119,11 @@ def test_a_results_file_from_before_learner_sections_still_loads():
     cfg = RunConfig.from_dict(d)
     assert cfg == get_preset("evidence")
     assert cfg.learners["limode"].replay_epochs == 16 and cfg.learners["er"].memories_per_task == 1000
-    assert set(cfg.to_dict()["learners"]) == {"limode", "tail", "er"}
+    from limode.learners import LEARNERS
+
+    # one section per learner that has settings (those the old file knew nothing of at their defaults)
+    assert set(cfg.learners) == {n for n, c in LEARNERS.items() if c.Config is not None} >= {"limode", "tail", "er"}
+    assert cfg.learners["ewc"] == LEARNERS["ewc"].Config()
 
 
 def test_lifelong_refuses_pre_training_settings_it_would_ignore(tmp_path, capsys):
