@@ -187,6 +187,8 @@ def figures(runs: dict, summary: dict, out: Path) -> list[Path]:
         for p in sorted(set(ph)):
             idx = [i for i, q in enumerate(ph) if q == p]
             ax.axvspan(idx[0], idx[-1] + 1, alpha=0.08 if p % 2 else 0.18, color="tab:gray")
+            if len(idx) < max(5, len(ph) // 20):
+                continue  # too short a phase for a readable label
             ax.text(idx[0], 1.02, f"K={np.mean([np.mean(ep['K'][i]) for i in idx]):.2f}", fontsize=7,
                     transform=ax.get_xaxis_transform())
         ax.set_xlabel(f"timestep ({t0}, episode 0)")
