@@ -300,7 +300,7 @@ def cmd_report(args) -> None:
         out = dirs[0] / "report"
     else:
         raise ValueError("several run directories: say where the report goes with --out DIR")
-    path = write_report(dirs, out)
+    path = write_report(dirs, out, args.analyze)
     print(f"written {path} (and its figures as PNG in {out})")
 
 
@@ -425,6 +425,9 @@ def main(argv=None) -> int:
                        "finished runs: metric table, bars, success matrices, learning curves, configs")
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories holding results.json")
     p.add_argument("--out", help="output folder (default: RUN_DIR/report for one run; required for several)")
+    p.add_argument("--analyze", type=int, default=0, metavar="EPISODES",
+                   help="first run `limode analyze` with this many episodes per task on every final LiMoDE "
+                        "checkpoint without an analysis (default 0: include only existing analyses)")
     p.set_defaults(fn=cmd_report)
 
     p = sub.add_parser("bench", help="parameters, FLOPs, latency and training-step time of TAIL, the dense "

@@ -49,13 +49,25 @@ def test_report_of_one_run_loads_every_figure_in_a_browser(two_runs, capsys):
     assert '"commit"' in dom or '"limode"' in dom  # versions shown
 
 
+def test_report_runs_and_embeds_the_routing_analysis(two_runs, tmp_path, capsys):
+    a, _ = two_runs
+    assert main(["report", str(a), "--analyze", "1", "--out", str(tmp_path / "rep")]) == 0
+    assert (a / "limode" / "seed0" / "analysis" / "routing.json").exists()  # LiMoDE's checkpoint analysed
+    assert not (a / "er" / "seed0" / "analysis").exists()  # a dense policy has no routing
+    dom = _browser_dom(tmp_path / "rep" / "report.html")
+    m = re.search(r'data-figures="(\d+)/(\d+)"', dom)
+    assert m and m.group(1) == m.group(2) and int(m.group(2)) == 6 + 5  # + the analysis figures
+    assert "routing, k vs dynamics (limode analyze)" in dom
+
+
 def test_report_of_several_runs_side_by_side(two_runs, tmp_path, capsys):
     a, b = two_runs
     assert main(["report", str(a), str(b)]) == 2  # where to write must be said
     assert "--out" in capsys.readouterr().err
     assert main(["report", str(a), str(b), "--out", str(tmp_path / "rep")]) == 0
     dom = _browser_dom(tmp_path / "rep" / "report.html")
-    assert 'data-figures="10/10"' in dom
+    m = re.search(r'data-figures="(\d+)/(\d+)"', dom)
+    assert m and m.group(1) == m.group(2) and int(m.group(2)) >= 10  # 2 bars + 2 x 2 per run (+ analyses)
     assert "a / limode" in dom or "<td>a</td>" in dom
     assert "±" in dom  # run b has two seeds: mean ± std
     assert main(["report", str(tmp_path / "missing")]) == 2

@@ -50,9 +50,14 @@ def _label(run_dir: Path, res: dict, n_runs: int) -> str:
     return Path(run_dir).name if n_runs > 1 else (res.get("preset") or Path(run_dir).name)
 
 
-def write_report(run_dirs: list[Path], out: Path) -> Path:
-    """Write out/report.html and out/*.png for the finished runs in `run_dirs`; returns the HTML path."""
+def write_report(run_dirs: list[Path], out: Path, analyze_episodes: int = 0) -> Path:
+    """Write out/report.html and out/*.png for the finished runs in `run_dirs`; returns the HTML path.
+    The routing figures of `limode analyze` are included for every final checkpoint that has them
+    (CHECKPOINT/analysis/); analyze_episodes > 0 first runs the analysis on every final checkpoint
+    with DyMoES or LiMoEAM layers that lacks it."""
     out = Path(out)
+    if analyze_episodes > 0:
+        _analyze_missing(run_dirs, analyze_episodes)
     out.mkdir(parents=True, exist_ok=True)
     runs = [(Path(d), _load(d)) for d in run_dirs]
     figs: list[tuple[str, Path]] = []
@@ -81,6 +86,10 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
                          plots.learning_curves(rec["curves"], rec["selected"], rec["tasks"],
                                                epochs or list(range(len(rec["curves"][0]))), name,
                                                out / f"{stem}_curves.png")))
+            for s in res.get("seeds") or [0]:  # routing figures of `limode analyze`, where it was run
+                an = Path(d) / m / f"seed{s}" / "analysis"
+                for png in sorted(an.glob("*.png")) if an.is_dir() else ():
+                    figs.append((f"{name} seed {s}: routing, {png.stem.replace('_', ' ')} (limode analyze)", png))
     figs.insert(0, ("trainable parameters and replay memory", plots.cost_bars(costs, out / "costs.png")))
     figs.insert(0, ("FWT / NBT / AUC", plots.metric_bars(bars, out / "metrics.png")))
     page = _page(runs, rows, figs)
@@ -88,6 +97,20 @@ def write_report(run_dirs: list[Path], out: Path) -> Path:
     with atomic_write(path) as tmp:
         tmp.write_text(page)
     return path
+
+
+def _analyze_missing(run_dirs, episodes: int) -> None:
+    from limode.analyze import analyze
+    from limode.checkpoint import read_spec
+
+    for d in run_dirs:
+        for ck in sorted(Path(d).glob("*/seed*")):
+            if not (ck / "model.safetensors").exists() or (ck / "analysis" / "routing.json").exists():
+                continue
+            spec = read_spec(ck)
+            routes = (spec.get("adapters") or {}).get("kind") == "limoeam" or spec["policy"].get("moe")
+            if routes:
+                analyze(ck, None, episodes, ck / "analysis")
 
 
 def _img(path: Path) -> str:
