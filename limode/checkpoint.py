@@ -8,14 +8,13 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 from safetensors.torch import load_file, save_file
 
 from limode.config import PolicyConfig, _from_dict
 from limode.policy.model import Policy
-from limode.utils import atomic_write, write_json_atomic
+from limode.utils import atomic_write, read_json, write_json_atomic
 
 
 def save_checkpoint(policy: Policy, directory: Path, adapters: dict | None = None, **meta) -> Path:
@@ -34,10 +33,7 @@ def read_spec(directory: Path) -> dict:
     path = Path(directory) / "config.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: a checkpoint directory holds config.json and model.safetensors")
-    try:
-        spec = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    spec = read_json(path)
     for key in ("policy", "obs_shapes", "action_dim", "lang_dim"):
         if key not in spec:
             raise ValueError(f"{path}: missing key {key!r}")

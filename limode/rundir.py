@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from limode.utils import atomic_write, write_json_atomic
+from limode.utils import atomic_write, read_json, write_json_atomic
 
 RUN_FILE = "run.json"
 
@@ -145,14 +145,10 @@ def read_record(out: Path, method: str, seed: int, fingerprint: str | None = Non
     path = record_path(out, method, seed)
     if not path.exists():
         return None
-    try:
-        rec = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e}); delete it to redo that job") from None
+    rec = read_json(path, "; delete it to redo that job")
+    have = rec.pop("fingerprint", None)
     if fingerprint is not None:
-        check_fingerprint(path, rec.pop("fingerprint", None), fingerprint)
-    else:
-        rec.pop("fingerprint", None)
+        check_fingerprint(path, have, fingerprint)
     return rec
 
 

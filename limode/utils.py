@@ -86,6 +86,14 @@ def atomic_write(path: Path):
             tmp.unlink()
 
 
+def read_json(path: Path, hint: str = ""):
+    """The JSON in `path`; a file that does not parse is a ValueError naming it (and `hint`)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e}){hint}") from None
+
+
 def write_json_atomic(path: Path, obj) -> None:
     with atomic_write(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=1))

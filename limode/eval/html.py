@@ -17,17 +17,14 @@ from pathlib import Path
 import numpy as np
 
 from limode.eval import plots
-from limode.utils import atomic_write
+from limode.utils import atomic_write, read_json
 
 
 def _load(run_dir: Path) -> dict:
     path = Path(run_dir) / "results.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: `limode report` reads finished runs (limode run / lifelong)")
-    try:
-        res = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    res = read_json(path)
     if not isinstance(res.get("methods"), dict) or not res["methods"]:
         raise ValueError(f"{path}: no 'methods' records")
     return res
