@@ -79,7 +79,7 @@ def record_episode(policy, bench, task: str, seed: int, lang: np.ndarray, max_st
         window = encode(first).unsqueeze(1).repeat(1, policy.cfg.history, 1, 1)  # (1, T, n_tok, C)
         n = policy.n_tok
         for _ in range(max_steps):
-            action = policy.act_from_tokens(window)[0].numpy()
+            action = policy.act_from_tokens(window, all_tokens=True)[0].numpy()  # routing of every token
             if moe:
                 st = [m.last_stats for m in moe]  # tokens of the window; the newest step's are last
                 steps["sigma_M"].append(float(np.mean([torch.sigmoid(s["M"][-n:]).mean() for s in st])))

@@ -204,3 +204,20 @@ def test_training_path_equals_the_per_expert_formula_in_value_and_gradient(n, to
                 b.add_expert()
                 randomize(b)
         trained = [p for p in (x, b.A_new, b.B_new, b.router) if p.requires_grad]
+
+
+def test_softmax_rows_equals_torch_softmax_in_value_and_gradient():
+    from limode.moe.dymoes import softmax_rows
+
+    torch.manual_seed(0)
+    for k in (1, 2, 5, 10):
+        x = (torch.randn(300, k) * 3).requires_grad_()
+        g = torch.randn(300, k)
+        a = torch.softmax(x, -1)
+        b = softmax_rows(x)
+        torch.testing.assert_close(b, a, rtol=1e-6, atol=1e-7)
+        ga, = torch.autograd.grad(a, x, g)
+        gb, = torch.autograd.grad(b, x, g)
+        torch.testing.assert_close(gb, ga, rtol=1e-5, atol=1e-6)
+    masked = torch.tensor([[0.5, float("-inf"), 1.0]])
+    torch.testing.assert_close(softmax_rows(masked), torch.softmax(masked, -1))

@@ -34,6 +34,34 @@ def test_seeded_layouts_are_reproducible_and_fresh(bench):
     assert bench.demo_seed("push-v3", 5) != bench.eval_seed("push-v3", 5)
 
 
+def test_envs_built_from_the_cached_benchmark_replay_the_gym_make_episodes(bench):
+    """Envs come from Meta-World's MT1 object (built once per task), not gym.make each time: the
+    same layouts, observations and success as an env made by gym.make("Meta-World/MT1")."""
+    import gymnasium as gym
+    import metaworld  # noqa: F401  (registers Meta-World/*)
+
+    rng = np.random.default_rng(0)
+    for task in ("push-wall-v3", "hammer-v3"):
+        ref_gym = gym.make("Meta-World/MT1", env_name=task, seed=0)
+        ref_gym.reset()
+        ref = ref_gym.unwrapped
+        ref._freeze_rand_vec, ref.seeded_rand_vec = False, True
+        ours = bench.make_env(task)
+        for seed in (bench.eval_seed(task, 0), bench.eval_seed(task, 3)):
+            ref.seed(seed)
+            raw, _ = ref.reset()
+            np.testing.assert_array_equal(ours.reset(seed)["object"], raw[4:39].astype(np.float32))
+            for _ in range(25):
+                a = rng.uniform(-1, 1, 4)
+                raw, _, _, _, info = ref.step(a)
+                obs, success = ours.step(a)
+                np.testing.assert_array_equal(obs["proprio"], raw[:4].astype(np.float32))
+                np.testing.assert_array_equal(obs["object"], raw[4:39].astype(np.float32))
+                assert success == (info["success"] > 0.5)
+        ours.close()
+        ref_gym.close()
+
+
 def test_expert_demos_are_successful_fresh_layouts(bench, tmp_path):
     p = tmp_path / "reach.hdf5"
     info = record_task("metaworld", "reach-v3", 3, str(p), extra_steps=2)

@@ -11,6 +11,7 @@ from the corner camera, rendered with shadows/reflections/MSAA off and flipped u
 """
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 
@@ -89,6 +90,13 @@ IMAGE_KEY = "corner_rgb"
 _DEMO_SEED, _EVAL_SEED = 0, 10_000_000  # disjoint seed ranges: demos never share a layout with evaluation
 
 
+@functools.lru_cache(maxsize=None)
+def _mt1(task: str):
+    import metaworld
+
+    return metaworld.MT1(task, seed=0)
+
+
 class MetaWorldEnv:
     """One Meta-World task behind a small, simulator-agnostic interface.
 
@@ -100,15 +108,15 @@ class MetaWorldEnv:
         check_task(task)
         os.environ.setdefault("MUJOCO_GL", "egl")
         warnings.filterwarnings("ignore", module="gymnasium")
-        import gymnasium as gym
-        import metaworld  # noqa: F401  (registers Meta-World/*)
-
         kw = {}
         if obs_mode == "image":
             kw = dict(render_mode="rgb_array", camera_name="corner", width=image_size, height=image_size)
-        self._gym = gym.make("Meta-World/MT1", env_name=task, seed=0, **kw)
-        self._gym.reset()  # the MT1 wrapper calls set_task, which Meta-World requires before stepping
-        u = self.env = self._gym.unwrapped
+        # Meta-World's own lower-level API (what gym.make("Meta-World/MT1") wraps): the MT1
+        # benchmark object is built once per task and process, since building it (sampling its 50
+        # task variations) costs several times what the env does; episodes are the same
+        bench = _mt1(task)
+        u = self.env = bench.train_classes[task](**kw)
+        u.set_task(bench.train_tasks[0])  # Meta-World requires a task before stepping
         u._freeze_rand_vec = False  # a fresh layout per reset ...
         u.seeded_rand_vec = True  # ... drawn from the env's own seeded RNG
         if obs_mode == "image":  # fast render: no shadow-map, reflection or MSAA passes (llvmpipe)
@@ -136,7 +144,7 @@ class MetaWorldEnv:
         return self._obs(raw), bool(info["success"] > 0.5)
 
     def close(self):
-        self._gym.close()
+        self.env.close()
 
 
 class MetaWorldBenchmark:

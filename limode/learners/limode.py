@@ -139,7 +139,7 @@ class LiMoDE(Learner):
         was_training = self.policy.training
         self.policy.eval()
         try:
-            self.policy(data.batch(idx.numpy()))
+            self.policy(data.batch(idx.numpy()), all_tokens=True)  # every token's router input
         finally:
             for h in hooks:
                 h.remove()

@@ -86,6 +86,13 @@ def lowrank_mix(x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, weights: torc
     return z @ B if add is None else torch.addmm(add, z, B)  # (N, C_out)
 
 
+def softmax_rows(x: torch.Tensor) -> torch.Tensor:
+    """torch.softmax(x, -1) for x (N, k) with few columns (routing coefficients), equal up to float
+    rounding. The CPU kernel vectorises along the softmax dimension, so with k of 2-10 it runs
+    nearly scalar; along dim 0 of the transpose it vectorises over the N tokens instead."""
+    return torch.softmax(x.T, dim=0).T
+
+
 class FFN(nn.Module):
     """The dense transformer FFN; also DyMoES's shared base expert E_B."""
 
@@ -150,7 +157,7 @@ class DyMoES(nn.Module):
         else:  # "top_k": fixed number of experts, softmax over the selected scores
             idx = h.topk(self.cfg.top_k, dim=-1).indices
             mask = torch.zeros_like(h).scatter_(-1, idx, 1.0)
-            w = torch.softmax(h.masked_fill(mask == 0, float("-inf")), dim=-1)
+            w = softmax_rows(h.masked_fill(mask == 0, float("-inf")))
             self._stats(h, M, mask)
             return w
         K = m.detach().sum(-1, keepdim=True)  # (N, 1) number of active experts

@@ -22,7 +22,7 @@ import math
 import torch
 import torch.nn as nn
 
-from limode.moe.dymoes import lowrank_mix
+from limode.moe.dymoes import lowrank_mix, softmax_rows
 
 
 class ExpertBank(nn.Module):
@@ -173,10 +173,10 @@ class LiMoEAM(ExpertBank):
     def _topk_softmax(self, logits: torch.Tensor) -> torch.Tensor:
         k = min(self.top_k, logits.shape[1])
         if k == logits.shape[1]:
-            return torch.softmax(logits, dim=-1)
+            return softmax_rows(logits)
         vals, ids = logits.topk(k, dim=-1)  # (N, k)
         # softmax over the kept logits, scattered into place: the others get exactly 0
-        return torch.zeros_like(logits).scatter_(-1, ids, torch.softmax(vals, dim=-1))
+        return torch.zeros_like(logits).scatter_(-1, ids, softmax_rows(vals))
 
     def coefficients(self, x: torch.Tensor) -> torch.Tensor:
         if self.shared_expert:

@@ -115,16 +115,21 @@ class Policy(nn.Module):
         tokens = self.encode_frames(flat, lang.repeat_interleave(T, dim=0)).reshape(B, T, self.n_tok, -1)
         return tokens, self.dynamics(tokens)
 
-    def distribution(self, obs, lang, last_only: bool = False):
-        return self._head(*self.encode(obs, lang), last_only)
+    def distribution(self, obs, lang, last_only: bool = False, all_tokens: bool = False):
+        return self._head(*self.encode(obs, lang), last_only, all_tokens)
 
-    def _head(self, tokens, dyn, last_only: bool):
-        h = self.transformer(tokens, dyn)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
-        return self.head(h[:, -1:] if last_only else h)
+    def _head(self, tokens, dyn, last_only: bool, all_tokens: bool = False):
+        """The GMM of every timestep (B, T, ...) or of the newest (B, 1, ...). The transformer
+        computes only the action-query outputs the head reads, unless `all_tokens` (every token
+        through every block: for hooks and routing statistics that look at all tokens)."""
+        if all_tokens:
+            h = self.transformer(tokens, dyn)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
+            return self.head(h[:, -1:] if last_only else h)
+        return self.head(self.transformer(tokens, dyn, "last" if last_only else "actions"))
 
-    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+    def forward(self, batch: dict, all_tokens: bool = False) -> tuple[torch.Tensor, dict]:
         """Behaviour-cloning NLL over valid timesteps -> (loss, info)."""
-        means, stds, logits = self.distribution(batch["obs"], batch["lang"])
+        means, stds, logits = self.distribution(batch["obs"], batch["lang"], all_tokens=all_tokens)
         logp = GMMHead.log_prob(means, stds, logits, batch["actions"])  # (B, T)
         valid = batch["valid"].float()
         nll = -(logp * valid).sum() / valid.sum().clamp(min=1.0)
@@ -137,10 +142,10 @@ class Policy(nn.Module):
         return GMMHead.mode_action(means[:, -1], stds[:, -1], logits[:, -1])
 
     @torch.no_grad()
-    def act_from_tokens(self, tokens: torch.Tensor) -> torch.Tensor:
+    def act_from_tokens(self, tokens: torch.Tensor, all_tokens: bool = False) -> torch.Tensor:
         """Action for the newest step from a window of cached frame tokens (B, T, n_tok, C) -> (B, A);
         equals `select_action` on the frames those tokens came from."""
-        means, stds, logits = self._head(tokens, self.dynamics(tokens), last_only=True)
+        means, stds, logits = self._head(tokens, self.dynamics(tokens), True, all_tokens)
         return GMMHead.mode_action(means[:, -1], stds[:, -1], logits[:, -1])
 
     def rdr_loss(self) -> torch.Tensor:

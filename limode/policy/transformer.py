@@ -21,12 +21,18 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, L, C), mask (L, L) -> (B, L, C); with `keep` (Lq,) token indices, only those tokens'
+        outputs (B, Lq, C): keys and values still come from every token."""
         B, L, C = x.shape
         q, k, v = self.qkv(x).split(C, dim=-1)  # (B, L, C) each
-        q, k, v = (t.view(B, L, self.n_heads, C // self.n_heads).transpose(1, 2) for t in (q, k, v))  # (B, nh, L, hs)
+        if keep is not None:
+            q, mask = q[:, keep], mask[keep]
+        Lq = q.shape[1]
+        q = q.reshape(B, Lq, self.n_heads, C // self.n_heads).transpose(1, 2)  # (B, nh, Lq, hs)
+        k, v = (t.view(B, L, self.n_heads, C // self.n_heads).transpose(1, 2) for t in (k, v))  # (B, nh, L, hs)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
-        return self.proj(y.transpose(1, 2).reshape(B, L, C))
+        return self.proj(y.transpose(1, 2).reshape(B, Lq, C))
 
 
 class Block(nn.Module):
@@ -37,8 +43,12 @@ class Block(nn.Module):
         self.ffn = DyMoES(dim, 4 * dim, moe, dropout) if moe is not None else FFN(dim, 4 * dim, dropout)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, mask, dyn):
-        x = x + self.drop(self.attn(self.ln1(x), mask))
+    def forward(self, x, mask, dyn, keep=None):
+        """With `keep` (token indices), only those tokens' outputs: (B, len(keep), C)."""
+        h = self.drop(self.attn(self.ln1(x), mask, keep))
+        if keep is not None:
+            x, dyn = x[:, keep], (None if dyn is None else dyn[:, keep])
+        x = x + h
         return x + self.ffn(self.ln2(x), dyn)
 
 
@@ -55,16 +65,30 @@ class TemporalTransformer(nn.Module):
             Block(dim, n_heads, dropout, moe if (moe is not None and i % 2 == 1) else None) for i in range(n_layers))
         self.ln = nn.LayerNorm(dim)
 
-    def forward(self, tokens: torch.Tensor, dyn: torch.Tensor | None = None) -> torch.Tensor:
-        """tokens (B, T, n_tok, C), dyn (B, T, C) per-timestep visual dynamics -> (B, T, n_tok, C)."""
+    def forward(self, tokens: torch.Tensor, dyn: torch.Tensor | None = None, outputs: str = "all") -> torch.Tensor:
+        """tokens (B, T, n_tok, C), dyn (B, T, C) per-timestep visual dynamics ->
+            outputs="all":     (B, T, n_tok, C), every token
+            outputs="actions": (B, T, C), the action-query token (the first) of every timestep
+            outputs="last":    (B, 1, C), the action-query token of the newest timestep
+        The last block computes only the requested tokens (the others reach no output through it);
+        their values equal those of "all"."""
         B, T, n, C = tokens.shape
         x = (tokens + self.time_emb[:T] + self.type_emb).reshape(B, T * n, C)  # (B, L, C) time-major
         t_idx = torch.arange(T, device=x.device).repeat_interleave(n)  # (L,)
         mask = t_idx[:, None] >= t_idx[None, :]  # (L, L) block-causal
         d = None if dyn is None else dyn.unsqueeze(2).expand(B, T, n, C).reshape(B, T * n, C)
-        for blk in self.blocks:
-            x = blk(x, mask, d)
-        return self.ln(x).reshape(B, T, n, C)
+        if outputs == "all":
+            keep = None
+        elif outputs == "actions":
+            keep = torch.arange(0, T * n, n, device=x.device)  # (T,)
+        elif outputs == "last":
+            keep = torch.tensor([(T - 1) * n], device=x.device)  # (1,)
+        else:
+            raise ValueError(f"outputs must be 'all', 'actions' or 'last', got {outputs!r}")
+        last = len(self.blocks) - 1
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, mask, d, keep if i == last else None)
+        return self.ln(x).reshape(B, T, n, C) if keep is None else self.ln(x)
 
     def moe_layers(self) -> list[DyMoES]:
         return [b.ffn for b in self.blocks if isinstance(b.ffn, DyMoES)]
