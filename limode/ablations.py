@@ -13,7 +13,8 @@ checkpoints, seeds, data, budget and evaluation (read from its results.json), an
     random-init    the new query q_n drawn at random (the paper does not say how it starts)
     frozen-router  router queries not trained (Tab. 4b)
 
-By default the rows of the paper's tables (`PAPER_ROWS`); replay-1 and frozen-router on request.
+By default the rows of the paper's tables (`PAPER_ROWS`); replay-1, frozen-router and top-any
+(LiMoEAM routed by the dynamics threshold, beyond the paper) on request.
 With `tasks`, every row (the default one included) runs on the first `tasks` lifelong tasks.
 """
 from __future__ import annotations
@@ -40,6 +41,7 @@ ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
     "rank32": ("dymoes", ("limode.rank=32",)),
     "random-init": ("dymoes", ("limode.query_init=random",)),
     "frozen-router": ("dymoes", ("limode.frozen_router=true",)),
+    "top-any": ("dymoes", ("limode.routing=top_any",)),  # beyond the paper: stage-2 dynamics threshold
 }
 # the rows of the paper's Tab. 4a / 5 that our switches reach (the default of `limode ablate`)
 PAPER_ROWS = ("default", "dense", "no-replay", "top1", "rank32", "random-init", "top3", "rank16")

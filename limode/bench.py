@@ -340,3 +340,87 @@ def format_bench(res: dict) -> str:
         lines.append("evaluation (Meta-World reach, 100 steps): " + ", ".join(
             f"{w} worker{'s' if w != '1' else ''} {v:.2f} episodes/s" for w, v in res["eval_episodes_per_s"].items()))
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------- serving
+def serve_bench(clients=(1, 8, 32), steps: int = 40, progress=lambda name: None) -> dict:
+    """`limode bench --serve`: the small preset's LiMoDE (stage 2, 5 experts) behind `limode serve`
+    on loopback; n clients each run `steps` control steps at once. Per count: round-trip latency
+    percentiles seen by the clients, throughput, the server's mean batch, and the in-process
+    control step of the same policy at batch 1 measured in the same run."""
+    import tempfile
+    import threading
+    from pathlib import Path
+
+    from limode.checkpoint import save_checkpoint
+    from limode.moe import adapter_spec
+    from limode.serve import Client, PolicyServer, ServeConfig
+
+    s = setup("small")
+    pol, _ = _adapted("limode", s.cfg, _policy(s.cfg, s.shapes, s.action_dim, "dymoes"), 5)
+    pol.eval()
+    rng = np.random.default_rng(0)
+    obs = [{k: rng.normal(size=v).astype(np.float32) for k, v in s.shapes.items()} for _ in range(steps)]
+    task = s.cfg.lifelong_tasks[0]
+    out: dict = {"policy": "small preset, LiMoDE stage 2 with 5 experts", "steps_per_client": steps, "clients": {}}
+    with tempfile.TemporaryDirectory() as d:
+        save_checkpoint(pol, Path(d), adapter_spec(pol), benchmark=s.cfg.benchmark,
+                        tasks=list(s.cfg.lifelong_tasks), method="limode")
+        server = PolicyServer(d, ServeConfig(port=0, threads=torch.get_num_threads())).start()
+        try:
+            with torch.no_grad():  # the in-process control step the served one wraps
+                lang = server._resolve_task(task, None)[1][None]
+                frame = {k: torch.from_numpy(v)[None] for k, v in obs[0].items()}
+                window = server.policy.encode_frames(frame, lang).unsqueeze(1).repeat(1, s.cfg.policy.history, 1, 1)
+                out["in_process_ms"] = _median_time(lambda: (server.policy.encode_frames(frame, lang),
+                                                             server.policy.act_from_tokens(window)), 50, 5) * 1000
+            for n in clients:
+                progress(f"serve, {n} clients")
+                lat: list[float] = []
+                lock, barrier, errors = threading.Lock(), threading.Barrier(n + 1), []
+
+                def client():
+                    try:
+                        with Client(server.url) as c:
+                            c.reset(task=task)
+                            c.act(obs[0])  # warm the connection
+                            barrier.wait(60)
+                            mine = []
+                            for o in obs:
+                                t = time.perf_counter()
+                                c.act(o)
+                                mine.append((time.perf_counter() - t) * 1000)
+                            with lock:
+                                lat.extend(mine)
+                    except Exception as e:  # noqa: BLE001 (reported in the output)
+                        errors.append(repr(e))
+                        barrier.abort()
+
+                threads = [threading.Thread(target=client) for _ in range(n)]
+                for t in threads:
+                    t.start()
+                b0 = dict(server.stats)
+                barrier.wait(60)
+                t0 = time.perf_counter()
+                for t in threads:
+                    t.join()
+                wall = time.perf_counter() - t0
+                if errors:
+                    raise RuntimeError(f"serve bench with {n} clients: {errors[0]}")
+                reqs = server.stats["requests"] - b0["requests"]
+                out["clients"][n] = {"p50_ms": float(np.percentile(lat, 50)), "p90_ms": float(np.percentile(lat, 90)),
+                                     "p99_ms": float(np.percentile(lat, 99)), "throughput_per_s": n * steps / wall,
+                                     "mean_batch": reqs / max(1, server.stats["batches"] - b0["batches"])}
+        finally:
+            server.stop()
+    return out
+
+
+def format_serve(res: dict) -> str:
+    lines = [f"limode serve on loopback: {res['policy']}; in-process control step (batch 1) "
+             f"{res['in_process_ms']:.2f} ms",
+             f"{'clients':>7} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'steps/s':>9} {'mean batch':>10}"]
+    for n, r in res["clients"].items():
+        lines.append(f"{n:>7} {r['p50_ms']:>8.2f} {r['p90_ms']:>8.2f} {r['p99_ms']:>8.2f} "
+                     f"{r['throughput_per_s']:>9.0f} {r['mean_batch']:>10.1f}")
+    return "\n".join(lines)

@@ -119,7 +119,16 @@ def cmd_demos(args) -> None:
     image_size = args.image_size or (cfg.policy.image_size if cfg.benchmark == bench.name else bench.default_image_size)
     t0 = time.time()
     rows = []
-    paths = ensure_demos(bench.name, tasks, args.n, args.out or cfg.data.data_dir, cfg.policy.obs_mode,
+    lerobot = args.format == "lerobot"
+    if lerobot:
+        from limode.data.lerobot import is_lerobot
+
+        if not args.out:
+            raise ValueError("--format lerobot needs --out DIR (a new folder for the dataset)")
+        if Path(args.out).exists() and any(Path(args.out).iterdir()):
+            raise ValueError(f"--out {args.out} is not empty" + (" (it holds a LeRobot dataset)" if is_lerobot(args.out)
+                                                                 else "") + "; nothing in it is overwritten")
+    paths = ensure_demos(bench.name, tasks, args.n, (None if lerobot else args.out) or cfg.data.data_dir, cfg.policy.obs_mode,
                          image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append, strict=False,
                          action_noise=args.action_noise if args.action_noise is not None else
                          (cfg.data.action_noise if cfg.benchmark == bench.name else None))
@@ -135,6 +144,13 @@ def cmd_demos(args) -> None:
         rate = sum(r["kept"] for r in done) / max(1, sum(r["attempts"] for r in rows))
         print(f"expert success over the episodes run: {rate:.2f}")
     where = Path(next(iter(paths.values()))).parent if paths else "-"
+    if lerobot and paths:
+        from limode.data.demos import load_task_demos
+        from limode.data.lerobot import write_lerobot
+
+        demos = load_task_demos(bench, paths, cfg.policy.obs_mode, image_size, args.n)
+        write_lerobot(args.out, demos, bench)
+        where = f"{args.out} (LeRobotDataset v3.0, {sum(len(d.episodes) for d in demos.values())} episodes)"
     print(f"{len(paths)}/{len(tasks)} demo files ready in {where} ({time.time() - t0:.0f} s)")
     if len(paths) < len(tasks):
         raise ValueError(f"{len(tasks) - len(paths)} task(s) have no demonstrations (listed above)")
@@ -144,6 +160,8 @@ def cmd_pretrain(args) -> None:
     from limode.benchmarks import get_benchmark
     from limode.trainer import prepare_demos, pretrain
 
+    from limode import distributed
+
     cfg = build_config(args)
     if args.tasks:
         cfg.base_tasks = _csv(args.tasks)
@@ -151,9 +169,16 @@ def cmd_pretrain(args) -> None:
 
     torch.set_num_threads(cfg.threads)
     bench = get_benchmark(cfg.benchmark)
-    demos = prepare_demos(cfg, bench, cfg.base_tasks)
-    ckpt = pretrain(cfg, bench, args.backbone, args.seed, demos, Path(args.out or f"runs/{cfg.name}"))
-    print(f"pre-trained {args.backbone} backbone on {len(demos)} tasks: {ckpt}")
+    distributed.init()  # under torchrun: join the process group (limode.distributed)
+    try:
+        with distributed.rank_zero_first():  # rank 0 records missing demos, the others then read them
+            demos = prepare_demos(cfg, bench, cfg.base_tasks)
+        ckpt = pretrain(cfg, bench, args.backbone, args.seed, demos, Path(args.out or f"runs/{cfg.name}"))
+        if distributed.rank() == 0:
+            ranks = f" on {distributed.world()} ranks" if distributed.active() else ""
+            print(f"pre-trained {args.backbone} backbone on {len(demos)} tasks{ranks}: {ckpt}")
+    finally:
+        distributed.shutdown()
 
 
 def cmd_lifelong(args) -> None:
@@ -221,6 +246,10 @@ def cmd_eval(args) -> None:
 
     cfg = build_config(args)
     torch.set_num_threads(cfg.threads)
+    if args.server:
+        return _eval_server(args, cfg)
+    if not args.checkpoint:
+        raise ValueError("--checkpoint is required (or --server URL to evaluate a served policy)")
     policy, spec = load_checkpoint(Path(args.checkpoint))
     bench = get_benchmark(spec.get("benchmark", cfg.benchmark))
     tasks = _csv(args.tasks) if args.tasks else tuple(spec.get("tasks", ()))
@@ -243,11 +272,80 @@ def cmd_eval(args) -> None:
             print(f"{t:<28} success {rows[t]:.2f}")
     finally:
         ev.close()
-    print(f"mean success {np.mean(list(rows.values())):.3f} over {len(rows)} tasks, {cfg.eval.episodes} episodes each")
+    _eval_summary(args, rows, cfg.eval.episodes, {"checkpoint": str(args.checkpoint)})
+
+
+def _eval_summary(args, rows: dict, episodes: int, source: dict) -> None:
+    import numpy as np
+
+    print(f"mean success {np.mean(list(rows.values())):.3f} over {len(rows)} tasks, {episodes} episodes each")
     if args.json:
         from limode.utils import write_json_atomic
 
-        write_json_atomic(Path(args.json), {"checkpoint": str(args.checkpoint), "success": rows})
+        write_json_atomic(Path(args.json), {**source, "success": rows})
+
+
+def _eval_server(args, cfg) -> None:
+    """The same episodes as `limode eval` (held-out layouts, step cap), each action from the server."""
+    import numpy as np
+
+    from limode.benchmarks import get_benchmark
+    from limode.eval.rollout import Evaluator
+    from limode.serve import Client, remote_episodes
+    from limode.serve.server import api_key_from_env
+
+    from limode.serve import ServerError
+
+    key = api_key_from_env(args.api_key)
+    try:
+        with Client(args.server, key) as c:
+            meta = c.metadata
+    except (OSError, ServerError) as e:
+        raise ValueError(f"--server {args.server}: cannot connect ({e})") from None
+    bench = get_benchmark(meta.get("benchmark", cfg.benchmark))
+    tasks = _csv(args.tasks) if args.tasks else tuple(meta.get("tasks", ()))
+    if not tasks:
+        raise ValueError("no tasks: pass --tasks (the server's metadata names none)")
+    for t in tasks:
+        bench.check_task(t)
+    obs_mode = "image" if any(len(v["shape"]) == 3 for v in meta["obs"].values()) else "state"
+    image = [v["shape"][0] for v in meta["obs"].values() if len(v["shape"]) == 3]
+    ev = Evaluator.from_config(bench, cfg, obs_mode, image[0] if image else None, args.max_steps)
+    rows = {}
+    for t in tasks:
+        seeds, max_steps = ev.plan(t)
+        rows[t] = float(np.mean(remote_episodes(args.server, bench.name, t, seeds, max_steps, ev.obs_mode,
+                                                ev.image_size, key)))
+        print(f"{t:<28} success {rows[t]:.2f}")
+    _eval_summary(args, rows, cfg.eval.episodes, {"server": args.server, "checkpoint": meta.get("checkpoint")})
+
+
+def cmd_serve(args) -> None:
+    import asyncio
+    import logging
+
+    from limode.serve import PolicyServer, ServeConfig
+    from limode.serve.server import api_key_from_env
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg = ServeConfig(host=args.host, port=args.port, task=args.task, api_key=api_key_from_env(args.api_key),
+                      max_batch=args.max_batch, batch_window_ms=args.batch_window_ms, max_queue=args.max_queue,
+                      max_message_bytes=args.max_message_bytes, threads=args.threads)
+    for name in ("max_batch", "max_queue", "max_message_bytes", "threads"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    server = PolicyServer(args.checkpoint, cfg)
+
+    def ready(s):
+        print(f"limode serve: {s.checkpoint} on ws://{cfg.host}:{s.port} (GET /healthz; "
+              f"{'API key required' if cfg.api_key else 'no API key'}); Ctrl-C stops", flush=True)
+
+    try:
+        asyncio.run(server.serve(ready))
+    except OSError as e:
+        raise ValueError(f"cannot listen on {cfg.host}:{cfg.port} ({e})") from None
+    except KeyboardInterrupt:
+        print("limode serve: stopped", file=sys.stderr)
 
 
 def cmd_ablate(args) -> None:
@@ -311,6 +409,15 @@ def cmd_bench(args) -> None:
     from limode.utils import write_json_atomic
 
     torch.set_num_threads(args.threads or 2)
+    if args.serve:
+        from limode.bench import format_serve, serve_bench
+
+        res = serve_bench(progress=lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True))
+        print(format_serve(res))
+        if args.json:
+            write_json_atomic(Path(args.json), res)
+            print(f"written {args.json}")
+        return
     res = run_bench(args.preset, repeats=args.repeats, rounds=args.rounds, device=args.device, train_batch=args.train_batch,
                     compile=args.compile, throughput=False if args.no_throughput else None, clip=args.clip,
                     progress=lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True))
@@ -351,6 +458,8 @@ def main(argv=None) -> int:
     p.add_argument("--image-size", type=int, help="camera image size in image mode (LIBERO default 128)")
     p.add_argument("--episodes", type=int, default=20, dest="n", help="successful demos per task (default 20)")
     p.add_argument("--out", help="output folder (default: the cache or --data-dir)")
+    p.add_argument("--format", choices=("hdf5", "lerobot"), default="hdf5",
+                   help="hdf5 (one file per task, LIBERO layout) or lerobot (a LeRobotDataset v3.0 folder at --out)")
     p.add_argument("--action-noise", type=float,
                    help="std of the noise on executed pose actions, labels kept clean (default: the "
                         "benchmark's, LIBERO 0.1, Meta-World 0)")
@@ -378,11 +487,31 @@ def main(argv=None) -> int:
 
     p = sub.add_parser("eval", help="roll out a checkpoint on held-out layouts")
     add_common(p)
-    p.add_argument("--checkpoint", required=True, help="checkpoint directory (config.json + model.safetensors)")
+    p.add_argument("--checkpoint", help="checkpoint directory (config.json + model.safetensors)")
+    p.add_argument("--server", metavar="URL", help="instead of a checkpoint: a `limode serve` address "
+                   "(ws://HOST:PORT); the same episodes, every action from the server")
+    p.add_argument("--api-key", help="the server's API key (default: $LIMODE_API_KEY)")
     p.add_argument("--tasks", help="comma-separated tasks (default: those the checkpoint learned)")
     p.add_argument("--max-steps", type=int, help="step cap per episode")
     p.add_argument("--json", help="also write the success rates to this JSON file")
     p.set_defaults(fn=cmd_eval)
+
+    p = sub.add_parser("serve", help="serve a checkpoint over WebSocket (msgpack, openpi's wire convention), "
+                       "batching concurrent clients")
+    p.add_argument("checkpoint", help="checkpoint directory (config.json + model.safetensors)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 picks a free one)")
+    p.add_argument("--task", help="task of connections that name none")
+    p.add_argument("--api-key", help="require this key (header 'Authorization: Api-Key KEY'); "
+                   "default: $LIMODE_API_KEY, none if unset")
+    p.add_argument("--max-batch", type=int, default=32, help="observations per batched forward (default 32)")
+    p.add_argument("--batch-window-ms", type=float, default=2.0,
+                   help="how long a batch waits for more clients' observations (default 2 ms)")
+    p.add_argument("--max-queue", type=int, default=256, help="pending observations before clients wait (default 256)")
+    p.add_argument("--max-message-bytes", type=int, default=4 << 20,
+                   help="larger frames close their connection (default 4 MiB)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the inference thread (default 1)")
+    p.set_defaults(fn=cmd_serve)
 
     p = sub.add_parser("ablate", help="the paper's stage-2 ablations: LiMoDE re-run with one switch changed per "
                        "row, from a finished run's pre-trained checkpoints and settings")
@@ -443,6 +572,8 @@ def main(argv=None) -> int:
     p.add_argument("--train-batch", type=int, help="training-step batch (default 32; paper preset on a CPU: 2)")
     p.add_argument("--compile", action="store_true", help="torch.compile the control step")
     p.add_argument("--no-throughput", action="store_true", help="skip the data-loader and evaluation rows")
+    p.add_argument("--serve", action="store_true", help="instead: `limode serve` on loopback, latency percentiles "
+                   "and throughput at 1 / 8 / 32 clients")
     p.add_argument("--clip", help="paper preset: CLIP weights folder, or random-B/32 / random-B/16 / tiny "
                    "(default: $LIMODE_CLIP or the local cache's openai/clip-vit-base-patch32, else random-B/32)")
     p.set_defaults(fn=cmd_bench)

@@ -15,7 +15,8 @@ import json
 import time
 from pathlib import Path
 
-# the paper's tables as grids (Tab. 4a DyMoES rows, Tab. 4b / Tab. 5 LiMoEAM rows and sensitivity)
+# the paper's tables as grids (Tab. 4a DyMoES rows, Tab. 4b / Tab. 5 LiMoEAM rows and sensitivity),
+# and "limoeam-routing": stage-2 routing with the dynamics threshold (beyond the paper)
 GRIDS: dict[str, list[str]] = {
     "tab4a-routing": ["dymoes.routing=top_any,top_k,gumbel"],
     "tab4a-threshold": ["dymoes.threshold=dynamics,shared"],
@@ -25,6 +26,7 @@ GRIDS: dict[str, list[str]] = {
     "tab5-rank": ["limode.rank=8,16,32"],
     "tab5-replay": ["limode.replay_epochs=0,1,10"],
     "tab5-history": ["policy.history=5,10,15"],
+    "limoeam-routing": ["limode.routing=top_k,top_any"],
 }
 
 

@@ -25,6 +25,7 @@ from limode.eval.rollout import Evaluator
 from limode.learners import get_learner, make_learner
 from limode.policy.language import lang_dim, task_embeddings
 from limode.policy.model import Policy
+from limode import distributed as dist
 from limode import rundir
 from limode.utils import (NonFiniteLoss, optimizer_step, provenance, route_mujoco_log, seed_everything, stop_pool,
                           spawn_pool, write_json_atomic)
@@ -45,6 +46,10 @@ def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True) -> dict:
     for t in tasks:
         bench.check_task(t)
     p = cfg.policy
+    from limode.data.lerobot import is_lerobot
+
+    if is_lerobot(cfg.data.data_dir):
+        return _lerobot_demos(cfg, bench, tasks, strict)
     bar = tqdm(total=len(tasks), desc="demos", unit="task", **_BARS)
 
     def done(info):
@@ -59,6 +64,29 @@ def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True) -> dict:
     bar.update(len(tasks) - bar.n)
     bar.close()
     return load_task_demos(bench, paths, p.obs_mode, p.image_size, cfg.data.demos_per_task)
+
+
+def _lerobot_demos(cfg: RunConfig, bench, tasks, strict: bool) -> dict:
+    """--data-dir is a LeRobotDataset: its episodes of `tasks` (at most data.demos_per_task each);
+    nothing is recorded into a user's dataset."""
+    from limode.data.lerobot import read_lerobot
+
+    root = cfg.data.data_dir
+    have = read_lerobot(root, bench, cfg.policy.obs_mode, cfg.policy.image_size)
+    missing = [t for t in tasks if t not in have]
+    if missing and strict:
+        raise ValueError(f"{root}: the LeRobot dataset has no episodes of {missing} (it has {sorted(have)})")
+    for t in missing:
+        log(f"no demonstrations for {t} in the LeRobot dataset {root}, left out")
+    out = {}
+    for t in tasks:
+        if t in have:
+            d = have[t]
+            if len(d.episodes) < cfg.data.demos_per_task:
+                log(f"{root}: {t} has {len(d.episodes)} episodes (data.demos_per_task is {cfg.data.demos_per_task})")
+            d.episodes = d.episodes[:cfg.data.demos_per_task]
+            out[t] = d
+    return out
 
 
 def make_policy(cfg: RunConfig, bench, backbone: str) -> Policy:
@@ -80,15 +108,27 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
     opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
     steps_per_epoch = min(len(data) // tc.batch_size or 1, tc.max_steps_per_epoch or 1 << 30)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, tc.epochs * steps_per_epoch))
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)  # the same on every data-parallel rank: the same global batches
     rdr_w = cfg.dymoes.rdr_weight if backbone == "dymoes" else 0.0
     policy.train()
-    bar = tqdm(total=tc.epochs * steps_per_epoch, desc=f"pretrain {backbone} seed{seed}", unit="step", **_BARS)
+    lead = dist.rank() == 0
+    model = policy
+    if dist.active():  # torchrun: gradients averaged over ranks (limode.distributed)
+        from torch.nn.parallel import DistributedDataParallel
+
+        model = DistributedDataParallel(policy)
+    bar = tqdm(total=tc.epochs * steps_per_epoch, desc=f"pretrain {backbone} seed{seed}", unit="step",
+               **{**_BARS, "disable": _BARS.get("disable", False) or not lead})
     steps, t_start = 0, time.time()
     for epoch in range(tc.epochs):
         nll_sum, n = 0.0, 0
-        for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch):
-            nll, info = policy(batch)
+        for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch, dist.rank(), dist.world()):
+            if dist.active():
+                total = dist.all_sum(batch["valid"].sum().float()).clamp(min=1.0)  # valid steps of the global batch
+                nll, info = model(batch, valid_total=total / dist.world())
+                info["nll"] = float(dist.all_sum(nll.detach())) / dist.world()  # the global batch's NLL
+            else:
+                nll, info = model(batch)
             loss = nll + rdr_w * policy.rdr_loss() if rdr_w else nll
             try:
                 optimizer_step(opt, loss, tc.grad_clip)
@@ -100,16 +140,20 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
             nll_sum, n = nll_sum + info["nll"], n + 1
             bar.update(1)
             bar.set_postfix(nll=f"{info['nll']:.3f}", epoch=epoch + 1)
-        rundir.log_event(out_dir, "pretrain_epoch", backbone=backbone, seed=seed, epoch=epoch + 1, steps=steps,
-                         nll=nll_sum / max(1, n), wall_s=round(time.time() - t_start, 2))
+        if lead:
+            rundir.log_event(out_dir, "pretrain_epoch", backbone=backbone, seed=seed, epoch=epoch + 1, steps=steps,
+                             nll=nll_sum / max(1, n), wall_s=round(time.time() - t_start, 2),
+                             **({"ranks": dist.world()} if dist.active() else {}))
     bar.close()
-    log(f"[pretrain {backbone} seed {seed}] {steps} steps in {time.time() - t_start:.0f} s, "
-        f"last nll {info['nll']:.3f}" if steps else f"[pretrain {backbone} seed {seed}] no steps")
     ckpt = out_dir / "pretrain" / f"{backbone}-seed{seed}"
-    save_checkpoint(policy, ckpt, benchmark=bench.name, tasks=tasks, stage="pretrain", backbone=backbone,
-                    **pretrain_settings(cfg, seed))
-    rundir.log_event(out_dir, "pretrain_done", backbone=backbone, seed=seed, steps=steps,
-                     wall_s=round(time.time() - t_start, 2), checkpoint=str(ckpt))
+    if lead:
+        log(f"[pretrain {backbone} seed {seed}] {steps} steps in {time.time() - t_start:.0f} s, "
+            f"last nll {info['nll']:.3f}" if steps else f"[pretrain {backbone} seed {seed}] no steps")
+        save_checkpoint(policy, ckpt, benchmark=bench.name, tasks=tasks, stage="pretrain", backbone=backbone,
+                        **pretrain_settings(cfg, seed))
+        rundir.log_event(out_dir, "pretrain_done", backbone=backbone, seed=seed, steps=steps,
+                         wall_s=round(time.time() - t_start, 2), checkpoint=str(ckpt))
+    dist.barrier()  # the other ranks return once the checkpoint is written
     return ckpt
 
 

@@ -252,7 +252,7 @@ def test_task_query_init_reads_the_old_models_router_inputs():
     learner.task = 2
     expected = learner.router_inputs(data2)
     learner.start_task(2, data2)
-    for b, x in zip(learner.banks, expected):
+    for b, (x, _) in zip(learner.banks, expected):
         assert b.n_experts == 3
         mu = x.mean(0) / x.mean(0).norm()
         q = b.router[:, 2].detach()
@@ -271,3 +271,43 @@ def test_observation_of_the_wrong_size_is_refused():
         pol.select_action(obs, torch.zeros(1, 3))
     with pytest.raises(ValueError, match="observation key 'object' missing"):
         pol.select_action({"proprio": torch.zeros(1, 3, 4)}, torch.zeros(1, 3))
+
+
+def test_limode_top_any_routing_trains_replays_and_rebuilds():
+    """LiMoDE with limode.routing=top_any: the transformer's and head's layers route on the
+    windows' dynamics (their thresholds train), the replay memory keeps each token's dynamics
+    with its router input, and the checkpoint spec rebuilds the same layers."""
+    from limode.moe import adapter_spec, rebuild_adapters
+
+    c = cfg()
+    c.learners["limode"].routing = "top_any"
+    pcfg = PolicyConfig(**{**c.policy.__dict__, "moe": DyMoESConfig()})
+    torch.manual_seed(0)
+    learner = make_learner("limode", Policy(pcfg, SHAPES, 4, 3), c)
+    ds = [demos(i) for i in range(2)]
+    lang = np.eye(3, dtype=np.float32)[:2]
+    for k in range(2):
+        data = learner.training_data(k, ds, lang, c.policy.history, list(SHAPES))
+        learner.start_task(k, data)
+        before = {id(b): b.threshold.weight.detach().clone() for b in learner.banks}
+        for batch in data.epoch(8, np.random.default_rng(k)):
+            info = learner.observe(batch)
+            assert np.isfinite(info["loss"])
+        learner.end_task(k, data)
+    moved = [b for b in learner.banks if not torch.equal(b.threshold.weight, before[id(b)])]
+    in_transformer = [b for n, b in learner.policy.named_modules() if isinstance(b, LiMoEAM) and not n.startswith("encoders")]
+    assert moved and {id(b) for b in moved} <= {id(b) for b in in_transformer}  # encoders route top-k
+    with_dyn = [b for b in learner.banks if b.memory[0][1] is not None]
+    assert {id(b) for b in with_dyn} == {id(b) for b in in_transformer}
+    assert all(b.memory[1][1].shape == (b.memory[1][0].shape[0], c.policy.embed_dim) for b in with_dyn)
+    assert float(learner.replay_loss().detach()) > 0  # task 2 moved the router: replay has work to do
+    spec = adapter_spec(learner.policy)
+    assert spec["routing"] == "top_any"
+    fresh = Policy(pcfg, SHAPES, 4, 3)
+    rebuild_adapters(fresh, spec)
+    fresh.load_state_dict(learner.policy.state_dict())
+    batch = next(data.epoch(8, np.random.default_rng(0)))
+    learner.policy.eval()
+    fresh.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(fresh(batch)[0], learner.policy(batch)[0])

@@ -221,3 +221,50 @@ def test_softmax_rows_equals_torch_softmax_in_value_and_gradient():
         torch.testing.assert_close(gb, ga, rtol=1e-5, atol=1e-6)
     masked = torch.tensor([[0.5, float("-inf"), 1.0]])
     torch.testing.assert_close(softmax_rows(masked), torch.softmax(masked, -1))
+
+
+def test_top_any_routing_activates_experts_above_the_dynamics_threshold():
+    """routing="top_any": expert j is active on a token iff sigma(q_j . x) > 1 - sigma(M), M a learned
+    map of the token's dynamics; C is the softmax over the active experts; more motion (a larger
+    M here) activates more experts; none active leaves the pre-trained layer; the threshold
+    learns through the straight-through sign; outside a dynamics context the layer uses top-k."""
+    from limode.moe.limoeam import dynamics_context
+
+    torch.manual_seed(0)
+    base = torch.nn.Linear(8, 6)
+    layer = LiMoEAM(base, rank=2, top_k=1, routing="top_any", dyn_dim=4)
+    for _ in range(4):
+        layer.add_expert()
+    with torch.no_grad():
+        layer.B_old.normal_()
+        layer.B_new.normal_()
+        layer.threshold.weight.copy_(torch.tensor([[2.0, 0.0, 0.0, 0.0]]))  # M = 2 * dyn[0]
+    x = torch.randn(5, 7, 8)  # (B, L, C_in)
+    dyn = torch.zeros(5, 7, 4)
+    dyn[..., 0] = torch.linspace(-3, 3, 35).reshape(5, 7)
+    with dynamics_context(dyn):
+        y = layer(x)
+    logits = x.reshape(-1, 8) @ layer.router
+    M = 2 * dyn.reshape(-1, 4)[:, :1]
+    active = torch.sigmoid(logits) > 1 - torch.sigmoid(M)
+    K = active.sum(-1)
+    assert K.min() == 0 and K.max() == 4  # from no expert to all of them
+    assert (K[1:] >= K[:-1]).float().mean() > 0.6  # mostly more experts as motion grows
+    C = torch.where(active, torch.softmax(logits.masked_fill(~active, float("-inf")), -1).nan_to_num(0.0),
+                    torch.zeros_like(logits))
+    dE = sum(C[:, j:j + 1] * (x.reshape(-1, 8) @ layer.expert(j)[0] @ layer.expert(j)[1]) for j in range(4))
+    torch.testing.assert_close(y.reshape(-1, 6), base(x.reshape(-1, 8)) + dE, rtol=1e-5, atol=1e-5)
+    none = K == 0
+    torch.testing.assert_close(y.reshape(-1, 6)[none], base(x.reshape(-1, 8))[none])
+    (y ** 2).sum().backward()
+    assert layer.threshold.weight.grad.abs().sum() > 0  # straight-through: the threshold learns
+    with torch.no_grad():  # the fused inference path routes the same way
+        layer.eval()
+        with dynamics_context(dyn):
+            torch.testing.assert_close(layer(x), y.detach(), rtol=1e-5, atol=1e-5)
+        top1 = layer(x)  # no published dynamics: top-k (k=1)
+        C1 = torch.zeros_like(logits).scatter_(-1, logits.argmax(-1, keepdim=True), 1.0)
+        dE1 = sum(C1[:, j:j + 1] * (x.reshape(-1, 8) @ layer.expert(j)[0] @ layer.expert(j)[1]) for j in range(4))
+        torch.testing.assert_close(top1.reshape(-1, 6), base(x.reshape(-1, 8)) + dE1, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="dyn_dim"):
+        LiMoEAM(torch.nn.Linear(8, 6), routing="top_any")

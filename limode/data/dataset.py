@@ -52,13 +52,21 @@ class WindowDataset:
             "lang": self.lang[torch.from_numpy(self.task[idx])],  # (B, D)
         }
 
-    def epoch(self, batch_size: int, rng: np.random.Generator, max_batches: int | None = None):
+    def epoch(self, batch_size: int, rng: np.random.Generator, max_batches: int | None = None,
+              rank: int = 0, world: int = 1):
+        """Batches of one shuffled pass. With world > 1 (data-parallel ranks drawing the same rng),
+        every rank gets rows rank, rank + world, ... of the same global batch."""
         perm = rng.permutation(len(self))
         n = len(perm) // batch_size if len(perm) >= batch_size else 1
         if max_batches is not None:
             n = min(n, max_batches)
         for b in range(n):
-            yield self.batch(perm[b * batch_size:(b + 1) * batch_size])
+            idx = perm[b * batch_size:(b + 1) * batch_size]
+            if world > 1:
+                from limode.distributed import shard
+
+                idx = shard(idx, rank, world)
+            yield self.batch(idx)
 
     def normalizer(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Mean/std of every state (1-D) key."""

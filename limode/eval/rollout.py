@@ -115,10 +115,14 @@ class Evaluator:
             self._pool = spawn_pool(self.workers, _init_worker)
         return self._pool
 
-    def evaluate(self, policy, task: str, lang: np.ndarray, max_steps: int | None = None) -> float:
+    def plan(self, task: str, max_steps: int | None = None) -> tuple[list[int], int]:
+        """The held-out layouts (seeds) and the step cap of `task`'s episodes."""
         seeds = [self.bench.eval_seed(task, i) for i in range(self.episodes)]
         cap = self.max_steps or self.bench.max_steps(task)
-        max_steps = min(max_steps or cap, cap)
+        return seeds, min(max_steps or cap, cap)
+
+    def evaluate(self, policy, task: str, lang: np.ndarray, max_steps: int | None = None) -> float:
+        seeds, max_steps = self.plan(task, max_steps)
         max_envs = self.bench.lockstep_envs
         was_training = policy.training
         policy.eval()

@@ -26,6 +26,7 @@ import torch
 from limode.learners import register
 from limode.learners.base import Learner
 from limode.moe import LiMoEAM, attach_adapters, check_placement
+from limode.moe.limoeam import dynamics_rows
 from limode.typed import _at_least, _check_choice, _Typed
 
 
@@ -36,6 +37,10 @@ class LiMoDEConfig(_Typed):
     Fields:
         rank: rank of each lifelong expert.
         top_k: k of C(x) = softmax(TopK(W^T x)) (paper: 2).
+        routing: "top_k" (the paper) or "top_any" (beyond the paper, its future work: in the
+            temporal transformer and the head, the active experts of a token are those with
+            sigma(W^T x) > 1 - sigma(M), M a learned linear map of the token's visual dynamics,
+            as DyMoES routes in stage 1; the encoders keep top-k). See limode.moe.limoeam.
         frozen_router: ablation, router queries receive no gradient.
         shared_expert: ablation, one expert shared by all tasks (coefficient 1, no router).
         query_init: "task" (the new query points at the new task's mean router input, scaled to win
@@ -57,6 +62,7 @@ class LiMoDEConfig(_Typed):
 
     rank: int = 8
     top_k: int = 2
+    routing: str = "top_k"
     frozen_router: bool = False
     shared_expert: bool = False
     query_init: str = "task"
@@ -73,6 +79,7 @@ class LiMoDEConfig(_Typed):
         _at_least(self, "replay_weight", 0)
         _at_least(self, "replay_epochs", 0)
         _check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "random"))
+        _check_choice("LiMoDEConfig.routing", self.routing, ("top_k", "top_any"))
         check_placement(type(self).__name__, self.scopes, self.targets)
 
 
@@ -89,7 +96,8 @@ class LiMoDE(Learner):
             p.requires_grad_(False)  # all stage-1 weights, DyMoES included, stay frozen
         self.banks: list[LiMoEAM] = attach_adapters(policy, "limoeam", e.scopes, e.targets, rank=e.rank,
                                                     top_k=e.top_k, frozen_router=e.frozen_router,
-                                                    shared_expert=e.shared_expert)
+                                                    shared_expert=e.shared_expert, routing=e.routing,
+                                                    dyn_dim=policy.cfg.embed_dim)
         self.epoch = 0
 
     def start_task(self, k, data=None):
@@ -100,7 +108,7 @@ class LiMoDE(Learner):
         for b in self.banks:
             b.add_expert()
         if inputs is not None:
-            for b, x in zip(self.banks, inputs):
+            for b, (x, _) in zip(self.banks, inputs):
                 b.init_query_from(x)
         super().start_task(k, data)
 
@@ -123,17 +131,19 @@ class LiMoDE(Learner):
         return loss, info
 
     @torch.no_grad()
-    def router_inputs(self, data) -> list[torch.Tensor]:
-        """Router inputs (m, C_in) of every layer, sampled from a batch of this task's windows."""
+    def router_inputs(self, data) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
+        """Router inputs (m, C_in) of every layer, sampled from a batch of this task's windows, with
+        their tokens' dynamics (m, C) for top-any layers that route on them (else None)."""
         m = self.config.replay_tokens
         rng = torch.Generator().manual_seed(1000 + self.task)
         idx = torch.randperm(len(data), generator=rng)[: max(1, min(len(data), 4 * m // self.policy.cfg.history + 1))]
-        seen: dict[int, torch.Tensor] = {}  # keyed by layer: forward order need not be module order
+        seen: dict[int, tuple] = {}  # keyed by layer: forward order need not be module order
 
         def keep(mod, args):
             if id(mod) in seen:
                 raise RuntimeError("a LiMoEAM layer ran twice in one forward: its router inputs are ambiguous")
-            seen[id(mod)] = args[0].reshape(-1, args[0].shape[-1])
+            x = args[0].reshape(-1, args[0].shape[-1])
+            seen[id(mod)] = (x, dynamics_rows(x.shape[0]) if mod.routing == "top_any" else None)
 
         hooks = [b.register_forward_pre_hook(keep) for b in self.banks]
         was_training = self.policy.training
@@ -146,14 +156,19 @@ class LiMoDE(Learner):
             self.policy.train(was_training)
         if len(seen) != len(self.banks):
             raise RuntimeError(f"expected one input per LiMoEAM layer, saw {len(seen)} for {len(self.banks)}")
-        return [seen[id(b)][torch.randperm(seen[id(b)].shape[0], generator=rng)[:m]].clone() for b in self.banks]
+        out = []
+        for b in self.banks:
+            x, d = seen[id(b)]
+            pick = torch.randperm(x.shape[0], generator=rng)[:m]
+            out.append((x[pick].clone(), None if d is None else d[pick].clone()))
+        return out
 
     def end_task(self, k, data):
         e = self.config
         if not e.replay or e.shared_expert:
             return
-        for b, inputs in zip(self.banks, self.router_inputs(data)):
-            b.remember(inputs)
+        for b, (inputs, dyn) in zip(self.banks, self.router_inputs(data)):
+            b.remember(inputs, dyn)
 
     def router_drift(self):
         """Per stored task j (all tasks so far): the L2 distance between the stored coefficients and
@@ -170,7 +185,9 @@ class LiMoDE(Learner):
     def trainable_params(self):
         """All lifelong experts (every task's) and the router queries."""
         per_expert = sum(b.A_new.numel() + b.B_new.numel() for b in self.banks)
-        return per_expert * self.banks[0].n_experts + sum(b.router.numel() for b in self.banks if b.router is not None)
+        routers = sum(b.router.numel() for b in self.banks if b.router is not None)
+        thresholds = sum(p.numel() for b in self.banks if b.threshold is not None for p in b.threshold.parameters())
+        return per_expert * self.banks[0].n_experts + routers + thresholds
 
     def replay_bytes_per_task(self):
         per_layer = [b.memory_bytes() for b in self.banks]

@@ -12,17 +12,56 @@ decide the coefficients C(x):
   top-k MoE, the others are set to -inf (weight exactly 0). With fewer than k experts, all are
   used. Coefficient replay (Eq. 6) keeps (router input, coefficients) samples per task and
   penalises the router's drift on them.
+  `routing="top_any"` (beyond the paper; its future work): in the temporal transformer and the
+  head, the experts of a token are those whose sigma(W^T x) exceeds 1 - sigma(M), M = a learned
+  linear map of the token's visual dynamics f_o - f_{o-T} (DyMoES's threshold, Sec. III-A), with
+  the straight-through sign of DyMoES; C(x) is the softmax over the active experts (all zero
+  when none is: the pre-trained layer alone). The policy publishes the dynamics of the tokens
+  it runs through `dynamics_context`; layers outside it (the observation encoders, which encode
+  a frame before its window exists) keep top-k.
 * `TaskLoRA` (TAIL): one adapter per task, selected by the oracle task id `active`; only that
   expert's rank slice is computed.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
 
 import torch
 import torch.nn as nn
 
 from limode.moe.dymoes import lowrank_mix, softmax_rows
+
+
+# (dyn (B, L, C), keep (Lq,) or None): the visual dynamics of the tokens the policy is running
+_DYNAMICS: contextvars.ContextVar = contextvars.ContextVar("limode_dynamics", default=None)
+
+
+@contextlib.contextmanager
+def dynamics_context(dyn: torch.Tensor | None, keep: torch.Tensor | None = None):
+    """Inside, a top-any LiMoEAM layer whose input is (B, L, C_in) (or (B, len(keep), C_in): the
+    tokens `keep` of L) reads its tokens' dynamics from dyn (B, L, C)."""
+    token = _DYNAMICS.set(None if dyn is None else (dyn, keep))
+    try:
+        yield
+    finally:
+        _DYNAMICS.reset(token)
+
+
+def dynamics_rows(n_rows: int) -> torch.Tensor | None:
+    """The published dynamics as (n_rows, C) rows matching a layer's flattened input, or None."""
+    ctx = _DYNAMICS.get()
+    if ctx is None:
+        return None
+    dyn, keep = ctx
+    B, L, C = dyn.shape
+    if B * L == n_rows:
+        return dyn.reshape(n_rows, C)
+    if keep is not None and B * keep.numel() == n_rows:
+        return dyn[:, keep].reshape(n_rows, C)
+    raise RuntimeError(f"top-any routing: the layer has {n_rows} tokens, the published dynamics {B} x {L}"
+                       + ("" if keep is None else f" (or {B} x {keep.numel()} kept)"))
 
 
 class ExpertBank(nn.Module):
@@ -118,14 +157,27 @@ class LiMoEAM(ExpertBank):
     """Mixture of lifelong experts with a growing router and coefficient replay."""
 
     def __init__(self, base: nn.Linear, rank: int = 8, top_k: int = 2, frozen_router: bool = False,
-                 shared_expert: bool = False):
+                 shared_expert: bool = False, routing: str = "top_k", dyn_dim: int | None = None):
         super().__init__(base, rank)
         self.top_k = top_k
         self.frozen_router = frozen_router
         self.shared_expert = shared_expert
+        if routing not in ("top_k", "top_any"):
+            raise ValueError(f"LiMoEAM routing must be 'top_k' or 'top_any', got {routing!r}")
+        self.routing = routing
         self.register_parameter("router", None)  # W (C_in, n): column j is the query q_j
-        # replay memory M: per task j, router inputs e (m, C_in) and coefficients C_j(e) (m, j), fp16
-        self.memory: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self.threshold = None
+        if routing == "top_any":
+            if dyn_dim is None:
+                raise ValueError("LiMoEAM routing='top_any' needs dyn_dim (the width of the dynamics features)")
+            # M = w . (f_o - f_{o-T}) + b; starts at 0: an expert is active where its logit is > 0
+            self.threshold = nn.Linear(dyn_dim, 1)
+            nn.init.zeros_(self.threshold.weight)
+            nn.init.zeros_(self.threshold.bias)
+            self.threshold.requires_grad_(not frozen_router)
+        # replay memory M: per task j, router inputs e (m, C_in), their dynamics d (m, C) with top-any
+        # routing (else None) and coefficients C_j(e) (m, j), fp16
+        self.memory: list[tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]] = []
 
     def add_expert(self) -> None:
         if self.shared_expert and self.n_experts == 1:
@@ -178,10 +230,38 @@ class LiMoEAM(ExpertBank):
         # softmax over the kept logits, scattered into place: the others get exactly 0
         return torch.zeros_like(logits).scatter_(-1, ids, softmax_rows(vals))
 
-    def coefficients(self, x: torch.Tensor) -> torch.Tensor:
+    def _top_any(self, logits: torch.Tensor, dyn: torch.Tensor) -> torch.Tensor:
+        """Softmax over the experts with sigma(logit) > 1 - sigma(M(dyn)); logits (N, n), dyn (N, C)."""
+        M = self.threshold(dyn)  # (N, 1)
+        h = torch.sigmoid(logits) - (1.0 - torch.sigmoid(M))  # (N, n) pre-sign score
+        m = (1.0 + h + (torch.sign(h) - h).detach()) / 2.0  # 0/1 forward, straight-through backward
+        a = (h > 0).to(logits.dtype).detach()  # (N, n) the active set
+        self.last_K = a.sum(-1)  # (N,) active experts per token
+        e = torch.exp(logits - logits.max(-1, keepdim=True).values.detach())  # (N, n), the largest is 1
+        # q_j: softmax weight of j over the active set, or, for an inactive j, the weight it would
+        # get if it joined: so the straight-through gradient to M says what activating it would do.
+        # (The best-scoring expert is active whenever any is, so active denominators are >= 1.)
+        S = (a * e).sum(-1, keepdim=True)  # (N, 1)
+        q = e / (S + (1.0 - a) * e).clamp(min=1e-30)
+        return m * q
+
+    def _coefs(self, logits: torch.Tensor, dyn: torch.Tensor | None) -> torch.Tensor:
+        if self.routing == "top_any" and dyn is not None:
+            return self._top_any(logits, dyn)
+        return self._topk_softmax(logits)
+
+    def coefficients(self, x: torch.Tensor, dyn: torch.Tensor | None = None) -> torch.Tensor:
+        """C(x) (N, n) for router inputs x (N, C_in) and, with top-any routing, their dynamics dyn (N, C)."""
         if self.shared_expert:
             return x.new_ones(x.shape[0], 1)
-        return self._topk_softmax(self.router_logits(x))
+        return self._coefs(self.router_logits(x), dyn)
+
+    def mix(self, xf: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        if self.routing == "top_any" and self.n_experts > 1 and not self.shared_expert:
+            C = self.coefficients(xf, dynamics_rows(xf.shape[0]))
+            A, B, idx = self._stacked()
+            return lowrank_mix(xf, A, B, C, idx, add=y)
+        return super().mix(xf, y)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert:
@@ -192,7 +272,8 @@ class LiMoEAM(ExpertBank):
         shape = x.shape
         n, r, d_out = self.n_experts, self.rank, self.base.out_features
         h = torch.addmm(b, x.reshape(-1, shape[-1]), W)  # (N, C_out + n r + n)
-        C = self._topk_softmax(h[:, d_out + n * r:])  # (N, n)
+        dyn = dynamics_rows(h.shape[0]) if self.routing == "top_any" else None
+        C = self._coefs(h[:, d_out + n * r:], dyn)  # (N, n)
         z = h[:, d_out:d_out + n * r].reshape(-1, n, r) * C.unsqueeze(-1)  # (N, n, r)
         y = torch.addmm(h[:, :d_out], z.reshape(-1, n * r), B)
         return y.reshape(*shape[:-1], d_out)
@@ -217,18 +298,20 @@ class LiMoEAM(ExpertBank):
 
     # ------------------------------------------------------------ coefficient replay
     @torch.no_grad()
-    def remember(self, e: torch.Tensor) -> None:
-        """Store router inputs e (m, C_in) of the task just learned with their coefficients."""
-        self.memory.append((e.half(), self.coefficients(e.float()).half()))
+    def remember(self, e: torch.Tensor, d: torch.Tensor | None = None) -> None:
+        """Store router inputs e (m, C_in) of the task just learned (with their dynamics d (m, C)
+        under top-any routing) and their coefficients."""
+        d = d if self.routing == "top_any" else None
+        self.memory.append((e.half(), None if d is None else d.half(), self.coefficients(e.float(), _f32(d)).half()))
 
     def replay_loss(self) -> torch.Tensor:
         """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2, tasks weighted equally."""
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
         losses = []
-        for e, c_old in self.memory:  # one small matmul per stored task, off the policy's forward
+        for e, d, c_old in self.memory:  # one small matmul per stored task, off the policy's forward
             j = c_old.shape[1]
-            c_now = self.coefficients(e.float())[:, :j]  # (m, j)
+            c_now = self.coefficients(e.float(), _f32(d))[:, :j]  # (m, j)
             losses.append(0.5 * ((c_now - c_old.float()) ** 2).sum(-1).mean())
         return torch.stack(losses).mean()
 
@@ -236,17 +319,21 @@ class LiMoEAM(ExpertBank):
     def drift(self) -> list[tuple[float, float]]:
         """Per stored task j: the mean L2 distance between the router's current coefficients
         C(e)_{1:j} and the stored C_j(e) on its stored inputs e, and the fraction of those tokens
-        whose own expert j is still among the current top-k."""
+        whose own expert j is still among the active experts."""
         out = []
-        for e, c_old in self.memory:
+        for e, d, c_old in self.memory:
             j = c_old.shape[1]
-            c_now = self.coefficients(e.float())
+            c_now = self.coefficients(e.float(), _f32(d))
             dist = (c_now[:, :j] - c_old.float()).norm(dim=-1).mean()
             out.append((float(dist), float((c_now[:, j - 1] > 0).float().mean())))
         return out
 
     def memory_bytes(self) -> list[int]:
-        return [e.numel() * e.element_size() + c.numel() * c.element_size() for e, c in self.memory]
+        return [sum(t.numel() * t.element_size() for t in entry if t is not None) for entry in self.memory]
+
+
+def _f32(t: torch.Tensor | None) -> torch.Tensor | None:
+    return None if t is None else t.float()
 
 
 class TaskLoRA(ExpertBank):

@@ -22,6 +22,7 @@ import torch
 import torch.nn as nn
 
 from limode.config import PolicyConfig
+from limode.moe.limoeam import dynamics_context
 from limode.policy.encoders import ConvEncoder, StateEncoder
 from limode.policy.gmm import GMMHead
 from limode.policy.transformer import TemporalTransformer
@@ -124,15 +125,22 @@ class Policy(nn.Module):
         through every block: for hooks and routing statistics that look at all tokens)."""
         if all_tokens:
             h = self.transformer(tokens, dyn)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
-            return self.head(h[:, -1:] if last_only else h)
-        return self.head(self.transformer(tokens, dyn, "last" if last_only else "actions"))
+            h = h[:, -1:] if last_only else h
+        else:
+            h = self.transformer(tokens, dyn, "last" if last_only else "actions")  # (B, T or 1, C)
+        keep = torch.tensor([dyn.shape[1] - 1], device=dyn.device) if last_only else None
+        with dynamics_context(dyn, keep):  # the head's top-any LiMoEAM layers route on these steps' dynamics
+            return self.head(h)
 
-    def forward(self, batch: dict, all_tokens: bool = False) -> tuple[torch.Tensor, dict]:
-        """Behaviour-cloning NLL over valid timesteps -> (loss, info)."""
+    def forward(self, batch: dict, all_tokens: bool = False, valid_total=None) -> tuple[torch.Tensor, dict]:
+        """Behaviour-cloning NLL over valid timesteps -> (loss, info). `valid_total` replaces the
+        batch's own count of valid timesteps as the denominator (data-parallel ranks: the global
+        count over ranks, so the ranks' averaged gradients are the global batch's)."""
         means, stds, logits = self.distribution(batch["obs"], batch["lang"], all_tokens=all_tokens)
         logp = GMMHead.log_prob(means, stds, logits, batch["actions"])  # (B, T)
         valid = batch["valid"].float()
-        nll = -(logp * valid).sum() / valid.sum().clamp(min=1.0)
+        denom = valid.sum().clamp(min=1.0) if valid_total is None else valid_total
+        nll = -(logp * valid).sum() / denom
         return nll, {"nll": float(nll.detach())}
 
     @torch.no_grad()

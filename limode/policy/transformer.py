@@ -12,6 +12,7 @@ import torch.nn.functional as F
 
 from limode.config import DyMoESConfig
 from limode.moe.dymoes import FFN, DyMoES
+from limode.moe.limoeam import dynamics_context
 
 
 class Attention(nn.Module):
@@ -87,7 +88,8 @@ class TemporalTransformer(nn.Module):
             raise ValueError(f"outputs must be 'all', 'actions' or 'last', got {outputs!r}")
         last = len(self.blocks) - 1
         for i, blk in enumerate(self.blocks):
-            x = blk(x, mask, d, keep if i == last else None)
+            with dynamics_context(d, keep if i == last else None):  # for top-any LiMoEAM layers
+                x = blk(x, mask, d, keep if i == last else None)
         return self.ln(x).reshape(B, T, n, C) if keep is None else self.ln(x)
 
     def moe_layers(self) -> list[DyMoES]:
