@@ -62,6 +62,21 @@ def test_envs_built_from_the_cached_benchmark_replay_the_gym_make_episodes(bench
         ref_gym.close()
 
 
+def test_envs_of_a_new_task_can_be_built_from_several_threads(bench):
+    """`limode eval --server` builds one env per episode thread; Meta-World's MT1 object (built
+    once per task) draws from NumPy's global RNG, so it must not be built twice at once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    task = "door-open-v3"
+    with ThreadPoolExecutor(8) as pool:
+        envs = list(pool.map(lambda _: bench.make_env(task), range(8)))
+    first = [e.reset(bench.eval_seed(task, 2))["object"] for e in envs]
+    for o in first[1:]:
+        np.testing.assert_array_equal(o, first[0])
+    for e in envs:
+        e.close()
+
+
 def test_expert_demos_are_successful_fresh_layouts(bench, tmp_path):
     p = tmp_path / "reach.hdf5"
     info = record_task("metaworld", "reach-v3", 3, str(p), extra_steps=2)

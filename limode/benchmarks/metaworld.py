@@ -11,8 +11,8 @@ from the corner camera, rendered with shadows/reflections/MSAA off and flipped u
 """
 from __future__ import annotations
 
-import functools
 import os
+import threading
 import warnings
 
 import numpy as np
@@ -90,11 +90,20 @@ IMAGE_KEY = "corner_rgb"
 _DEMO_SEED, _EVAL_SEED = 0, 10_000_000  # disjoint seed ranges: demos never share a layout with evaluation
 
 
-@functools.lru_cache(maxsize=None)
-def _mt1(task: str):
-    import metaworld
+_MT1: dict = {}
+_MT1_LOCK = threading.Lock()
 
-    return metaworld.MT1(task, seed=0)
+
+def _mt1(task: str):
+    """Meta-World's MT1 benchmark object of `task`, built once per process. Building one seeds and
+    draws from NumPy's global RNG, so two threads building at once corrupt each other's draws
+    ("Only generated 49 unique goals"): built under a lock."""
+    with _MT1_LOCK:
+        if task not in _MT1:
+            import metaworld
+
+            _MT1[task] = metaworld.MT1(task, seed=0)
+        return _MT1[task]
 
 
 class MetaWorldEnv:
