@@ -222,3 +222,14 @@ def test_eval_through_the_server_runs_the_same_episodes(server, checkpoint, tmp_
     served, local = (json.loads((tmp_path / f).read_text()) for f in ("s.json", "c.json"))
     assert served["success"] == local["success"] and served["server"] == server.url
     assert main(["eval", "--server", "ws://127.0.0.1:9", *args]) == 2  # nothing listening: a clear error
+
+
+def test_bench_serve_reports_latency_and_throughput_per_client_count():
+    from limode.bench import format_serve, serve_bench
+
+    res = serve_bench(clients=(1, 3), steps=4)
+    assert set(res["clients"]) == {1, 3} and res["in_process_ms"] > 0
+    for r in res["clients"].values():
+        assert 0 < r["p50_ms"] <= r["p90_ms"] <= r["p99_ms"] and r["throughput_per_s"] > 0
+        assert 1 <= r["mean_batch"] <= 3
+    assert "p99 ms" in format_serve(res)
