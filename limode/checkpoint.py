@@ -48,7 +48,10 @@ def build_policy(spec: dict, source: str = "config") -> Policy:
     policy = Policy(cfg, {k: tuple(v) for k, v in spec["obs_shapes"].items()}, spec["action_dim"], spec["lang_dim"])
     ad = spec.get("adapters")
     if ad:
+        import limode.learners  # noqa: F401  (learners register their checkpoint structures)
         from limode.moe import rebuild_adapters
+
+        limode.learners._load_all()
 
         try:
             rebuild_adapters(policy, ad)

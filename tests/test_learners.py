@@ -141,6 +141,31 @@ def test_packnet_old_tasks_outputs_stay_bit_identical():
     assert not torch.equal(full[0], outs[0][0])
 
 
+def test_packnet_checkpoint_rebuilds_every_tasks_network(tmp_path):
+    """The task masks travel in the checkpoint: `select_task` on the loaded policy gives each
+    task's network as the learner evaluated it (what `limode eval` and `limode serve` run)."""
+    from limode.checkpoint import load_checkpoint, save_checkpoint
+    from limode.moe import needs_task_id, select_task
+
+    ds = [demos(i) for i in range(2)]
+    lang = np.eye(3, dtype=np.float32)
+    pn, c = make("packnet")
+    for k in range(2):
+        _train(pn, pn.training_data(k, ds, lang, 3, list(SHAPES)), k, epochs=1, seed=k)
+    save_checkpoint(pn.policy, tmp_path, pn.adapter_spec(), tasks=["a", "b"])
+    policy, spec = load_checkpoint(tmp_path)
+    assert needs_task_id(policy) and spec["adapters"]["kind"] == "packnet"
+    batch = WindowDataset([ds[1]], lang[1:2], 3, list(SHAPES)).batch(np.arange(8))
+    with torch.no_grad():
+        for j in range(2):
+            want = pn.policy_for_task(j).eval().distribution(batch["obs"], batch["lang"])
+            got = select_task(policy, j).eval().distribution(batch["obs"], batch["lang"])
+            for x, y in zip(want, got):
+                assert torch.equal(x, y)
+        a = select_task(policy, 0).distribution(batch["obs"], batch["lang"])[0]
+        assert not torch.equal(a, select_task(policy, 1).distribution(batch["obs"], batch["lang"])[0])
+
+
 def test_l2m_selects_its_key_from_the_instruction_alone():
     import io
 

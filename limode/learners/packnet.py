@@ -11,6 +11,7 @@ norms; the embeddings are fixed here too, so that old tasks' outputs stay bit fo
 from __future__ import annotations
 
 import copy
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,7 @@ import torch.nn as nn
 
 from limode.learners import register
 from limode.learners.base import Learner
+from limode.moe import STRUCTURES
 from limode.typed import _at_least, _Typed
 
 
@@ -48,6 +50,60 @@ def _masked_layers(policy: nn.Module) -> dict[str, nn.Module]:
             if isinstance(m, (nn.Linear, nn.Conv2d)) and m.weight.requires_grad}
 
 
+_VIEWS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # policy -> {task: its masked copy}
+
+
+class TaskMasks(nn.Module):
+    """Which task owns each packed weight (0 = free, k + 1 = task k), as int16 buffers inside the
+    policy, so a checkpoint carries them and `limode eval` / `limode serve` run task j with the
+    weights of tasks 0..j (`select_task`)."""
+
+    needs_task_id = True
+
+    def __init__(self, layers: dict[str, nn.Module]):
+        super().__init__()
+        self.names = list(layers)
+        for n, m in layers.items():
+            self.register_buffer(self._key(n), torch.zeros_like(m.weight, dtype=torch.int16))
+
+    @staticmethod
+    def _key(name: str) -> str:
+        return "owner__" + name.replace(".", "__")
+
+    def owner(self, name: str) -> torch.Tensor:
+        return self.get_buffer(self._key(name))
+
+    def task_view(self, policy: nn.Module, j: int) -> nn.Module:
+        """The network as task j saw it: the weights of tasks 0..j, the others zeroed (a copy,
+        made once per task and policy)."""
+        views = _VIEWS.setdefault(policy, {})
+        if j not in views:
+            views[j] = masked_copy(policy, {n: self.owner(n) for n in self.names}, j)
+        return views[j]
+
+
+def masked_copy(policy: nn.Module, owner: dict[str, torch.Tensor], j: int) -> nn.Module:
+    pol = copy.deepcopy(policy)
+    modules = dict(pol.named_modules())
+    with torch.no_grad():
+        for n, o in owner.items():
+            modules[n].weight[(o == 0) | (o > j + 1)] = 0.0
+    return pol
+
+
+def _rebuild(policy: nn.Module, spec: dict) -> list:
+    """A PackNet checkpoint: the task masks over the layers it names (weights and masks load next)."""
+    modules = dict(policy.named_modules())
+    missing = [n for n in spec.get("layers", []) if n not in modules]
+    if missing or "layers" not in spec:
+        raise ValueError(f"packnet: the checkpoint's masked layers {missing or '(none listed)'} are not in this policy")
+    policy.add_module("packnet_masks", TaskMasks({n: modules[n] for n in spec["layers"]}))
+    return []
+
+
+STRUCTURES["packnet"] = _rebuild
+
+
 @register("packnet")
 class PackNet(Learner):
     name = "packnet"
@@ -60,7 +116,8 @@ class PackNet(Learner):
             p.requires_grad_(False)
         for m in self.layers.values():
             m.weight.requires_grad_(True)
-        self.owner = {n: torch.zeros_like(m.weight, dtype=torch.int16) for n, m in self.layers.items()}
+        policy.add_module("packnet_masks", TaskMasks(self.layers))  # saved with the weights
+        self.owner = {n: policy.packnet_masks.owner(n) for n in self.layers}  # views of those buffers
         self._hooks: list = []
         self._fixed: dict[str, torch.Tensor] = {}
 
@@ -117,19 +174,11 @@ class PackNet(Learner):
 
     def policy_for_task(self, j: int):
         """The network as task j saw it: the weights of tasks 0..j, the others zeroed."""
-        pol = copy.deepcopy(self.policy)
-        layers = _masked_layers(pol)
-        with torch.no_grad():
-            for n, m in layers.items():
-                o = self.owner[n]
-                m.weight[(o == 0) | (o > j + 1)] = 0.0
-        return pol
+        return masked_copy(self.policy, self.owner, j)
 
     def trainable_params(self):
         """The Linear / Conv2d weights (each owned by one task in the end)."""
         return sum(m.weight.numel() for m in self.layers.values())
 
     def adapter_spec(self):
-        return {"kind": "packnet", "note": "PackNet's per-task masks are not saved: this checkpoint holds every "
-                "task's weights at once, which no task was evaluated with (its success per task is in the "
-                "run's results.json)"}
+        return {"kind": "packnet", "layers": list(self.layers), "n_experts": self.task + 1}

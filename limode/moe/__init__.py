@@ -16,7 +16,8 @@ from limode.moe.dymoes import FFN, DyMoES, DyMoESConfig, lowrank_mix
 from limode.moe.limoeam import ExpertBank, LiMoEAM, TaskLoRA
 
 __all__ = ["DyMoES", "DyMoESConfig", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "attach_scoped",
-           "ADAPTERS", "SCOPES", "TARGETS", "check_placement", "attach_adapters", "adapter_spec", "rebuild_adapters", "needs_task_id", "select_task", "banks"]
+           "ADAPTERS", "SCOPES", "TARGETS", "check_placement", "attach_adapters", "adapter_spec", "rebuild_adapters", "needs_task_id", "select_task", "banks",
+           "STRUCTURES"]
 
 
 def attach(root: nn.Module, factory, targets=("qkv", "proj", "fc1", "fc2"), skip=()) -> list[ExpertBank]:
@@ -95,6 +96,8 @@ def rebuild_adapters(policy: nn.Module, spec: dict) -> list[ExpertBank]:
     Options a spec lacks (older checkpoints) take the layer's defaults."""
     import inspect
 
+    if spec.get("kind") in STRUCTURES:
+        return STRUCTURES[spec["kind"]](policy, spec)
     if spec.get("kind") not in ADAPTERS:
         raise ValueError(f"adapters of kind {spec.get('kind')!r} cannot be rebuilt (known: {', '.join(ADAPTERS)})"
                          + (f": {spec['note']}" if "note" in spec else ""))
@@ -112,16 +115,26 @@ def rebuild_adapters(policy: nn.Module, spec: dict) -> list[ExpertBank]:
 
 
 def needs_task_id(policy: nn.Module) -> bool:
-    """Whether the policy's adapters pick a task's weights by its id (TAIL's task LoRA)."""
-    return any(getattr(b, "needs_task_id", False) for b in banks(policy))
+    """Whether the policy picks a task's weights by its id (TAIL's task LoRA, PackNet's masks)."""
+    return any(getattr(m, "needs_task_id", False) for m in policy.modules())
 
 
 def select_task(policy: nn.Module, j: int) -> nn.Module:
-    """Point the adapters that need a task id at task j's weights; returns the policy."""
+    """The policy as task j runs it: adapters that need a task id pointed at task j's weights (in
+    place), or a module with `task_view(policy, j)` (PackNet's masks) giving that view; use the
+    returned module."""
     for b in banks(policy):
         if getattr(b, "needs_task_id", False):
             b.active = j
+    for m in policy.modules():
+        if hasattr(m, "task_view"):
+            return m.task_view(policy, j)
     return policy
+
+
+# checkpoint structures that are not expert banks (e.g. PackNet's task masks): kind -> fn(policy,
+# spec) that re-attaches them before the weights load; learners register theirs in their own file
+STRUCTURES: dict = {}
 
 
 def banks(root: nn.Module, kind=ExpertBank) -> list:
