@@ -330,8 +330,9 @@ def cmd_serve(args) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = ServeConfig(host=args.host, port=args.port, task=args.task, api_key=api_key_from_env(args.api_key),
                       max_batch=args.max_batch, batch_window_ms=args.batch_window_ms, max_queue=args.max_queue,
-                      max_message_bytes=args.max_message_bytes, threads=args.threads)
-    for name in ("max_batch", "max_queue", "max_message_bytes", "threads"):
+                      max_message_bytes=args.max_message_bytes, max_connections=args.max_connections,
+                      threads=args.threads)
+    for name in ("max_batch", "max_queue", "max_message_bytes", "max_connections", "threads"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
     server = PolicyServer(args.checkpoint, cfg)
@@ -510,6 +511,7 @@ def main(argv=None) -> int:
     p.add_argument("--max-queue", type=int, default=256, help="pending observations before clients wait (default 256)")
     p.add_argument("--max-message-bytes", type=int, default=4 << 20,
                    help="larger frames close their connection (default 4 MiB)")
+    p.add_argument("--max-connections", type=int, default=256, help="more are refused with 503 (default 256)")
     p.add_argument("--threads", type=int, default=1, help="torch threads of the inference thread (default 1)")
     p.set_defaults(fn=cmd_serve)
 
@@ -580,6 +582,12 @@ def main(argv=None) -> int:
 
     args = ap.parse_args(argv)
     args.defaults = {a.dest: a.default for a in sub.choices[args.cmd]._actions}
+    from limode import distributed
+
+    if distributed.launched() and args.cmd != "pretrain":
+        print(f"limode {args.cmd}: error: only `limode pretrain` runs data-parallel under torchrun; run "
+              f"`limode {args.cmd}` as one process", file=sys.stderr)
+        return 2
     try:
         from limode.utils import route_mujoco_log
 

@@ -1,7 +1,7 @@
 """Data-parallel pre-training under torchrun (PyTorch DDP: gloo on CPU, NCCL on GPU).
 
 `torchrun --nproc-per-node N -m limode pretrain ...` starts N processes with RANK / WORLD_SIZE set;
-`limode pretrain` then joins the process group, and `pretrain` wraps the policy in
+`limode pretrain` then joins the process group (gloo for CPU tensors, NCCL for CUDA ones), and `pretrain` wraps the policy in
 DistributedDataParallel. Every rank draws the same global batch (same seed, same permutation) and
 trains on its share of the rows; the loss is normalised by the global number of valid timesteps,
 so the averaged gradient is the single-process gradient of that global batch, and the loss curve
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from contextlib import contextmanager
+from datetime import timedelta
 
 import torch
 import torch.distributed as dist
@@ -38,10 +39,12 @@ def init() -> None:
     """Join the process group torchrun set up (NCCL when this rank has a GPU, else gloo)."""
     if not launched() or dist.is_initialized():
         return
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    if backend == "nccl":
+    backend = "gloo"  # CPU tensors (limode's pre-training runs on the CPU)
+    if torch.cuda.is_available():  # CUDA tensors through NCCL, should a caller put the model on a GPU
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-    dist.init_process_group(backend)
+        backend = "cpu:gloo,cuda:nccl"
+    # rank 0 may record demos for a long while before the others' first collective
+    dist.init_process_group(backend, timeout=timedelta(hours=3))
 
 
 def shutdown() -> None:

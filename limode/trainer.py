@@ -72,7 +72,7 @@ def _lerobot_demos(cfg: RunConfig, bench, tasks, strict: bool) -> dict:
     from limode.data.lerobot import read_lerobot
 
     root = cfg.data.data_dir
-    have = read_lerobot(root, bench, cfg.policy.obs_mode, cfg.policy.image_size)
+    have = read_lerobot(root, bench, cfg.policy.obs_mode, cfg.policy.image_size, tasks, cfg.data.demos_per_task)
     missing = [t for t in tasks if t not in have]
     if missing and strict:
         raise ValueError(f"{root}: the LeRobot dataset has no episodes of {missing} (it has {sorted(have)})")
@@ -127,6 +127,9 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
                 total = dist.all_sum(batch["valid"].sum().float()).clamp(min=1.0)  # valid steps of the global batch
                 nll, info = model(batch, valid_total=total / dist.world())
                 info["nll"] = float(dist.all_sum(nll.detach())) / dist.world()  # the global batch's NLL
+                if not np.isfinite(info["nll"]):  # every rank sees the global value: all stop together
+                    raise NonFiniteLoss(f"pretrain {backbone} seed {seed}, step {steps + 1} (epoch {epoch + 1}): "
+                                        f"loss is {info['nll']} on the global batch; no checkpoint written")
             else:
                 nll, info = model(batch)
             loss = nll + rdr_w * policy.rdr_loss() if rdr_w else nll

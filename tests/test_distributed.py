@@ -41,3 +41,11 @@ def test_torchrun_two_ranks_match_one_process(tmp_path):
             # normalisation turns either noise into lr-sized steps: compare the query and value biases
             a, b = torch.cat([a[:C], a[2 * C:]]), torch.cat([b[:C], b[2 * C:]])
         torch.testing.assert_close(b, a, rtol=1e-3, atol=1e-4, msg=k)
+
+
+def test_other_commands_refuse_to_run_under_torchrun(monkeypatch, capsys):
+    from limode.cli import main
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    assert main(["run", "--preset", "smoke", "--out", "/nonexistent/never"]) == 2
+    assert "only `limode pretrain` runs data-parallel" in capsys.readouterr().err

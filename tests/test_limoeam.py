@@ -268,3 +268,27 @@ def test_top_any_routing_activates_experts_above_the_dynamics_threshold():
         torch.testing.assert_close(top1.reshape(-1, 6), base(x.reshape(-1, 8)) + dE1, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="dyn_dim"):
         LiMoEAM(torch.nn.Linear(8, 6), routing="top_any")
+
+
+def test_top_any_gates_a_single_expert_as_its_replay_memory_records_it():
+    """With one expert (the first task), top-any still gates it by the threshold, and `remember`
+    stores the coefficients the layer actually used."""
+    from limode.moe.limoeam import dynamics_context
+
+    torch.manual_seed(0)
+    layer = LiMoEAM(torch.nn.Linear(8, 6), rank=2, routing="top_any", dyn_dim=4)
+    layer.add_expert()
+    with torch.no_grad():
+        layer.B_new.normal_()
+        layer.threshold.weight.copy_(torch.tensor([[2.0, 0.0, 0.0, 0.0]]))
+    x = torch.randn(1, 40, 8)
+    dyn = torch.zeros(1, 40, 4)
+    dyn[..., 0] = torch.linspace(-3, 3, 40)
+    with dynamics_context(dyn), torch.no_grad():
+        y = layer(x)
+    C = layer.coefficients(x[0], dyn[0])  # (40, 1)
+    assert 0 < C.sum() < 40  # some tokens gated off
+    A, B = layer.expert(0)
+    torch.testing.assert_close(y[0], layer.base(x[0]) + C * (x[0] @ A @ B), rtol=1e-5, atol=1e-6)
+    layer.remember(x[0], dyn[0])
+    torch.testing.assert_close(layer.memory[0][2].float(), C, atol=1e-3, rtol=0)

@@ -41,7 +41,8 @@ def test_last_block_computes_only_the_outputs_the_head_reads():
     lang = torch.randn(B, 6)
     batch = {"obs": obs, "lang": lang, "actions": torch.rand(B, T, 4) * 1.8 - 0.9,
              "valid": torch.rand(B, T) > 0.2}
-    for moe, adapt in ((None, False), (DyMoESConfig(), False), (DyMoESConfig(), True)):
+    for moe, adapt in ((None, False), (DyMoESConfig(), False), (DyMoESConfig(), True),
+                       (DyMoESConfig(token_wise=False), False)):  # the sequence-level router too
         pol = Policy(PolicyConfig(embed_dim=32, n_layers=3, n_heads=2, history=T, moe=moe, language="onehot", dropout=0.0),
                      shapes, 4, 6)
         if adapt:

@@ -89,6 +89,9 @@ def test_served_actions_equal_the_in_process_policy(server, checkpoint):
             np.testing.assert_allclose(reply["actions"], w, rtol=1e-5, atol=1e-6)
         c.reset()  # a new episode: the window starts again from its first frame
         np.testing.assert_allclose(c.act(obs[0]), want[0], rtol=1e-5, atol=1e-6)
+        # plain lists instead of arrays (a client without numpy)
+        c.reset()
+        np.testing.assert_allclose(c.act({k: v.tolist() for k, v in obs[0].items()}), want[0], rtol=1e-5, atol=1e-6)
         # openpi's flat layout and the instruction as the prompt
         c.reset()
         flat = {**obs[0], "prompt": BENCH.instruction("hammer-v3")}
@@ -145,6 +148,8 @@ def test_malformed_messages_get_structured_errors_and_the_server_keeps_answering
         (packb({"obs": good, "task": 7}), "bad_task"),
         (packb({"obs": good}), "missing_task"),
         (packb({"obs": "not a map", "task": "hammer-v3"}), "bad_observation"),
+        (packb({"reset": [1, 2]}), "bad_message"),
+        (packb({"obs": {**good, "object": [[1.0, 2.0]] * 35}, "task": "hammer-v3"}), "bad_shape"),
         ("a text frame", "bad_message"),
     ]
     with connect(server.url) as ws:
@@ -168,6 +173,27 @@ def test_malformed_messages_get_structured_errors_and_the_server_keeps_answering
         np.testing.assert_allclose(c.act(good, task="hammer-v3"), want, rtol=1e-5, atol=1e-6)
     with urllib.request.urlopen(server.url.replace("ws://", "http://") + "/healthz", timeout=10) as r:
         assert r.status == 200
+
+
+def test_connections_beyond_the_limit_are_refused(checkpoint):
+    s = PolicyServer(checkpoint, ServeConfig(port=0, max_connections=2)).start()
+    try:
+        with Client(s.url), Client(s.url):
+            with pytest.raises(ServerError, match="503"):
+                Client(s.url)
+        import time
+
+        for _ in range(50):  # room again once the server has seen them leave
+            try:
+                with Client(s.url) as c:
+                    assert c.metadata["tasks"] == TASKS
+                break
+            except ServerError:
+                time.sleep(0.1)
+        else:
+            raise AssertionError("no room after the first clients left")
+    finally:
+        s.stop()
 
 
 def test_api_key_is_checked_on_connect(checkpoint):

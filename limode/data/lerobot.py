@@ -86,10 +86,15 @@ def _decode_video(path: Path, start: float | None = None, end: float | None = No
     frames = []
     with av.open(str(path)) as c:
         stream = c.streams.video[0]
+        if start:  # a v3.0 file holds many episodes: jump to the keyframe before this one's start
+            c.seek(int(start / stream.time_base), stream=stream, backward=True, any_frame=False)
         for f in c.decode(stream):
             t = float(f.pts * stream.time_base) if f.pts is not None else None
-            if start is not None and t is not None and (t < start - 1e-4 or t >= end - 1e-4):
-                continue
+            if start is not None and t is not None:
+                if t < start - 1e-4:
+                    continue
+                if t >= end - 1e-4:
+                    break
             frames.append(f.to_ndarray(format="rgb24"))
     return np.stack(frames) if frames else np.zeros((0, 0, 0, 3), np.uint8)
 
@@ -107,8 +112,11 @@ def _column(table, name: str, root: Path, where: str) -> np.ndarray:
     return np.asarray(col)
 
 
-def read_lerobot(root, bench, obs_mode: str, image_size: int) -> dict[str, Demos]:
-    """Every episode of the dataset at `root`, grouped by benchmark task, in the policy's layout."""
+def read_lerobot(root, bench, obs_mode: str, image_size: int, tasks=None, per_task: int | None = None
+                 ) -> dict[str, Demos]:
+    """The dataset's episodes at `root`, grouped by benchmark task, in the policy's layout: of
+    `tasks` only (None: all) and the first `per_task` of each (None: all); the others are not
+    decoded."""
     import pyarrow.parquet as pq
 
     root = Path(root)
@@ -134,49 +142,76 @@ def read_lerobot(root, bench, obs_mode: str, image_size: int) -> dict[str, Demos
         return t
 
     episodes: list[tuple[str, Episode]] = []
+    counts: dict[str, int] = {}
+
+    def wanted_episode(text: str) -> str | None:
+        """The episode's task if it is to be read (counted), else None."""
+        t = task_of(text)
+        if (tasks is not None and t not in tasks) or (per_task is not None and counts.get(t, 0) >= per_task):
+            return None
+        counts[t] = counts.get(t, 0) + 1
+        return t
+
     if version.startswith("v2"):
-        tasks = {int(r["task_index"]): r["task"] for r in _read_jsonl(root / "meta" / "tasks.jsonl")}
+        task_names = {int(r["task_index"]): r["task"] for r in _read_jsonl(root / "meta" / "tasks.jsonl")}
         chunk = int(info.get("chunks_size", 1000))
         for ep in _read_jsonl(root / "meta" / "episodes.jsonl"):
             i = int(ep["episode_index"])
             path = root / info["data_path"].format(episode_chunk=i // chunk, episode_index=i)
-            table = pq.read_table(path)
+            table = None
+            if ep.get("tasks"):
+                text = ep["tasks"][0]
+            else:
+                table = pq.read_table(path)
+                text = task_names[int(_column(table, "task_index", root, str(path))[0])]
+            task = wanted_episode(text)
+            if task is None:
+                continue
+            table = table if table is not None else pq.read_table(path)
             obs = {k: _column(table, src[k], root, str(path)) for k in wanted if k not in videos}
             for k, f in videos.items():
                 obs[k] = _decode_video(root / info["video_path"].format(episode_chunk=i // chunk, video_key=f,
                                                                         episode_index=i))
-            text = ep["tasks"][0] if ep.get("tasks") else tasks[int(_column(table, "task_index", root, str(path))[0])]
-            episodes.append((task_of(text), _episode(root, f"episode {i}", obs, _column(table, src["action"], root,
-                                                                                         str(path)), wanted)))
+            episodes.append((task, _episode(root, f"episode {i}", obs, _column(table, src["action"], root, str(path)),
+                                            wanted)))
     else:
         # tasks.parquet is a pandas frame: the task strings are its index, stored as a column
         tasks_table = pq.read_table(root / "meta" / "tasks.parquet")
         text_cols = [c for c in tasks_table.column_names if c != "task_index"]
         if "task_index" not in tasks_table.column_names or not text_cols:
             raise ValueError(f"{root / 'meta' / 'tasks.parquet'}: expected a task_index column and the task strings")
-        tasks = dict(zip(tasks_table.column("task_index").to_pylist(), tasks_table.column(text_cols[0]).to_pylist()))
+        task_names = dict(zip(tasks_table.column("task_index").to_pylist(),
+                              tasks_table.column(text_cols[0]).to_pylist()))
         ep_files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not ep_files:
             raise ValueError(f"{root}: no meta/episodes/chunk-*/file-*.parquet (a v3.0 dataset's episode table)")
-        data_cache: dict[Path, object] = {}
+        data_cache: dict[Path, tuple] = {}  # data file -> (table, {episode: (first row, rows)})
         for ef in ep_files:
             rows = pq.read_table(ef).to_pylist()
             for ep in rows:
                 i = int(ep["episode_index"])
                 path = root / info["data_path"].format(chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
                 if path not in data_cache:
-                    data_cache[path] = pq.read_table(path)
-                table = data_cache[path]
-                epi = table.column("episode_index").to_numpy()
-                table = table.filter(epi == i)
+                    full = pq.read_table(path)
+                    ids, first, n = np.unique(full.column("episode_index").to_numpy(), return_index=True,
+                                              return_counts=True)  # episodes are contiguous rows
+                    data_cache[path] = (full, {int(e): (int(a), int(b)) for e, a, b in zip(ids, first, n)})
+                full, spans = data_cache[path]
+                if i not in spans:
+                    raise ValueError(f"{root}: episode {i} has no rows in {path}")
+                table = full.slice(*spans[i])
+                text = ep["tasks"][0] if ep.get("tasks") else task_names[int(_column(table, "task_index", root,
+                                                                                     str(path))[0])]
+                task = wanted_episode(text)
+                if task is None:
+                    continue
                 obs = {k: _column(table, src[k], root, str(path)) for k in wanted if k not in videos}
                 for k, f in videos.items():
                     vp = root / info["video_path"].format(video_key=f, chunk_index=ep[f"videos/{f}/chunk_index"],
                                                           file_index=ep[f"videos/{f}/file_index"])
                     obs[k] = _decode_video(vp, ep[f"videos/{f}/from_timestamp"], ep[f"videos/{f}/to_timestamp"])
-                text = ep["tasks"][0] if ep.get("tasks") else tasks[int(_column(table, "task_index", root, str(path))[0])]
-                episodes.append((task_of(text), _episode(root, f"episode {i}", obs,
-                                                         _column(table, src["action"], root, str(path)), wanted)))
+                episodes.append((task, _episode(root, f"episode {i}", obs,
+                                                _column(table, src["action"], root, str(path)), wanted)))
     out: dict[str, Demos] = {}
     for task, ep in episodes:
         out.setdefault(task, Demos(task, bench.instruction(task), [])).episodes.append(ep)

@@ -234,8 +234,8 @@ class LiMoEAM(ExpertBank):
         """Softmax over the experts with sigma(logit) > 1 - sigma(M(dyn)); logits (N, n), dyn (N, C)."""
         M = self.threshold(dyn)  # (N, 1)
         h = torch.sigmoid(logits) - (1.0 - torch.sigmoid(M))  # (N, n) pre-sign score
-        m = (1.0 + h + (torch.sign(h) - h).detach()) / 2.0  # 0/1 forward, straight-through backward
         a = (h > 0).to(logits.dtype).detach()  # (N, n) the active set
+        m = a + (h - h.detach()) / 2.0  # 0/1 forward, straight-through backward (as DyMoES's (1 + g) / 2)
         self.last_K = a.sum(-1)  # (N,) active experts per token
         e = torch.exp(logits - logits.max(-1, keepdim=True).values.detach())  # (N, n), the largest is 1
         # q_j: softmax weight of j over the active set, or, for an inactive j, the weight it would
@@ -257,7 +257,8 @@ class LiMoEAM(ExpertBank):
         return self._coefs(self.router_logits(x), dyn)
 
     def mix(self, xf: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        if self.routing == "top_any" and self.n_experts > 1 and not self.shared_expert:
+        # top-any gates even a single expert (what `remember` stores for the first task is gated too)
+        if self.routing == "top_any" and not self.shared_expert:
             C = self.coefficients(xf, dynamics_rows(xf.shape[0]))
             A, B, idx = self._stacked()
             return lowrank_mix(xf, A, B, C, idx, add=y)

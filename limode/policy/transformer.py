@@ -87,9 +87,14 @@ class TemporalTransformer(nn.Module):
         else:
             raise ValueError(f"outputs must be 'all', 'actions' or 'last', got {outputs!r}")
         last = len(self.blocks) - 1
+        ffn = self.blocks[last].ffn
+        # a sequence-level router ("Shared MoE" ablation) averages every token: no subset there
+        subset = keep if not (isinstance(ffn, DyMoES) and not ffn.cfg.token_wise) else None
         for i, blk in enumerate(self.blocks):
-            with dynamics_context(d, keep if i == last else None):  # for top-any LiMoEAM layers
-                x = blk(x, mask, d, keep if i == last else None)
+            with dynamics_context(d, subset if i == last else None):  # for top-any LiMoEAM layers
+                x = blk(x, mask, d, subset if i == last else None)
+        if keep is not None and subset is None:
+            x = x[:, keep]
         return self.ln(x).reshape(B, T, n, C) if keep is None else self.ln(x)
 
     def moe_layers(self) -> list[DyMoES]:

@@ -36,7 +36,11 @@ class Client:
             body = e.response.body.decode(errors="replace").strip() if e.response.body else ""
             raise ServerError({"code": "refused", "message": f"{url}: HTTP {e.response.status_code} {body}".strip(),
                                "status": e.response.status_code}) from None
-        self.metadata: dict = unpackb(self._ws.recv())
+        try:
+            self.metadata: dict = unpackb(self._ws.recv(timeout=open_timeout))
+        except BaseException:
+            self._stack.close()
+            raise
 
     def request(self, msg: dict) -> dict:
         """Send one message, return the reply map (raises ServerError on an error reply)."""

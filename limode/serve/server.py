@@ -14,7 +14,8 @@ Each connection has its own history window of cached frame tokens (the policy's 
 episode start repeats the first frame, as in training and in `limode eval`). Observations that
 arrive within `batch_window_ms` of each other (up to `max_batch`) run as one batched forward on a
 single inference thread; the request queue is bounded (`max_queue`), so a flood of clients waits
-for room instead of growing memory. A bad message gets a structured error on its connection,
+for room instead of growing memory, each connection buffers at most 4 unread frames, and
+connections beyond `max_connections` are refused (503). A bad message gets a structured error on its connection,
 which stays open; an oversized frame (> `max_message_bytes`) closes that connection (code 1009).
 Tracebacks go to the server's log, never to a client.
 """
@@ -27,6 +28,7 @@ import os
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from http import HTTPStatus
 from pathlib import Path
@@ -34,10 +36,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from websockets.exceptions import ConnectionClosed
+
 from limode.serve.wire import WireError, packb, unpackb
 
 log = logging.getLogger("limode.serve")
 API_KEY_ENV = "LIMODE_API_KEY"
+LANG_CACHE = 1024  # instruction embeddings kept (task names and free-text prompts)
 
 
 class RequestError(ValueError):
@@ -58,6 +63,7 @@ class ServeConfig:
     batch_window_ms: float = 2.0
     max_queue: int = 256
     max_message_bytes: int = 4 << 20
+    max_connections: int = 256
     threads: int = 1
 
 
@@ -65,6 +71,7 @@ class ServeConfig:
 class _Conn:
     window: torch.Tensor | None = None  # (T, n_tok, C) cached frame tokens of this episode
     task: str | None = None
+    prompt: str | None = None
     lang: torch.Tensor | None = None  # (D,)
     task_id: int | None = None
     step: int = 0
@@ -96,7 +103,7 @@ class PolicyServer:
         self.tasks = list(self.spec.get("tasks", ()))
         self.by_id = needs_task_id(self.policy)
         self.T = self.policy.cfg.history
-        self._lang_cache: dict[str, torch.Tensor] = {}
+        self._lang_cache: OrderedDict[str, torch.Tensor] = OrderedDict()  # bounded: clients choose prompts
         if self.cfg.task is not None:
             self._resolve_task(self.cfg.task, None)  # a bad --task fails at start, not per client
         self.stats = {"batches": 0, "requests": 0, "max_batch_seen": 0}
@@ -133,9 +140,7 @@ class PolicyServer:
                 if self.policy.cfg.language != "minilm":
                     raise RequestError("unknown_task", f"a {self.policy.cfg.language} language policy knows only "
                                        f"its benchmark's instructions; {prompt!r} is none of them")
-                if prompt not in self._lang_cache:
-                    self._lang_cache[prompt] = torch.from_numpy(embed_minilm([prompt])[0])
-                return prompt, self._lang_cache[prompt], None
+                return prompt, self._embedding(prompt, lambda: embed_minilm([prompt])[0]), None
         if task is None:
             raise RequestError("missing_task", "no task: send \"task\" (a task name) or \"prompt\" (its instruction) "
                                "with the first observation, or start the server with --task")
@@ -151,9 +156,17 @@ class PolicyServer:
                 raise RequestError("unknown_task", f"this policy picks its adapters by task id (TAIL-style) and has "
                                    f"none for {task!r}; it learned {self.tasks}")
             task_id = self.tasks.index(task)
-        if task not in self._lang_cache:
-            self._lang_cache[task] = torch.from_numpy(task_embeddings(self.bench, [task], self.policy.cfg.language)[0])
-        return task, self._lang_cache[task], task_id
+        return task, self._embedding(task, lambda: task_embeddings(self.bench, [task], self.policy.cfg.language)[0]), \
+            task_id
+
+    def _embedding(self, key: str, make) -> torch.Tensor:
+        if key in self._lang_cache:
+            self._lang_cache.move_to_end(key)
+            return self._lang_cache[key]
+        emb = self._lang_cache[key] = torch.from_numpy(np.asarray(make(), dtype=np.float32))
+        while len(self._lang_cache) > LANG_CACHE:
+            self._lang_cache.popitem(last=False)
+        return emb
 
     # ------------------------------------------------------------------ request checks
     def _parse_obs(self, msg: dict) -> dict:
@@ -170,11 +183,15 @@ class PolicyServer:
             v = raw[key]
             image = len(shape) == 3
             want = {"shape": list(shape), "dtype": "uint8" if image else "float32"}
-            if isinstance(v, list):
+            if isinstance(v, list):  # plain lists (clients without numpy): the same checks as arrays
                 try:
-                    v = np.asarray(v, dtype=np.uint8 if image else np.float32)
-                except (TypeError, ValueError):
+                    v = np.asarray(v)
+                except (TypeError, ValueError, OverflowError):
                     raise RequestError("bad_observation", f"{key!r}: not a numeric array", key=key, expected=want) from None
+                if image and v.dtype.kind in "iu" and v.size and (v.min() < 0 or v.max() > 255):
+                    raise RequestError("bad_dtype", f"{key!r}: image values outside 0-255", key=key, expected=want)
+                if image and v.dtype.kind in "iu":
+                    v = v.astype(np.uint8)
             if not isinstance(v, np.ndarray):
                 raise RequestError("bad_observation", f"{key!r}: expected an array, got {type(v).__name__}", key=key,
                                    expected=want)
@@ -212,12 +229,12 @@ class PolicyServer:
             tok = policy.encode_frames(obs, lang)  # (n, n_tok, C)
             windows = []
             for j, i in enumerate(idx):
-                c = batch[i].conn
-                c.window = (tok[j].unsqueeze(0).repeat(self.T, 1, 1) if c.window is None
-                            else torch.cat([c.window[1:], tok[j:j + 1]]))  # slide by one frame
-                windows.append(c.window)
+                w = batch[i].conn.window
+                windows.append(tok[j].unsqueeze(0).repeat(self.T, 1, 1) if w is None
+                               else torch.cat([w[1:], tok[j:j + 1]]))  # slide by one frame
             actions = policy.act_from_tokens(torch.stack(windows)).numpy()  # (n, A)
-            for j, i in enumerate(idx):
+            for j, i in enumerate(idx):  # histories advance only once their actions exist
+                batch[i].conn.window = windows[j]
                 results[i] = actions[j].astype(np.float32)
         return results
 
@@ -283,26 +300,35 @@ class PolicyServer:
             except Exception:
                 log.exception("request failed")
                 reply = {"error": {"code": "internal", "message": "internal error; see the server log"}}
-            await ws.send(packb(reply))
+            try:
+                await ws.send(packb(reply))
+            except ConnectionClosed:  # the client left while its request ran
+                return
 
     async def _answer(self, conn: _Conn, msg: dict, queue: asyncio.Queue) -> dict:
         task, prompt = msg.get("task"), msg.get("prompt", msg.get("instruction"))
         if prompt is not None and not isinstance(prompt, str):
             raise RequestError("bad_task", f"\"prompt\" must be a string, got {type(prompt).__name__}")
-        if msg.get("reset"):
+        reset = msg.get("reset", False)
+        if not isinstance(reset, bool):
+            raise RequestError("bad_message", f"\"reset\" must be true or false, got {type(reset).__name__}")
+        loop = asyncio.get_running_loop()
+        if reset:
             conn.window, conn.step = None, 0
             if task is not None or prompt is not None:
-                conn.task, conn.lang, conn.task_id = self._resolve_task(task, prompt)
+                conn.task, conn.lang, conn.task_id = await loop.run_in_executor(None, self._resolve_task, task, prompt)
             return {"reset": True, "task": conn.task}
         obs = self._parse_obs(msg)
-        if task is not None or prompt is not None:
-            name, lang, task_id = self._resolve_task(task, prompt)
+        if (task is not None and task != conn.task) or (prompt is not None and prompt != conn.prompt):
+            # off the event loop: a first prompt computes its embedding (and may load the encoder)
+            name, lang, task_id = await loop.run_in_executor(None, self._resolve_task, task, prompt)
+            conn.prompt = prompt
             if conn.task is not None and name != conn.task and conn.window is not None:
                 conn.window, conn.step = None, 0  # a new task starts a new episode
             conn.task, conn.lang, conn.task_id = name, lang, task_id
         elif conn.task is None:
             conn.task, conn.lang, conn.task_id = self._resolve_task(self.cfg.task, None)
-        future = asyncio.get_running_loop().create_future()
+        future = loop.create_future()
         await queue.put(_Request(conn, obs, future))  # waits while the queue is full: backpressure
         action, infer_ms, batch, queue_ms = await future
         conn.step += 1
@@ -312,6 +338,9 @@ class PolicyServer:
     def _process_request(self, connection, request):
         if request.path == "/healthz":
             return connection.respond(HTTPStatus.OK, "OK\n")
+        if self._connections >= self.cfg.max_connections:
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"server full ({self.cfg.max_connections} connections); retry later\n")
         key = self.cfg.api_key
         if key:
             header = request.headers.get("Authorization", "")
@@ -332,7 +361,7 @@ class PolicyServer:
             try:
                 async with serve(lambda ws: self._handle(ws, queue), self.cfg.host, self.cfg.port,
                                  process_request=self._process_request, max_size=self.cfg.max_message_bytes,
-                                 compression=None) as server:
+                                 max_queue=4, compression=None) as server:  # at most 4 unread frames each
                     self.port = server.sockets[0].getsockname()[1]
                     if on_ready:
                         on_ready(self)
