@@ -197,6 +197,32 @@ def test_l2m_selects_its_key_from_the_instruction_alone():
         torch.testing.assert_close(other.distribution(batch["obs"], batch["lang"])[0], got[0], rtol=0, atol=0)
 
 
+def test_l2m_checkpoint_rebuilds_with_its_keys(tmp_path):
+    """The keys travel in the checkpoint: the loaded policy picks each task's modulator from the
+    instruction alone, as the learner does (no task id: `limode eval` / `limode serve` need none)."""
+    from limode.checkpoint import load_checkpoint, save_checkpoint
+    from limode.moe import needs_task_id
+
+    ds = [demos(i) for i in range(2)]
+    lang = np.eye(3, dtype=np.float32)
+    l2m, c = make("l2m")
+    for k in range(2):
+        _train(l2m, l2m.training_data(k, ds, lang, 3, list(SHAPES)), k, epochs=1, seed=k)
+    save_checkpoint(l2m.policy, tmp_path, l2m.adapter_spec(), tasks=["a", "b"])
+    policy, spec = load_checkpoint(tmp_path)
+    assert not needs_task_id(policy) and spec["adapters"]["kind"] == "l2m"
+    torch.testing.assert_close(policy.l2m_keys.keys, l2m.keys().detach())
+    pol = l2m.policy_for_task(0).eval()
+    policy.eval()
+    with torch.no_grad():
+        for j in range(2):
+            batch = WindowDataset([ds[j]], lang[j:j + 1], 3, list(SHAPES)).batch(np.arange(6))
+            want = pol.distribution(batch["obs"], batch["lang"])
+            got = policy.distribution(batch["obs"], batch["lang"])
+            for x, y in zip(want, got):
+                assert torch.equal(x, y)
+
+
 def test_multitask_trains_on_the_union():
     learner, c = make("multitask")
     ds = [demos(i) for i in range(3)]

@@ -13,18 +13,20 @@ What this amounts to here: the query is the instruction embedding, one per task,
 starts at it, so the key loss is ~0 and selection is an exact lookup of the instruction: L2M then
 behaves as TAIL with the instruction in place of the task id (it differs where instructions are
 close or a task is evaluated with another instruction). The paper's L2M pools the frozen model's
-state embeddings into the query; that variant is not built.
+state embeddings into the query; that variant is not built. The keys are a buffer of the policy
+(`l2m_keys`), so a checkpoint rebuilds with its selection (`limode eval`, `limode serve`).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import attach_adapters, check_placement
+from limode.moe import STRUCTURES, attach_adapters, check_placement
 from limode.typed import _at_least, _Typed
 
 
@@ -49,15 +51,38 @@ class L2MConfig(_Typed):
         check_placement(type(self).__name__, self.scopes, self.targets)
 
 
+class L2MKeys(nn.Module):
+    """The modulators' keys (n, D) as a buffer of the policy, so a checkpoint carries them."""
+
+    per_instruction = True  # a batch's query is its mean instruction: batches hold one instruction
+
+    def __init__(self, lang_dim: int, n: int = 0):
+        super().__init__()
+        self.register_buffer("keys", torch.zeros(n, lang_dim))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        if prefix + "keys" in state_dict:  # one key per task learned: take the saved shape
+            self.keys = torch.empty_like(state_dict[prefix + "keys"])
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
 class KeySelector:
     """Forward pre-hook on the observation encoders (they receive the instruction embedding):
     points every modulator bank at the entry whose key is nearest the batch's query, unless
     `force` names one (training of the current task). Picklable, so rollout workers select too."""
 
-    def __init__(self, banks):
+    def __init__(self, banks, table: L2MKeys):
         self.banks = banks
-        self.keys = torch.zeros(0, 0)  # (n, D), set by the learner
+        self.table = table
         self.force: int | None = None
+
+    @property
+    def keys(self) -> torch.Tensor:  # (n, D)
+        return self.table.keys
+
+    @keys.setter
+    def keys(self, value: torch.Tensor) -> None:
+        self.table.keys = value
 
     def select(self, lang: torch.Tensor) -> int:
         q = lang.reshape(-1, lang.shape[-1]).float().mean(0)
@@ -81,11 +106,9 @@ class L2M(Learner):
         e = self.config
         for p in policy.parameters():
             p.requires_grad_(False)
-        self.banks = attach_adapters(policy, "tasklora", e.scopes, e.targets, rank=e.rank)
+        self.banks, self.selector = _attach(policy, e.scopes, e.targets, e.rank)
         self.old_keys = torch.zeros(0, policy.lang_dim)
         self.key: torch.nn.Parameter | None = None
-        self.selector = KeySelector(self.banks)
-        self._hooks = [enc.register_forward_pre_hook(self.selector) for enc in policy.encoders.values()]
 
     def keys(self) -> torch.Tensor:
         return torch.cat([self.old_keys, self.key[None]]) if self.key is not None else self.old_keys
@@ -100,6 +123,7 @@ class L2M(Learner):
         self.key = torch.nn.Parameter(init.clone())
         for b in self.banks:
             b.add_expert()
+        self.selector.keys = self.keys().detach().clone()
         super().start_task(k, data)
 
     def make_optimizer(self):
@@ -116,18 +140,18 @@ class L2M(Learner):
 
     def observe(self, batch):
         info = super().observe(batch)
-        self.selector.keys = self.keys().detach()
+        self.selector.keys = self.keys().detach().clone()
         return info
 
     def policy_for_task(self, j: int):
         """No task id: the query chooses (`j` is not used)."""
-        self.selector.keys = self.keys().detach()
+        self.selector.keys = self.keys().detach().clone()
         self.selector.force = None
         return self.policy
 
     def selected(self, lang: torch.Tensor) -> int:
         """The modulator the query `lang` (D,) or (B, D) picks."""
-        self.selector.keys = self.keys().detach()
+        self.selector.keys = self.keys().detach().clone()
         return self.selector.select(torch.as_tensor(lang))
 
     def snapshot(self):
@@ -137,7 +161,7 @@ class L2M(Learner):
         super().restore(snap["policy"])
         with torch.no_grad():
             self.key.copy_(snap["key"])
-        self.selector.keys = self.keys().detach()
+        self.selector.keys = self.keys().detach().clone()
 
     def same_as(self, snap) -> bool:
         return super().same_as(snap["policy"]) and torch.equal(self.key.detach(), snap["key"])
@@ -148,5 +172,34 @@ class L2M(Learner):
         return (sum(b.A_new.numel() + b.B_new.numel() for b in self.banks) + self.policy.lang_dim) * n
 
     def adapter_spec(self):
-        return {"kind": "l2m", "note": "L2M's keys live in the run, not in this checkpoint; its success per task "
-                "is in the run's results.json"}
+        e = self.config
+        return {"kind": "l2m", "scopes": list(e.scopes), "targets": list(e.targets), "rank": e.rank,
+                "n_experts": self.banks[0].n_experts}
+
+
+def _attach(policy, scopes, targets, rank: int):
+    """The modulator banks, the key table and the selecting hooks on the encoders."""
+    banks = attach_adapters(policy, "tasklora", scopes, targets, rank=rank)
+    for b in banks:
+        b.needs_task_id = False  # the key, not a task id, picks the modulator
+    table = L2MKeys(policy.lang_dim)
+    policy.add_module("l2m_keys", table)
+    selector = KeySelector(banks, table)
+    for enc in policy.encoders.values():
+        enc.register_forward_pre_hook(selector)
+    return banks, selector
+
+
+def _rebuild(policy, spec: dict) -> list:
+    """An L2M checkpoint: its modulators, keys (loaded with the weights) and selection by instruction."""
+    try:
+        banks, _ = _attach(policy, spec["scopes"], spec["targets"], spec["rank"])
+        for b in banks:
+            for _ in range(spec["n_experts"]):
+                b.add_expert()
+    except KeyError as err:
+        raise ValueError(f"l2m: spec lacks key {err} (has {sorted(spec)})") from None
+    return banks
+
+
+STRUCTURES["l2m"] = _rebuild

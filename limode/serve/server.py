@@ -102,6 +102,8 @@ class PolicyServer:
         self.bench = get_benchmark(self.spec.get("benchmark", "metaworld"))
         self.tasks = list(self.spec.get("tasks", ()))
         self.by_id = needs_task_id(self.policy)
+        # a policy that selects by the batch's instruction (L2M's keys) runs one instruction per batch
+        self.per_instruction = any(getattr(m, "per_instruction", False) for m in self.policy.modules())
         self.T = self.policy.cfg.history
         self._lang_cache: OrderedDict[str, torch.Tensor] = OrderedDict()  # bounded: clients choose prompts
         if self.cfg.task is not None:
@@ -219,10 +221,10 @@ class PolicyServer:
         from limode.moe import select_task
 
         results: list[np.ndarray | None] = [None] * len(batch)
-        groups: dict[int | None, list[int]] = {}
+        groups: dict = {}
         for i, r in enumerate(batch):
-            groups.setdefault(r.conn.task_id, []).append(i)
-        for task_id, idx in groups.items():
+            groups.setdefault((r.conn.task_id, r.conn.task if self.per_instruction else None), []).append(i)
+        for (task_id, _), idx in groups.items():
             policy = select_task(self.policy, task_id) if task_id is not None else self.policy
             obs = {k: torch.stack([batch[i].obs[k] for i in idx]) for k in self.policy.obs_shapes}
             lang = torch.stack([batch[i].conn.lang for i in idx])  # (n, D)
