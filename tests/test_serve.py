@@ -259,3 +259,49 @@ def test_bench_serve_reports_latency_and_throughput_per_client_count():
         assert 0 < r["p50_ms"] <= r["p90_ms"] <= r["p99_ms"] and r["throughput_per_s"] > 0
         assert 1 <= r["mean_batch"] <= 3
     assert "p99 ms" in format_serve(res)
+
+
+def test_packnet_is_served_with_each_tasks_own_network(tmp_path):
+    """PackNet's checkpoint carries its task masks: the server runs task j with the weights of
+    tasks 0..j (the learner's own per-task network), chosen by the task id."""
+    from limode.config import RunConfig
+    from limode.data import Demos, Episode
+    from limode.data.dataset import WindowDataset
+    from limode.learners import make_learner
+
+    torch.manual_seed(0)
+    cfg = RunConfig(policy=PolicyConfig(embed_dim=16, n_layers=1, n_heads=2, history=2, language="onehot",
+                                        dropout=0.0))
+    learner = make_learner("packnet", Policy(cfg.policy, SHAPES, 4, len(BENCH.tasks)), cfg)
+    lang = np.eye(len(BENCH.tasks), dtype=np.float32)[[BENCH.tasks.index(t) for t in TASKS]]
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        ep = Episode(obs={"proprio": rng.normal(size=(20, 4)).astype(np.float32),
+                          "object": rng.normal(size=(20, 35)).astype(np.float32)},
+                     actions=rng.uniform(-0.9, 0.9, (20, 4)).astype(np.float32))
+        data = WindowDataset([Demos(TASKS[k], BENCH.instruction(TASKS[k]), [ep])], lang[k:k + 1], 2, list(SHAPES))
+        learner.start_task(k, data)
+        for batch in data.epoch(8, np.random.default_rng(k)):
+            learner.observe(batch)
+        learner.end_task(k, data)
+    save_checkpoint(learner.policy, tmp_path, learner.adapter_spec(), benchmark="metaworld", tasks=TASKS,
+                    method="packnet")
+    obs = env_observations("hammer-v3", 0, 1)[0]
+    s = PolicyServer(tmp_path, ServeConfig(port=0)).start()
+    try:
+        with Client(s.url) as c:
+            assert c.metadata["needs_task_id"] is True
+            for j, task in enumerate(TASKS):
+                c.reset(task=task)
+                pol = learner.policy_for_task(j).eval()
+                with torch.no_grad():
+                    tok = pol.encode_frames({k: torch.from_numpy(v)[None] for k, v in obs.items()},
+                                            torch.from_numpy(lang[j:j + 1]))
+                    want = pol.act_from_tokens(tok.unsqueeze(1).repeat(1, 2, 1, 1))[0].numpy()
+                np.testing.assert_allclose(c.act(obs), want, rtol=1e-5, atol=1e-6)
+                if j == 0:  # task 0's network is not the full one (task 1's weights are masked out)
+                    with torch.no_grad():
+                        full = learner.policy.eval().act_from_tokens(tok.unsqueeze(1).repeat(1, 2, 1, 1))[0].numpy()
+                    assert not np.allclose(full, want, atol=1e-6)
+    finally:
+        s.stop()
