@@ -235,10 +235,8 @@ def cmd_lifelong(args) -> None:
 
 
 def cmd_eval(args) -> None:
-    import numpy as np
     import torch
 
-    from limode.benchmarks import get_benchmark
     from limode.checkpoint import load_checkpoint
     from limode.eval.rollout import Evaluator
     from limode.moe import needs_task_id, select_task
@@ -251,12 +249,7 @@ def cmd_eval(args) -> None:
     if not args.checkpoint:
         raise ValueError("--checkpoint is required (or --server URL to evaluate a served policy)")
     policy, spec = load_checkpoint(Path(args.checkpoint))
-    bench = get_benchmark(spec.get("benchmark", cfg.benchmark))
-    tasks = _csv(args.tasks) if args.tasks else tuple(spec.get("tasks", ()))
-    if not tasks:
-        raise ValueError("no tasks: pass --tasks (the checkpoint's config.json names none)")
-    for t in tasks:
-        bench.check_task(t)
+    bench, tasks = _eval_tasks(args, cfg, spec, "the checkpoint's config.json")
     lang = task_embeddings(bench, tasks, policy.cfg.language)
     ev = Evaluator.from_config(bench, cfg, policy.cfg.obs_mode, policy.cfg.image_size, args.max_steps)
     by_id = needs_task_id(policy)  # TAIL: the oracle task id, the task's position in the checkpoint's sequence
@@ -275,6 +268,20 @@ def cmd_eval(args) -> None:
     _eval_summary(args, rows, cfg.eval.episodes, {"checkpoint": str(args.checkpoint)})
 
 
+def _eval_tasks(args, cfg, described: dict, where: str):
+    """The benchmark and tasks `limode eval` runs: --tasks, else those a checkpoint spec or a
+    server's metadata names; every one checked against the benchmark."""
+    from limode.benchmarks import get_benchmark
+
+    bench = get_benchmark(described.get("benchmark", cfg.benchmark))
+    tasks = _csv(args.tasks) if args.tasks else tuple(described.get("tasks", ()))
+    if not tasks:
+        raise ValueError(f"no tasks: pass --tasks ({where} names none)")
+    for t in tasks:
+        bench.check_task(t)
+    return bench, tasks
+
+
 def _eval_summary(args, rows: dict, episodes: int, source: dict) -> None:
     import numpy as np
 
@@ -289,7 +296,6 @@ def _eval_server(args, cfg) -> None:
     """The same episodes as `limode eval` (held-out layouts, step cap), each action from the server."""
     import numpy as np
 
-    from limode.benchmarks import get_benchmark
     from limode.eval.rollout import Evaluator
     from limode.serve import Client, remote_episodes
     from limode.serve.server import api_key_from_env
@@ -302,12 +308,7 @@ def _eval_server(args, cfg) -> None:
             meta = c.metadata
     except (OSError, ServerError) as e:
         raise ValueError(f"--server {args.server}: cannot connect ({e})") from None
-    bench = get_benchmark(meta.get("benchmark", cfg.benchmark))
-    tasks = _csv(args.tasks) if args.tasks else tuple(meta.get("tasks", ()))
-    if not tasks:
-        raise ValueError("no tasks: pass --tasks (the server's metadata names none)")
-    for t in tasks:
-        bench.check_task(t)
+    bench, tasks = _eval_tasks(args, cfg, meta, "the server's metadata")
     obs_mode = "image" if any(len(v["shape"]) == 3 for v in meta["obs"].values()) else "state"
     image = [v["shape"][0] for v in meta["obs"].values() if len(v["shape"]) == 3]
     ev = Evaluator.from_config(bench, cfg, obs_mode, image[0] if image else None, args.max_steps)

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import STRUCTURES, attach_adapters, check_placement
+from limode.moe import STRUCTURES, attach_adapters, check_placement, rebuild_adapters
 from limode.typed import _at_least, _Typed
 
 
@@ -106,7 +106,8 @@ class L2M(Learner):
         e = self.config
         for p in policy.parameters():
             p.requires_grad_(False)
-        self.banks, self.selector = _attach(policy, e.scopes, e.targets, e.rank)
+        self.banks = attach_adapters(policy, "tasklora", e.scopes, e.targets, rank=e.rank)
+        self.selector = _select_by_key(policy, self.banks)
         self.old_keys = torch.zeros(0, policy.lang_dim)
         self.key: torch.nn.Parameter | None = None
 
@@ -177,9 +178,8 @@ class L2M(Learner):
                 "n_experts": self.banks[0].n_experts}
 
 
-def _attach(policy, scopes, targets, rank: int):
-    """The modulator banks, the key table and the selecting hooks on the encoders."""
-    banks = attach_adapters(policy, "tasklora", scopes, targets, rank=rank)
+def _select_by_key(policy, banks) -> KeySelector:
+    """The key table and the hooks on the encoders that pick a modulator by instruction."""
     for b in banks:
         b.needs_task_id = False  # the key, not a task id, picks the modulator
     table = L2MKeys(policy.lang_dim)
@@ -187,18 +187,14 @@ def _attach(policy, scopes, targets, rank: int):
     selector = KeySelector(banks, table)
     for enc in policy.encoders.values():
         enc.register_forward_pre_hook(selector)
-    return banks, selector
+    return selector
 
 
 def _rebuild(policy, spec: dict) -> list:
-    """An L2M checkpoint: its modulators, keys (loaded with the weights) and selection by instruction."""
-    try:
-        banks, _ = _attach(policy, spec["scopes"], spec["targets"], spec["rank"])
-        for b in banks:
-            for _ in range(spec["n_experts"]):
-                b.add_expert()
-    except KeyError as err:
-        raise ValueError(f"l2m: spec lacks key {err} (has {sorted(spec)})") from None
+    """An L2M checkpoint: its modulators (TAIL's task-LoRA banks), keys (loaded with the weights)
+    and selection by instruction."""
+    banks = rebuild_adapters(policy, {**spec, "kind": "tasklora"})
+    _select_by_key(policy, banks)
     return banks
 
 

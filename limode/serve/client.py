@@ -52,24 +52,14 @@ class Client:
 
     def infer(self, obs: dict, task: str | None = None, prompt: str | None = None) -> dict:
         """The full reply to one observation: {"actions", "server_timing", "step"}."""
-        msg = {"obs": obs}
-        if task is not None:
-            msg["task"] = task
-        if prompt is not None:
-            msg["prompt"] = prompt
-        return self.request(msg)
+        return self.request(_with_task({"obs": obs}, task, prompt))
 
     def act(self, obs: dict, task: str | None = None, prompt: str | None = None) -> np.ndarray:
         return self.infer(obs, task, prompt)["actions"]
 
     def reset(self, task: str | None = None, prompt: str | None = None) -> dict:
         """Start a new episode (empty history window), optionally on another task."""
-        msg = {"reset": True}
-        if task is not None:
-            msg["task"] = task
-        if prompt is not None:
-            msg["prompt"] = prompt
-        return self.request(msg)
+        return self.request(_with_task({"reset": True}, task, prompt))
 
     def close(self) -> None:
         self._stack.close()
@@ -79,3 +69,8 @@ class Client:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _with_task(msg: dict, task: str | None, prompt: str | None) -> dict:
+    """`msg` with the task name and / or instruction that were given."""
+    return {**msg, **({"task": task} if task is not None else {}), **({"prompt": prompt} if prompt is not None else {})}
