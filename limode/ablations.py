@@ -6,15 +6,19 @@ checkpoints, seeds, data, budget and evaluation (read from its results.json), an
 
     default        the run's LiMoDE record (not recomputed when the task set is the run's)
     dense          LiMoEAM on the dense pre-trained backbone instead of DyMoES (Tab. 4a)
-    no-replay      no coefficient replay (Tab. 4a "+ L_RS" removed)
-    replay-1       L_RS in the first epoch of each task only (Tab. 5, ~10 % of the epochs)
+    no-replay      no coefficient replay at all (Tab. 4a "+ L_RS" removed)
+    lrs-only       L_RS in training only, no after-task replay
+    post-only      the after-task replay only, no L_RS in training
+    replay-1       one after-task replay epoch instead of 10 (Tab. 5's 10 %, our reading)
+    memory-small   256 stored router inputs per layer and task instead of one per training window
     top1, top3     top-k of LiMoEAM (Tab. 5; default 2)
     rank16, rank32 lifelong expert rank (default 8)
     random-init    the new query q_n drawn at random (the paper does not say how it starts)
     frozen-router  router queries not trained (Tab. 4b)
 
-By default the rows of the paper's tables (`PAPER_ROWS`); replay-1, frozen-router and top-any
-(LiMoEAM routed by the dynamics threshold, beyond the paper) on request.
+By default the rows of the paper's tables (`PAPER_ROWS`); `REPLAY_ROWS` (Tab. 5's replay rows on
+both mechanisms apart), frozen-router and top-any (LiMoEAM routed by the dynamics threshold,
+beyond the paper) on request.
 With `tasks`, every row (the default one included) runs on the first `tasks` lifelong tasks.
 """
 from __future__ import annotations
@@ -34,7 +38,10 @@ ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": ("dymoes", ()),
     "dense": ("dense", ()),
     "no-replay": ("dymoes", ("limode.replay=false",)),
-    "replay-1": ("dymoes", ("limode.replay_epochs=1",)),
+    "lrs-only": ("dymoes", ("limode.post_replay_epochs=0",)),
+    "post-only": ("dymoes", ("limode.replay_epochs=0",)),
+    "replay-1": ("dymoes", ("limode.post_replay_epochs=1",)),
+    "memory-small": ("dymoes", ("limode.replay_tokens=256",)),
     "top1": ("dymoes", ("limode.top_k=1",)),
     "top3": ("dymoes", ("limode.top_k=3",)),
     "rank16": ("dymoes", ("limode.rank=16",)),
@@ -45,6 +52,8 @@ ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
 }
 # the rows of the paper's Tab. 4a / 5 that our switches reach (the default of `limode ablate`)
 PAPER_ROWS = ("default", "dense", "no-replay", "top1", "rank32", "random-init", "top3", "rank16")
+# coefficient replay's two parts apart, the memory size and top-k (`limode ablate --rows replay`)
+REPLAY_ROWS = ("default", "no-replay", "lrs-only", "post-only", "replay-1", "memory-small", "top1", "top3")
 
 
 def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, progress=print,
@@ -66,7 +75,7 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
     else:
         raise FileNotFoundError(f"{res_path} not found: run `limode run` first (its checkpoints are reused), "
                                 f"or name the run's preset with --preset")
-    rows = list(dict.fromkeys(rows or PAPER_ROWS))
+    rows = list(dict.fromkeys(REPLAY_ROWS if rows in (["replay"], ("replay",)) else rows or PAPER_ROWS))
     bad = [r for r in rows if r not in ROWS]
     if bad:
         raise ValueError(f"unknown ablation row(s) {bad}; available: {', '.join(ROWS)}")
@@ -132,4 +141,4 @@ def format_ablations(out: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["ROWS", "PAPER_ROWS", "ablate", "format_ablations"]
+__all__ = ["ROWS", "PAPER_ROWS", "REPLAY_ROWS", "ablate", "format_ablations"]

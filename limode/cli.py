@@ -520,7 +520,8 @@ def main(argv=None) -> int:
                        "row, from a finished run's pre-trained checkpoints and settings")
     p.add_argument("run_dir", help="a `limode run` directory (its results.json and pretrain/ are reused)")
     p.add_argument("--rows", help="comma-separated rows (default: the paper's: default, dense, no-replay, top1, "
-                   "top3, rank16, rank32, random-init; also replay-1, frozen-router)")
+                   "top3, rank16, rank32, random-init; also lrs-only, post-only, replay-1, memory-small, "
+                   "frozen-router, top-any; `replay`: Tab. 5's replay rows, memory size and top-k)")
     p.add_argument("--preset", choices=sorted(PRESETS),
                    help="the run's preset, for a run still in progress (default: its results.json)")
     p.add_argument("--tasks", type=int, help="run every row on the first N lifelong tasks only")

@@ -217,8 +217,10 @@ def learner_sections(given: dict) -> dict:
 
 
 def _migrate(d: dict) -> dict:
-    """A config written before learners owned their settings (`experts`, `er_memories_per_task`)."""
-    if not isinstance(d, dict) or ("experts" not in d and "er_memories_per_task" not in d):
+    """A config written before learners owned their settings (`experts`, `er_memories_per_task`),
+    or before LiMoDE's after-task replay and ER's memory choice existed: those get the values
+    that reproduce the run it describes (no after-task replay, ER's random memory)."""
+    if not isinstance(d, dict):
         return d
     d = dict(d)
     learners = dict(d.get("learners") or {})
@@ -228,7 +230,12 @@ def _migrate(d: dict) -> dict:
         learners.setdefault("tail", {k: e[k] for k in ("rank", "scopes", "targets") if k in e})
     if "er_memories_per_task" in d:
         learners.setdefault("er", {"memories_per_task": d.pop("er_memories_per_task")})
-    d["learners"] = learners
+    if isinstance(learners.get("limode"), dict) and "post_replay_epochs" not in learners["limode"]:
+        learners["limode"] = {**learners["limode"], "post_replay_epochs": 0}
+    if isinstance(learners.get("er"), dict) and "memory" not in learners["er"]:
+        learners["er"] = {**learners["er"], "memory": "random"}
+    if learners or "learners" in d:
+        d["learners"] = learners
     return d
 
 

@@ -24,7 +24,7 @@ GRIDS: dict[str, list[str]] = {
     "tab4b-router": ["limode.frozen_router=false,true"],
     "tab5-topk": ["limode.top_k=1,2,3"],
     "tab5-rank": ["limode.rank=8,16,32"],
-    "tab5-replay": ["limode.replay_epochs=0,1,10"],
+    "tab5-replay": ["limode.post_replay_epochs=0,1,10"],
     "tab5-history": ["policy.history=5,10,15"],
     "limoeam-routing": ["limode.routing=top_k,top_any"],
 }

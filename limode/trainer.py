@@ -243,9 +243,10 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
             "lang_dim": lang_dim(p.language, bench)})
         learner = make_learner(method, policy, cfg)
         rng = np.random.default_rng(seed)
-        rows = {"S": [[None] * K for _ in range(K)], "curves": [], "selected": [], "drift": []}
+        rows = {"S": [[None] * K for _ in range(K)], "curves": [], "selected": [], "selected_epoch": [], "drift": []}
         spent = {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
     S, curves, selected, drift = rows["S"], rows["curves"], rows["selected"], rows["drift"]
+    selected_epoch = rows.setdefault("selected_epoch", [])
     keys = list(learner.policy.obs_shapes)
     start = len(curves)  # tasks finished before this call
 
@@ -259,11 +260,12 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         task = tasks[k]
         data = learner.training_data(k, demo_list, lang, cfg.policy.history, keys)
         tag = {"method": method, "seed": seed, "task": k + 1}
-        curve, best, unchanged = learn_task(learner, k, data, tc, rng, evaluate, spent, tag, out_dir,
+        curve, (at, best), unchanged = learn_task(learner, k, data, tc, rng, evaluate, spent, tag, out_dir,
                                             desc=f"{method} seed {seed}, task {k + 1}/{K} ({task})")
         S[k][:k + 1] = evaluate_row(k, best, unchanged, evaluate)
         curves.append(curve)
         selected.append(best)  # the restored checkpoint's success, before end_task
+        selected_epoch.append(at)  # its index in the curve (0: before training)
         drift.append(learner.router_drift())
         log(f"[{method} seed {seed}] after task {k + 1}/{K} ({task}): curve {np.round(curve, 2).tolist()}, "
             f"selected {best:.2f}, row {np.round(S[k][:k + 1], 2).tolist()}")
@@ -282,6 +284,8 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "success_matrix": S,
         "curves": curves,
         "selected": selected,
+        "selected_epoch": selected_epoch,
+        "eval_epochs": eval_epochs(tc),
         "router_drift": drift if any(d is not None for d in drift) else None,
         "metrics": lifelong_metrics(S, curves),
         "trainable_params": learner.trainable_params(),
@@ -299,15 +303,16 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
 
 
 def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict, out_dir: Path | None = None,
-               desc: str = "") -> tuple[list[float], float, bool]:
+               desc: str = "") -> tuple[list[float], tuple[int, float], bool]:
     """Train `learner` on task k for tc.epochs, evaluating after epochs 0, eval_every, ... and the
-    last; the best checkpoint (the later one on ties) is restored, then end_task runs. Returns the
-    success curve, the restored checkpoint's success and whether end_task left its weights as
-    they were. Training time is added to spent["train_s"]."""
+    last; the best checkpoint is restored (LIBERO's rule: replaced only on a strict improvement,
+    so on ties the earliest), then end_task runs. Returns the success curve, (the restored
+    checkpoint's index in the curve, its success) and whether end_task left its weights as they
+    were. Training time is added to spent["train_s"]."""
     learner.start_task(k, data)
-    evals = sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
+    evals = eval_epochs(tc)
     curve = [evaluate(k)]  # epoch 0
-    best, snap = curve[0], learner.snapshot()
+    best, at, snap = curve[0], 0, learner.snapshot()
     bar = tqdm(range(1, tc.epochs + 1), desc=desc, unit="ep", **_BARS)
     for epoch in bar:
         learner.start_epoch(epoch)
@@ -325,14 +330,19 @@ def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict,
             sr = evaluate(k)
             curve.append(sr)
             event["success"] = sr
-            if sr >= best:  # keep the best checkpoint; on ties the later (more trained) one
-                best, snap = sr, learner.snapshot()
+            if sr > best:  # LIBERO's `prev_success_rate < success_rate`: ties keep the earliest
+                best, at, snap = sr, len(curve) - 1, learner.snapshot()
         rundir.log_event(out_dir, "epoch", **event)
         bar.set_postfix(loss=f"{info['loss']:.3f}", sr=f"{curve[-1]:.2f}")
     bar.close()
     learner.restore(snap)
     learner.end_task(k, data)
-    return curve, best, learner.same_as(snap)
+    return curve, (at, best), learner.same_as(snap)
+
+
+def eval_epochs(tc) -> list[int]:
+    """The epochs after which a task's success is measured: 0, eval_every, 2 eval_every, ..., the last."""
+    return sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
 
 
 def evaluate_row(k: int, best: float, unchanged: bool, evaluate) -> list[float]:

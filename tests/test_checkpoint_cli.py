@@ -114,14 +114,20 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
         nbt = np.mean([np.mean([S[k][k] - S[t][k] for t in range(k + 1, 2)]) if k < 1 else 0.0 for k in range(2)])
         auc = np.mean([(held[k].mean() + sum(S[t][k] for t in range(k + 1, 2))) / (2 - k) for k in range(2)])
         assert rec["metrics"] == pytest.approx({"fwt": fwt, "nbt": nbt, "auc": auc})
-        # the diagonal is the selected checkpoint's success: end_task (memories, LiMoDE's
-        # coefficient record) leaves the weights as they are (tests/test_learners.py checks it
-        # tensor by tensor), so S[k][k] is not measured twice (rollouts are seeded)
+        # LIBERO's checkpoint rule: the first evaluation of a curve's maximum is kept
         assert rec["selected"] == [max(c) for c in rec["curves"]]
-        assert [S[k][k] for k in range(2)] == rec["selected"]
+        assert rec["selected_epoch"] == [[c.index(max(c)) for c in rec["curves"]]]
+        assert rec["eval_epochs"] == [0, 1, 2]
+        # the diagonal is the selected checkpoint's success where end_task left the weights as
+        # they are (memories; tests/test_learners.py checks it tensor by tensor), so S[k][k] is
+        # not measured twice (rollouts are seeded); LiMoDE's after-task replay moves its routers
+        if name != "limode":
+            assert [S[k][k] for k in range(2)] == rec["selected"]
         assert (out / f"heatmap_{name}.png").read_bytes()[:4] == b"\x89PNG"
         assert rec["trainable_params"] <= rec["total_params"]
     assert len(res["methods"]["limode"]["replay_bytes_per_task"]) == 2
+    assert res["config"]["learners"]["limode"]["post_replay_epochs"] == 10  # the paper's after-task replay
+    assert res["config"]["learners"]["er"]["memory"] == "first"  # LIBERO's ER memory
     drift = res["methods"]["limode"]["per_seed"][0]["router_drift"]
     assert [len(d["coef_dist"]) for d in drift] == [1, 2] and all(0 <= v <= 1 for d in drift for v in d["own_in_topk"])
     assert res["methods"]["tail"]["per_seed"][0]["router_drift"] is None

@@ -117,7 +117,11 @@ def test_a_results_file_from_before_learner_sections_still_loads():
     d = json.loads((Path(__file__).parent.parent / "results" / "evidence-b1d1718.json").read_text())["config"]
     assert "experts" in d and "er_memories_per_task" in d
     cfg = RunConfig.from_dict(d)
-    assert cfg == get_preset("evidence")
+    want = get_preset("evidence")
+    # settings that did not exist then take the values that reproduce that run
+    want.learners["limode"].post_replay_epochs, want.learners["er"].memory = 0, "random"
+    want.learners["limode"].replay_tokens = 256
+    assert cfg == want
     assert cfg.learners["limode"].replay_epochs == 16 and cfg.learners["er"].memories_per_task == 1000
     from limode.learners import LEARNERS
 

@@ -231,10 +231,12 @@ def test_multitask_trains_on_the_union():
     assert len(make_learner("seqft", learner.policy, c).training_data(2, ds, lang, 3, list(SHAPES))) == 3 * 12
 
 
-def _limode_two_tasks(replay_epochs, perturb=False, epochs=3):
+def _limode_two_tasks(replay_epochs, perturb=False, epochs=3, post_replay_epochs=0):
     """LiMoDE over two tasks; returns (learner, task-0 drift after task 1, outputs before/after end_task)."""
     learner, c = make("limode")
     c.learners["limode"].replay_epochs = replay_epochs
+    c.learners["limode"].post_replay_epochs = post_replay_epochs
+    c.learners["limode"].replay_batch = 4  # mini-batches of 4 of the 16 stored rows: 4 replay steps an epoch
     ds = [demos(i) for i in range(2)]
     lang = np.eye(3, dtype=np.float32)[:2]
     outs = []
@@ -259,13 +261,14 @@ def _limode_two_tasks(replay_epochs, perturb=False, epochs=3):
             learner.end_task(k, data)
             after = learner.policy.distribution(batch["obs"], batch["lang"])
         for n, t in learner.policy.state_dict().items():
-            assert torch.equal(t, state[n]), f"end_task changed {n}"
+            if not post_replay_epochs or k == 0 or not n.endswith("router"):
+                assert torch.equal(t, state[n]), f"end_task changed {n}"
         outs.append((before, after))
     return learner, learner.router_drift(), outs
 
 
-def test_limode_end_task_stores_memory_without_changing_the_policy():
-    """The task's selected checkpoint is what later rows evaluate: end_task only records memory."""
+def test_limode_end_task_without_after_task_replay_only_stores_memory():
+    """With limode.post_replay_epochs=0 the selected checkpoint is what later rows evaluate."""
     learner, drift, outs = _limode_two_tasks(replay_epochs=3)
     for before, after in outs:
         for x, y in zip(before, after):
@@ -273,6 +276,37 @@ def test_limode_end_task_stores_memory_without_changing_the_policy():
     assert all(len(b.memory) == 2 for b in learner.banks)
     assert len(drift["coef_dist"]) == 2 and len(drift["own_in_topk"]) == 2
     assert drift["coef_dist"][1] < 1e-2 and drift["own_in_topk"][1] == 1.0  # task 2 just recorded (fp16 memory)
+
+
+def test_after_task_replay_trains_only_the_routers_and_keeps_the_lowest_loss_epoch():
+    """The after-task replay (paper: 10 epochs after each task) moves only router queries, over
+    the memory of every task so far, and keeps the epoch whose L_RS on the whole memory is lowest:
+    it pulls task 0's coefficients back after task 1 moved them, and task 1's stay near their
+    stored values."""
+    _, without, _ = _limode_two_tasks(replay_epochs=0, perturb=True, epochs=10)
+    learner, with_post, _ = _limode_two_tasks(replay_epochs=0, perturb=True, epochs=10, post_replay_epochs=20)
+    losses = with_post["post_replay_loss"]
+    assert len(losses) == 20 and losses[-1] < 0.5 * losses[0] and learner.post_replay_losses == [losses]  # task 0 alone: one expert, nothing to do
+    assert float(learner.replay_loss().detach()) == pytest.approx(min(losses), rel=1e-5)
+    assert with_post["coef_dist"][0] < 0.5 * without["coef_dist"][0]
+    assert with_post["coef_dist"][1] < 0.2 and with_post["own_in_topk"][1] >= 0.9
+
+
+def test_memory_holds_one_router_input_per_training_window_that_reaches_the_loss():
+    """The default memory: every training window gives one router input per layer (the paper's
+    memory, not a sample); replay_tokens caps it; replay_windows stores a share of the windows."""
+    learner, c = make("limode")
+    c.learners["limode"].replay_tokens = 0
+    ds = [demos(0)]
+    data = learner.training_data(0, ds, np.eye(3, dtype=np.float32)[:1], 3, list(SHAPES))
+    learner.start_task(0, data)
+    learner.end_task(0, data)
+    assert learner.banks[0].memory_sizes() == [len(data)] and len(data) == 36
+    c.learners["limode"].replay_windows = 0.5
+    c.learners["limode"].replay_tokens_per_window = 2
+    assert all(x.shape[0] == 36 for x, _ in learner.router_inputs(data))  # 18 windows x 2 tokens
+    c.learners["limode"].replay_tokens = 10
+    assert all(x.shape[0] == 10 for x, _ in learner.router_inputs(data))
 
 
 def test_replay_epochs_count_from_each_tasks_first_epoch():
@@ -362,3 +396,21 @@ def test_limode_top_any_routing_trains_replays_and_rebuilds():
     fresh.eval()
     with torch.no_grad():
         torch.testing.assert_close(fresh(batch)[0], learner.policy(batch)[0])
+
+
+def test_er_memory_keeps_each_tasks_first_windows_as_libero_does():
+    """er.memory=first (the default) stores a finished task's first memories_per_task windows,
+    LIBERO's TruncatedSequenceDataset; er.memory=random draws them over all its windows."""
+    ds = [demos(0)]
+    lang = np.eye(3, dtype=np.float32)[:1]
+    stored = {}
+    for memory in ("first", "random"):
+        learner, c = make("er")
+        learner.config.memory = memory
+        data = learner.training_data(0, ds, lang, 3, list(SHAPES))
+        learner.end_task(0, data)
+        stored[memory] = learner.memory
+        first = data.batch(np.arange(8))
+        same = torch.equal(learner.memory["actions"], first["actions"])
+        assert same == (memory == "first")
+    assert stored["random"]["actions"].shape == stored["first"]["actions"].shape

@@ -64,7 +64,7 @@ def learning_curves(curves, selected, tasks, epochs: list[int], title: str, path
         c = np.asarray(curves[k], dtype=float)
         x = epochs[:len(c)] if len(epochs) >= len(c) else list(range(len(c)))
         ax.plot(x, c, "o-", ms=3)
-        best = int(np.flatnonzero(c == c.max())[-1])  # the later checkpoint on ties, as the trainer keeps
+        best = int(np.flatnonzero(c == c.max())[0])  # the earliest checkpoint on ties, as the trainer keeps
         ax.plot([x[best]], [selected[k]], "r*", ms=10, label="selected")
         ax.set_ylim(-0.05, 1.05)
         ax.set_title(_short(tasks[k]), fontsize=8)

@@ -19,7 +19,11 @@ def aggregate(per_seed: list[dict], seeds) -> dict:
         rec["selected"] = np.mean([r["selected"] for r in per_seed], axis=0).tolist()
         rec["metrics"] = {m: float(np.mean([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
         rec["metrics_std"] = {m: float(np.std([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
-    rec["per_seed"] = [dict(seed=s, **{k: r.get(k) for k in ("success_matrix", "curves", "selected", "router_drift",
+    # per seed, per task: the index in its curve of the checkpoint kept (the first maximum)
+    rec["selected_epoch"] = [r.get("selected_epoch") for r in per_seed]
+    rec["eval_epochs"] = first.get("eval_epochs")
+    rec["per_seed"] = [dict(seed=s, **{k: r.get(k) for k in ("success_matrix", "curves", "selected", "selected_epoch",
+                                                       "router_drift",
                                                        "metrics", "wall_s", "train_s", "eval_s")})
                        for s, r in zip(seeds, per_seed)]
     return rec

@@ -8,7 +8,7 @@ import torch
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.typed import _at_least, _Typed
+from limode.typed import _at_least, _check_choice, _Typed
 
 
 @dataclass
@@ -17,12 +17,18 @@ class ERConfig(_Typed):
 
     Fields:
         memories_per_task: stored training windows per finished task (LIBERO's default 1000).
+        memory: which windows are stored: "first" (LIBERO's ER: the task's first
+            `memories_per_task` windows in dataset order, i.e. its first demonstrations whole,
+            `TruncatedSequenceDataset` in `libero/lifelong/algos/er.py`) or "random" (windows drawn
+            at random over all the task's demonstrations: a more diverse, stronger memory).
     """
 
     memories_per_task: int = 1000
+    memory: str = "first"
 
     def validate(self):
         _at_least(self, "memories_per_task", 1)
+        _check_choice("ERConfig.memory", self.memory, ("first", "random"))
 
 
 def _cat(a, b):
@@ -63,7 +69,8 @@ class ER(Learner):
 
     def end_task(self, k, data):
         n = min(self.config.memories_per_task, len(data))
-        stored = data.batch(self.rng.choice(len(data), n, replace=False))
+        idx = np.arange(n) if self.config.memory == "first" else self.rng.choice(len(data), n, replace=False)
+        stored = data.batch(idx)
         self.bytes_per_task.append(_nbytes(stored))
         self.memory = stored if self.memory is None else _cat(self.memory, stored)
 

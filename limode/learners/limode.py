@@ -2,19 +2,30 @@
 
 Per task: every adapted linear gets a new expert and router query (earlier experts frozen, router
 queries trainable unless `frozen_router`); the loss is L_BC + w * sum_layers L_RS. After the task
-(best checkpoint restored) a sample of router inputs per layer is stored with its coefficients.
+(best checkpoint restored) the router inputs of its training windows are stored per layer with
+their coefficients, and the routers alone replay the memory of every task so far.
 
-How the coefficient replay is scheduled (our reading of the paper). Sec. III-B: "We store their
-coefficients for supervision during learning the n-th new task", and the replay strategy avoids
-"replay-time forward passes through the full policy": L_RS is a term of the adaptation loss,
-computed on the stored router inputs. Implementation details: "We perform expert coefficient
-replay for 10 epochs after each task", with 10 training epochs per task; Tab. 5 reports the
-replay epochs as 0 %, 10 % and 100 %, and its 100 % column is the main result. So the replay
-epochs are the epochs of the following tasks' training that carry L_RS (10 of 10 = 100 %), not a
-separate router-only phase: `replay_epochs` = how many of each task's first epochs include L_RS
-(capped at the epochs per task). An earlier version of this file ran router-only replay steps
-after each task instead; they moved the router that the task had just been selected with, and
-changed its success after selection (measured: the closing note of issue 9).
+Coefficient replay, as the paper states it, has two parts, and both are built:
+* L_RS in the adaptation loss (Sec. III-B: "we store their coefficients for supervision during
+  learning the n-th new task"; Implementation details: "additionally include L_RS for the
+  lifelong learning stage"): during task n, each step adds L_RS on a mini-batch of every earlier
+  task's memory (`replay_batch` rows per task), in each task's first `replay_epochs` epochs.
+* The after-task replay ("We perform expert coefficient replay for 10 epochs after each task"):
+  once task n's selected checkpoint is restored and its memory stored, `post_replay_epochs`
+  router-only epochs over the memory of tasks 1..n (task n included), in mini-batches, with a
+  fresh AdamW at the stage's learning rate; the epoch with the lowest L_RS over the whole memory
+  is kept (as DMPEL, the closest public implementation, `moe_attn_recall_epochs`). It changes
+  the weights after selection, so the trainer measures S[n][n] again by rollout.
+Our reading of Tab. 5's "Replay Epochs" column (0 % / 10 % / 100 %): the share of those after-task
+epochs run (0, 1 or 10 of 10, `post_replay_epochs`), with L_RS in training on throughout; the
+paper does not say, and the ablation rows run both mechanisms apart (`limode.ablations`).
+
+The memory (Sec. III-B: "router input context and its output activation for each task"): by
+default every training window (`replay_windows` = 1.0, DMPEL's sample ratio 1.0) contributes
+`replay_tokens_per_window` router inputs per layer, drawn among the tokens that reach the loss
+(in the last transformer block only the action-query tokens do). `replay_tokens` caps the rows
+per layer and task (0: no cap; the memory-size ablation). Stored in fp16; its size per task is
+`replay_bytes_per_task` in the run's results.
 """
 from __future__ import annotations
 
@@ -28,6 +39,7 @@ from limode.learners.base import Learner
 from limode.moe import LiMoEAM, attach_adapters, check_placement
 from limode.moe.limoeam import dynamics_rows
 from limode.typed import _at_least, _check_choice, _Typed
+from limode.utils import optimizer_step
 
 
 @dataclass
@@ -46,12 +58,20 @@ class LiMoDEConfig(_Typed):
         query_init: "task" (the new query points at the new task's mean router input, scaled to win
             the top-k on most of its tokens; see LiMoEAM.init_query_from) or "random" (the paper
             does not say how q_n is initialised).
-        replay: coefficient replay (L_RS) on or off.
-        replay_tokens: router inputs stored per layer per task for coefficient replay.
+        replay: coefficient replay on or off (L_RS in training and the after-task replay; off:
+            nothing is stored).
+        replay_windows: share of a task's training windows whose router inputs are stored (1.0:
+            every window, as the paper implies).
+        replay_tokens_per_window: router inputs stored per stored window and layer, drawn at
+            random among the window's tokens that reach the loss.
+        replay_tokens: cap on the stored router inputs per layer and task (0: no cap).
+        replay_batch: stored rows per task in one L_RS mini-batch (training steps and after-task
+            replay steps).
         replay_weight: weight of L_RS.
         replay_epochs: how many of each task's first training epochs carry L_RS on the stored
-            coefficients of the earlier tasks (paper: "replay for 10 epochs after each task" with
-            10 epochs per task, Tab. 5's 100 %; capped at the epochs per task; 0 = no replay).
+            coefficients of the earlier tasks (capped at the epochs per task; 0 = none).
+        post_replay_epochs: router-only replay epochs after each task over the memory of every
+            task so far (paper: 10; 0 = none).
         scopes: the policy's sub-modules that get experts: "encoders" (observation encoders and
             their FiLM layers), "transformer" (the temporal decoder), "head" (every linear of the
             GMM head: without it the pre-trained head's near-deterministic mixtures (std ~1e-3)
@@ -67,17 +87,23 @@ class LiMoDEConfig(_Typed):
     shared_expert: bool = False
     query_init: str = "task"
     replay: bool = True
-    replay_tokens: int = 256
+    replay_windows: float = 1.0
+    replay_tokens_per_window: int = 1
+    replay_tokens: int = 0
+    replay_batch: int = 256
     replay_weight: float = 1.0
     replay_epochs: int = 10
+    post_replay_epochs: int = 10
     scopes: tuple[str, ...] = ("encoders", "transformer", "head")
     targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
 
     def validate(self):
-        for name in ("rank", "top_k", "replay_tokens"):
+        for name in ("rank", "top_k", "replay_tokens_per_window", "replay_batch"):
             _at_least(self, name, 1)
-        _at_least(self, "replay_weight", 0)
-        _at_least(self, "replay_epochs", 0)
+        for name in ("replay_weight", "replay_epochs", "post_replay_epochs", "replay_tokens"):
+            _at_least(self, name, 0)
+        if not 0 < self.replay_windows <= 1:
+            raise ValueError(f"LiMoDEConfig.replay_windows must be in (0, 1], got {self.replay_windows}")
         _check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "random"))
         _check_choice("LiMoDEConfig.routing", self.routing, ("top_k", "top_any"))
         check_placement(type(self).__name__, self.scopes, self.targets)
@@ -99,6 +125,8 @@ class LiMoDE(Learner):
                                                     shared_expert=e.shared_expert, routing=e.routing,
                                                     dyn_dim=policy.cfg.embed_dim)
         self.epoch = 0
+        self.rng = np.random.default_rng(torch.initial_seed() + 2)  # the run's seed (seed_everything)
+        self.post_replay_losses: list[list[float]] = []  # per task: L_RS on the memory after each replay epoch
 
     def start_task(self, k, data=None):
         self.task, self.epoch = k, 0
@@ -119,48 +147,73 @@ class LiMoDE(Learner):
         e = self.config
         return e.replay and bool(self.banks[0].memory) and self.epoch <= e.replay_epochs
 
-    def replay_loss(self) -> torch.Tensor:
-        return torch.stack([b.replay_loss() for b in self.banks]).sum()
+    def replay_picks(self) -> list[torch.Tensor]:
+        """One L_RS mini-batch: `replay_batch` rows drawn from each stored task's memory (the same
+        rows in every layer: a row is one stored token of one window)."""
+        b = self.config.replay_batch
+        return [torch.from_numpy(self.rng.integers(0, m, b)) if m > b else None
+                for m in self.banks[0].memory_sizes()]
+
+    def replay_loss(self, picks=None) -> torch.Tensor:
+        return torch.stack([b.replay_loss(picks) for b in self.banks]).sum()
 
     def loss(self, batch):
         loss, info = self.policy(batch)
         if self.replay_active():
-            rs = self.replay_loss()
+            rs = self.replay_loss(self.replay_picks())
             info["l_rs"] = float(rs.detach())
             loss = loss + self.config.replay_weight * rs
         return loss, info
 
     @torch.no_grad()
-    def router_inputs(self, data) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
-        """Router inputs (m, C_in) of every layer, sampled from a batch of this task's windows, with
-        their tokens' dynamics (m, C) for top-any layers that route on them (else None)."""
-        m = self.config.replay_tokens
+    def router_inputs(self, data, chunk: int = 256) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
+        """Per layer: router inputs (m, C_in) from `replay_windows` of this task's training windows,
+        `replay_tokens_per_window` per window drawn among the tokens that reach the loss (the
+        policy's training forward), with their tokens' dynamics (m, C) for top-any layers that
+        route on them (else None); at most `replay_tokens` rows when that is set."""
+        e = self.config
         rng = torch.Generator().manual_seed(1000 + self.task)
-        idx = torch.randperm(len(data), generator=rng)[: max(1, min(len(data), 4 * m // self.policy.cfg.history + 1))]
-        seen: dict[int, tuple] = {}  # keyed by layer: forward order need not be module order
+        n = len(data)
+        windows = torch.randperm(n, generator=rng)[:max(1, round(e.replay_windows * n))].sort().values
+        rows: dict[int, list] = {id(b): [] for b in self.banks}
+        seen: set[int] = set()  # per forward, keyed by layer: forward order need not be module order
+        B = 0
 
         def keep(mod, args):
             if id(mod) in seen:
                 raise RuntimeError("a LiMoEAM layer ran twice in one forward: its router inputs are ambiguous")
-            x = args[0].reshape(-1, args[0].shape[-1])
-            seen[id(mod)] = (x, dynamics_rows(x.shape[0]) if mod.routing == "top_any" else None)
+            seen.add(id(mod))
+            x = args[0].reshape(-1, args[0].shape[-1])  # (B * r, C_in), window-major
+            r = x.shape[0] // B
+            d = dynamics_rows(x.shape[0]) if mod.routing == "top_any" else None
+            pick = (torch.arange(B)[:, None] * r
+                    + torch.randint(0, r, (B, e.replay_tokens_per_window), generator=rng)).reshape(-1)
+            rows[id(mod)].append((x[pick].clone(), None if d is None else d[pick].clone()))
 
         hooks = [b.register_forward_pre_hook(keep) for b in self.banks]
         was_training = self.policy.training
         self.policy.eval()
         try:
-            self.policy(data.batch(idx.numpy()), all_tokens=True)  # every token's router input
+            for s in range(0, len(windows), chunk):
+                idx = windows[s:s + chunk].numpy()
+                B = len(idx)
+                seen.clear()
+                self.policy(data.batch(idx))  # the training forward: the tokens the loss reads
+                if len(seen) != len(self.banks):
+                    raise RuntimeError(f"expected one input per LiMoEAM layer, saw {len(seen)} for {len(self.banks)}")
         finally:
             for h in hooks:
                 h.remove()
             self.policy.train(was_training)
-        if len(seen) != len(self.banks):
-            raise RuntimeError(f"expected one input per LiMoEAM layer, saw {len(seen)} for {len(self.banks)}")
+        m = len(windows) * e.replay_tokens_per_window
+        cap = torch.randperm(m, generator=rng)[:e.replay_tokens].sort().values if e.replay_tokens and m > e.replay_tokens else None
         out = []
         for b in self.banks:
-            x, d = seen[id(b)]
-            pick = torch.randperm(x.shape[0], generator=rng)[:m]
-            out.append((x[pick].clone(), None if d is None else d[pick].clone()))
+            x = torch.cat([x for x, _ in rows[id(b)]])
+            d = None if rows[id(b)][0][1] is None else torch.cat([d for _, d in rows[id(b)]])
+            if cap is not None:
+                x, d = x[cap], None if d is None else d[cap]
+            out.append((x, d))
         return out
 
     def end_task(self, k, data):
@@ -169,16 +222,54 @@ class LiMoDE(Learner):
             return
         for b, (inputs, dyn) in zip(self.banks, self.router_inputs(data)):
             b.remember(inputs, dyn)
+        self.post_replay()
+
+    def post_replay(self) -> list[float]:
+        """The after-task coefficient replay: `post_replay_epochs` router-only epochs over every
+        stored task's memory; keeps the epoch with the lowest L_RS on the whole memory and returns
+        that loss after each epoch."""
+        e = self.config
+        params = [p for b in self.banks for p in b.router_parameters() if p.requires_grad]
+        single = e.routing == "top_k" and self.banks[0].n_experts < 2  # one expert: its coefficient is 1
+        if not e.post_replay_epochs or not params or single:
+            return []
+        opt = torch.optim.AdamW(params, lr=self.train_cfg.lr, weight_decay=self.train_cfg.weight_decay)
+        sizes = self.banks[0].memory_sizes()
+        bs = e.replay_batch
+        steps = -(-max(sizes) // bs)  # an epoch passes once over the largest memory; smaller ones wrap
+        best, kept, history = float("inf"), None, []
+        with torch.enable_grad():  # end_task may be called under no_grad
+            self._replay_epochs(opt, params, sizes, bs, steps, history, e.post_replay_epochs)
+        for full, state in history:
+            if full < best:
+                best, kept = full, state
+        with torch.no_grad():
+            for p, v in zip(params, kept):
+                p.copy_(v)
+        losses = [full for full, _ in history]
+        self.post_replay_losses.append(losses)
+        return losses
+
+    def _replay_epochs(self, opt, params, sizes, bs, steps, history, epochs):
+        for _ in range(epochs):
+            perms = [np.resize(self.rng.permutation(m), steps * bs) for m in sizes]
+            for s in range(steps):
+                picks = [torch.from_numpy(p[s * bs:(s + 1) * bs]) for p in perms]
+                optimizer_step(opt, self.replay_loss(picks), self.train_cfg.grad_clip)
+            with torch.no_grad():
+                history.append((float(self.replay_loss()), [p.detach().clone() for p in params]))
 
     def router_drift(self):
         """Per stored task j (all tasks so far): the L2 distance between the stored coefficients and
         the router's current ones on the stored inputs, per layer and its mean over layers, and the
-        fraction of those tokens whose own expert j is still in the top-k (mean over layers)."""
+        fraction of those tokens whose own expert j is still in the top-k (mean over layers); and
+        the last after-task replay's L_RS on the whole memory after each of its epochs."""
         per_layer = [b.drift() for b in self.banks if b.memory]  # [layer][task] -> (dist, own)
         if not per_layer:
             return None
         n = len(per_layer[0])
-        return {"coef_dist": [float(np.mean([layer[j][0] for layer in per_layer])) for j in range(n)],
+        return {"post_replay_loss": self.post_replay_losses[-1] if self.post_replay_losses else None,
+                "coef_dist": [float(np.mean([layer[j][0] for layer in per_layer])) for j in range(n)],
                 "own_in_topk": [float(np.mean([layer[j][1] for layer in per_layer])) for j in range(n)],
                 "coef_dist_per_layer": [[round(layer[j][0], 5) for layer in per_layer] for j in range(n)]}
 

@@ -305,16 +305,29 @@ class LiMoEAM(ExpertBank):
         d = d if self.routing == "top_any" else None
         self.memory.append((e.half(), None if d is None else d.half(), self.coefficients(e.float(), _f32(d)).half()))
 
-    def replay_loss(self) -> torch.Tensor:
-        """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2, tasks weighted equally."""
+    def replay_loss(self, picks: list[torch.Tensor | None] | None = None) -> torch.Tensor:
+        """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2, tasks weighted equally; `picks`: per
+        stored task the rows of its memory to use (a mini-batch), None for all of them."""
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
         losses = []
-        for e, d, c_old in self.memory:  # one small matmul per stored task, off the policy's forward
+        for t, (e, d, c_old) in enumerate(self.memory):  # one small matmul per stored task, off the policy's forward
+            p = None if picks is None else picks[t]
+            if p is not None:
+                e, d, c_old = e[p], None if d is None else d[p], c_old[p]
             j = c_old.shape[1]
             c_now = self.coefficients(e.float(), _f32(d))[:, :j]  # (m, j)
             losses.append(0.5 * ((c_now - c_old.float()) ** 2).sum(-1).mean())
         return torch.stack(losses).mean()
+
+    def memory_sizes(self) -> list[int]:
+        """Stored router inputs per task."""
+        return [e.shape[0] for e, _, _ in self.memory]
+
+    def router_parameters(self) -> list[nn.Parameter]:
+        """What coefficient replay trains: the queries and, with top-any routing, the threshold."""
+        ps = [self.router] if self.router is not None else []
+        return ps + (list(self.threshold.parameters()) if self.threshold is not None else [])
 
     @torch.no_grad()
     def drift(self) -> list[tuple[float, float]]:
