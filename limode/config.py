@@ -156,8 +156,10 @@ class RunConfig(_Typed):
     pretrain: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20, lr=1e-3, eval_every=0))
     lifelong: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
-    # backbone the baselines start from: "dense" (the paper's TAIL-style comparison) or "dymoes"
-    # (every method on LiMoDE's pre-trained weights; one pre-training instead of two)
+    # backbone the baselines start from: "dense" (the paper's TAIL-style comparison), "dymoes"
+    # (every method on LiMoDE's pre-trained weights; one pre-training instead of two) or "scratch"
+    # (a dense policy that is not pre-trained, as LIBERO's published baseline rows, which the
+    # paper's SeqFT and ER rows are; only its input normalisation comes from the base tasks)
     baseline_backbone: str = "dense"
     threads: int = 2
     # parallel processes for the independent (seed, backbone) pre-trainings and (seed, method)
@@ -173,12 +175,12 @@ class RunConfig(_Typed):
             _at_least(self, name, low)
         if not self.seeds:
             raise ValueError("RunConfig.seeds must name at least one seed")
-        _check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes"))
+        _check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes", "scratch"))
 
     def backbone_policy(self, backbone: str) -> PolicyConfig:
         """The policy config of a backbone: "dymoes" puts this run's DyMoES section into it (the
-        one home of those settings; a checkpoint then carries them), "dense" has no MoE."""
-        _check_choice("backbone", backbone, ("dense", "dymoes"))
+        one home of those settings; a checkpoint then carries them), "dense" and "scratch" have no MoE."""
+        _check_choice("backbone", backbone, ("dense", "dymoes", "scratch"))
         return dataclasses.replace(self.policy, moe=self.dymoes if backbone == "dymoes" else None)
 
     def to_dict(self) -> dict[str, Any]:

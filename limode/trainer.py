@@ -97,14 +97,16 @@ def make_policy(cfg: RunConfig, bench, backbone: str) -> Policy:
 
 # ------------------------------------------------------------------------------ stage 1
 def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_dir: Path) -> Path:
-    """Multi-task pre-training on the base tasks with L_BC + lambda * sum L_RDR; returns the checkpoint dir."""
+    """Multi-task pre-training on the base tasks with L_BC + lambda * sum L_RDR; returns the checkpoint
+    dir. backbone="scratch": no training, the seeded initial weights with the base tasks' input
+    normalisation (the baselines trained from scratch on the lifelong sequence)."""
     seed_everything(seed)
     policy = make_policy(cfg, bench, backbone)
     tasks = list(demos)
     lang = task_embeddings(bench, tasks, cfg.policy.language)
     data = WindowDataset([demos[t] for t in tasks], lang, cfg.policy.history, list(policy.obs_shapes))
     policy.set_normalizer({k: (torch.as_tensor(m), torch.as_tensor(s)) for k, (m, s) in data.normalizer().items()})
-    tc = cfg.pretrain
+    tc = cfg.pretrain if backbone != "scratch" else dataclasses.replace(cfg.pretrain, epochs=0)
     opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
     steps_per_epoch = min(len(data) // tc.batch_size or 1, tc.max_steps_per_epoch or 1 << 30)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, tc.epochs * steps_per_epoch))

@@ -203,3 +203,25 @@ def test_a_learner_whose_end_task_changes_the_weights_gets_its_diagonal_re_measu
     finally:
         ev.close()
         LEARNERS.pop("test-perturbing")
+
+
+def test_baselines_from_scratch_start_from_untrained_weights(tmp_path):
+    """baseline_backbone=scratch (LIBERO's published baseline rows): the baselines' backbone is the
+    seeded initial policy, not trained on the base tasks; LiMoDE keeps its pre-trained DyMoES."""
+    from limode.benchmarks import get_benchmark
+    from limode.trainer import make_policy
+    from limode.utils import seed_everything
+
+    out = tmp_path / "r"
+    assert main(["run", "--preset", "smoke", "--methods", "seqft,limode", "--set", "baseline_backbone=scratch",
+                 "--set", "lifelong.epochs=1", "--out", str(out)]) == 0
+    cfg = get_preset("smoke")
+    seed_everything(0)
+    fresh = make_policy(cfg, get_benchmark("metaworld"), "scratch").state_dict()
+    scratch, spec = load_checkpoint(out / "pretrain" / "scratch-seed0")
+    assert spec["backbone"] == "scratch" and (out / "pretrain" / "dymoes-seed0").is_dir()
+    for name, t in scratch.state_dict().items():
+        if not name.startswith(("mean_", "std_")):  # input normalisation: the base tasks' statistics
+            assert torch.equal(t, fresh[name]), name
+    res = json.loads((out / "results.json").read_text())
+    assert set(res["methods"]) == {"seqft", "limode"}

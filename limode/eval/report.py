@@ -33,9 +33,17 @@ def format_table(results: dict) -> str:
     """Method x FWT / NBT / AUC (mean ± std over seeds when several), the per-seed AUCs, and the
     largest drop from a task's selected checkpoint to its entry in the row after it (what the
     learner's end_task did; 0 when it changes nothing)."""
+    from limode.learners import available, get_learner
+
     rows = [f"{'method':<10} {'FWT':>11} {'NBT':>11} {'AUC':>11} {'trainable':>10} {'replay/task':>12} "
             f"{'max drop':>8}  per-seed AUC"]
-    for m, rec in results["methods"].items():
+    told = {m: get_learner(m).told if m in available() else "?" for m in results["methods"]}
+    order = [t for t in TOLD_ORDER if t in told.values()] + sorted(set(told.values()) - set(TOLD_ORDER))
+    group = None
+    for m, rec in sorted(results["methods"].items(), key=lambda kv: order.index(told[kv[0]])):
+        if len(order) > 1 and told[m] != group:
+            group = told[m]
+            rows.append(f"-- told at evaluation: {group}")
         mt, sd = rec["metrics"], rec.get("metrics_std")
         fmt = (lambda k: f"{mt[k]:.3f}") if sd is None else (lambda k: f"{mt[k]:.3f}±{sd[k]:.3f}")
         rb = rec["replay_bytes_per_task"]
@@ -46,3 +54,7 @@ def format_table(results: dict) -> str:
         rows.append(f"{m:<10} {fmt('fwt'):>11} {fmt('nbt'):>11} {fmt('auc'):>11} {rec['trainable_params']:>10,} "
                     f"{replay:>12} {drop:>8}  {seeds}")
     return "\n".join(rows)
+
+
+# the groups of the metric table, by what a method is told at evaluation (Learner.told)
+TOLD_ORDER = ("nothing", "instruction lookup", "task id", "all data")

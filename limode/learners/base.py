@@ -29,6 +29,10 @@ class Learner:
     name = "base"
     backbone = "dense"  # which pre-trained backbone the learner starts from: "dense" or "dymoes"
     Config: type | None = None  # the learner's own settings (a typed dataclass), if it has any
+    # what the policy is told at evaluation besides the observation and instruction: "nothing",
+    # "instruction lookup" (a per-task module picked by matching the instruction), "task id"
+    # (the oracle task id picks per-task weights) or "all data" (joint training: an upper bound)
+    told = "nothing"
 
     def __init__(self, policy, train: TrainConfig | None = None, config=None):
         self.policy = policy

@@ -99,6 +99,7 @@ class KeySelector:
 @register("l2m")
 class L2M(Learner):
     name = "l2m"
+    told = "instruction lookup"
     Config = L2MConfig
 
     def __init__(self, policy, train=None, config=None):

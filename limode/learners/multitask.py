@@ -7,6 +7,7 @@ from limode.learners.base import Learner
 @register("multitask")
 class MultiTask(Learner):
     name = "multitask"
+    told = "all data"
 
     def training_data(self, k, demos, lang, history, keys):
         return WindowDataset(demos[:k + 1], lang[:k + 1], history, keys)

@@ -107,6 +107,7 @@ STRUCTURES["packnet"] = _rebuild
 @register("packnet")
 class PackNet(Learner):
     name = "packnet"
+    told = "task id"
     Config = PackNetConfig
 
     def __init__(self, policy, train=None, config=None):

@@ -30,6 +30,7 @@ class TAILConfig(_Typed):
 @register("tail")
 class TAIL(Learner):
     name = "tail"
+    told = "task id"
     Config = TAILConfig
 
     def __init__(self, policy, train=None, config=None):
