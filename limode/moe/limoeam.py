@@ -307,18 +307,31 @@ class LiMoEAM(ExpertBank):
 
     def replay_loss(self, picks: list[torch.Tensor | None] | None = None) -> torch.Tensor:
         """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2, tasks weighted equally; `picks`: per
-        stored task the rows of its memory to use (a mini-batch), None for all of them."""
+        stored task the rows of its memory to use (a mini-batch), None for all of them. Every
+        stored task's rows go through the router in one call: the targets C_j are padded to the
+        widest j and masked."""
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
-        losses = []
-        for t, (e, d, c_old) in enumerate(self.memory):  # one small matmul per stored task, off the policy's forward
+        es, ds, targets, counts = [], [], [], []
+        for t, (e, d, c_old) in enumerate(self.memory):
             p = None if picks is None else picks[t]
-            if p is not None:
-                e, d, c_old = e[p], None if d is None else d[p], c_old[p]
-            j = c_old.shape[1]
-            c_now = self.coefficients(e.float(), _f32(d))[:, :j]  # (m, j)
-            losses.append(0.5 * ((c_now - c_old.float()) ** 2).sum(-1).mean())
-        return torch.stack(losses).mean()
+            if p is not None:  # index_select: several times faster than advanced indexing here
+                e, c_old = e.index_select(0, p), c_old.index_select(0, p)
+                d = None if d is None else d.index_select(0, p)
+            es.append(e)
+            ds.append(d)
+            targets.append(c_old)
+            counts.append(e.shape[0])
+        J = max(c.shape[1] for c in targets)
+        x = torch.cat(es).float()  # (M, C_in)
+        dyn = None if ds[0] is None else torch.cat(ds).float()
+        c_now = self.coefficients(x, dyn)[:, :J]  # (M, J)
+        target = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in targets]).float()  # (M, J)
+        width = torch.tensor([c.shape[1] for c in targets]).repeat_interleave(torch.tensor(counts))  # (M,)
+        mask = torch.arange(J)[None, :] < width[:, None]  # (M, J): columns 1..j of a task-j row
+        w = torch.tensor([1.0 / (n * len(counts)) for n in counts]).repeat_interleave(torch.tensor(counts))  # (M,)
+        err = torch.where(mask, c_now - target, torch.zeros((), dtype=c_now.dtype))
+        return (0.5 * (err ** 2).sum(-1) * w).sum()
 
     def memory_sizes(self) -> list[int]:
         """Stored router inputs per task."""
