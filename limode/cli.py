@@ -19,7 +19,24 @@ def _csv(s: str) -> tuple[str, ...]:
 
 
 def _ints(s: str) -> tuple[int, ...]:
-    return tuple(int(x) for x in _csv(s))
+    try:
+        return tuple(int(x) for x in _csv(s))
+    except ValueError:
+        raise ValueError(f"--seeds: expected comma-separated integers, got {s!r}") from None
+
+
+def _int_in(low: int, high: int | None = None):
+    """An argparse type: an integer in [low, high]; anything else is a usage error naming the flag."""
+    def parse(raw: str) -> int:
+        try:
+            v = int(raw)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {raw!r}") from None
+        if v < low or (high is not None and v > high):
+            raise argparse.ArgumentTypeError(f"must be {'>= ' + str(low) if high is None else f'in [{low}, {high}]'}, "
+                                             f"got {v}")
+        return v
+    return parse
 
 
 def add_common(p: argparse.ArgumentParser, eval_episodes: bool = True) -> None:
@@ -457,8 +474,8 @@ def main(argv=None) -> int:
     p.add_argument("--split", "--suite", dest="split",
                    help="task split: cw10 (default), base or mt50 on metaworld; libero_object (default), "
                         "libero_spatial, libero_goal, libero_10 or libero_90 on libero")
-    p.add_argument("--image-size", type=int, help="camera image size in image mode (LIBERO default 128)")
-    p.add_argument("--episodes", type=int, default=20, dest="n", help="successful demos per task (default 20)")
+    p.add_argument("--image-size", type=_int_in(1), help="camera image size in image mode (LIBERO default 128)")
+    p.add_argument("--episodes", type=_int_in(1), default=20, dest="n", help="successful demos per task (default 20)")
     p.add_argument("--out", help="output folder (default: the cache or --data-dir)")
     p.add_argument("--format", choices=("hdf5", "lerobot"), default="hdf5",
                    help="hdf5 (one file per task, LIBERO layout) or lerobot (a LeRobotDataset v3.0 folder at --out)")
@@ -472,7 +489,7 @@ def main(argv=None) -> int:
     p.add_argument("--backbone", default="dymoes", choices=("dymoes", "dense"),
                    help="dymoes (LiMoDE) or dense (the baselines' backbone)")
     p.add_argument("--tasks", help="comma-separated base tasks (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_int_in(0), default=0)
     p.add_argument("--out", help="run directory; the checkpoint goes to OUT/pretrain/<backbone>-seed<seed>")
     p.set_defaults(fn=cmd_pretrain)
 
@@ -482,7 +499,7 @@ def main(argv=None) -> int:
                    "unless --resume")
     p.add_argument("--method", default="limode", help="limode, seqft, er, tail or multitask")
     p.add_argument("--tasks", help="comma-separated lifelong tasks in order (default: the preset's)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_int_in(0), default=0)
     p.add_argument("--out", help="run directory (default: runs/<preset>-lifelong)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the stopped `limode lifelong` run in RUN_DIR")
     p.set_defaults(fn=cmd_lifelong)
@@ -494,7 +511,7 @@ def main(argv=None) -> int:
                    "(ws://HOST:PORT); the same episodes, every action from the server")
     p.add_argument("--api-key", help="the server's API key (default: $LIMODE_API_KEY)")
     p.add_argument("--tasks", help="comma-separated tasks (default: those the checkpoint learned)")
-    p.add_argument("--max-steps", type=int, help="step cap per episode")
+    p.add_argument("--max-steps", type=_int_in(1), help="step cap per episode")
     p.add_argument("--json", help="also write the success rates to this JSON file")
     p.set_defaults(fn=cmd_eval)
 
@@ -502,18 +519,18 @@ def main(argv=None) -> int:
                        "batching concurrent clients")
     p.add_argument("checkpoint", help="checkpoint directory (config.json + model.safetensors)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000, help="port (default 8000; 0 picks a free one)")
+    p.add_argument("--port", type=_int_in(0, 65535), default=8000, help="port (default 8000; 0 picks a free one)")
     p.add_argument("--task", help="task of connections that name none")
     p.add_argument("--api-key", help="require this key (header 'Authorization: Api-Key KEY'); "
                    "default: $LIMODE_API_KEY, none if unset")
-    p.add_argument("--max-batch", type=int, default=32, help="observations per batched forward (default 32)")
+    p.add_argument("--max-batch", type=_int_in(1), default=32, help="observations per batched forward (default 32)")
     p.add_argument("--batch-window-ms", type=float, default=2.0,
                    help="how long a batch waits for more clients' observations (default 2 ms)")
-    p.add_argument("--max-queue", type=int, default=256, help="pending observations before clients wait (default 256)")
-    p.add_argument("--max-message-bytes", type=int, default=4 << 20,
+    p.add_argument("--max-queue", type=_int_in(1), default=256, help="pending observations before clients wait (default 256)")
+    p.add_argument("--max-message-bytes", type=_int_in(1), default=4 << 20,
                    help="larger frames close their connection (default 4 MiB)")
-    p.add_argument("--max-connections", type=int, default=256, help="more are refused with 503 (default 256)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads of the inference thread (default 1)")
+    p.add_argument("--max-connections", type=_int_in(1), default=256, help="more are refused with 503 (default 256)")
+    p.add_argument("--threads", type=_int_in(1), default=1, help="torch threads of the inference thread (default 1)")
     p.set_defaults(fn=cmd_serve)
 
     p = sub.add_parser("ablate", help="the paper's stage-2 ablations: LiMoDE re-run with one switch changed per "
@@ -524,8 +541,8 @@ def main(argv=None) -> int:
                    "frozen-router, top-any; `replay`: Tab. 5's replay rows, memory size and top-k)")
     p.add_argument("--preset", choices=sorted(PRESETS),
                    help="the run's preset, for a run still in progress (default: its results.json)")
-    p.add_argument("--tasks", type=int, help="run every row on the first N lifelong tasks only")
-    p.add_argument("--jobs", type=int, default=2, help="parallel processes, 1 torch thread each (default 2)")
+    p.add_argument("--tasks", type=_int_in(1), help="run every row on the first N lifelong tasks only")
+    p.add_argument("--jobs", type=_int_in(1), default=2, help="parallel processes, 1 torch thread each (default 2)")
     p.set_defaults(fn=cmd_ablate)
 
     p = sub.add_parser("sweep", help="a grid of config changes x seeds, one run directory per cell, cells in "
@@ -538,7 +555,7 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
     p.add_argument("--methods", help="comma-separated methods (default: the preset's)")
     p.add_argument("--address", help="an existing Ray cluster (default: start a local one)")
-    p.add_argument("--cpus", type=int, help="CPUs of the local Ray instance, one cell each (default 2)")
+    p.add_argument("--cpus", type=_int_in(1), help="CPUs of the local Ray instance, one cell each (default 2)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="a setting for every cell (as in `limode run --set`)")
     p.add_argument("--out", help="sweep directory (default: runs/sweep-<preset>)")
@@ -548,9 +565,9 @@ def main(argv=None) -> int:
                        "K per phase, expert activation, LiMoEAM coefficients per task, K against visual dynamics")
     p.add_argument("checkpoint", help="checkpoint directory (a DyMoES pre-training or a LiMoDE lifelong one)")
     p.add_argument("--task", help="comma-separated tasks (default: those the checkpoint learned)")
-    p.add_argument("--episodes", type=int, default=3, help="episodes per task (default 3)")
-    p.add_argument("--max-steps", type=int, help="step cap per episode (default: the benchmark's)")
-    p.add_argument("--threads", type=int, help="torch threads (default 1)")
+    p.add_argument("--episodes", type=_int_in(1), default=3, help="episodes per task (default 3)")
+    p.add_argument("--max-steps", type=_int_in(1), help="step cap per episode (default: the benchmark's)")
+    p.add_argument("--threads", type=_int_in(1), help="torch threads (default 1)")
     p.add_argument("--out", help="output folder (default: CHECKPOINT/analysis)")
     p.set_defaults(fn=cmd_analyze)
 
@@ -558,7 +575,7 @@ def main(argv=None) -> int:
                        "finished runs: metric table, bars, success matrices, learning curves, configs")
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories holding results.json")
     p.add_argument("--out", help="output folder (default: RUN_DIR/report for one run; required for several)")
-    p.add_argument("--analyze", type=int, default=0, metavar="EPISODES",
+    p.add_argument("--analyze", type=_int_in(0), default=0, metavar="EPISODES",
                    help="first run `limode analyze` with this many episodes per task on every final LiMoDE "
                         "checkpoint without an analysis (default 0: include only existing analyses)")
     p.set_defaults(fn=cmd_report)
@@ -568,12 +585,12 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="small", choices=("small", "paper"),
                    help="small: the policy the CPU presets train; paper: CLIP ViT-B/32 at the paper's sizes")
     p.add_argument("--json", help="also write the results to this JSON file")
-    p.add_argument("--repeats", type=int, default=50, help="timed inference runs per model (median reported)")
-    p.add_argument("--rounds", type=int, default=5,
+    p.add_argument("--repeats", type=_int_in(1), default=50, help="timed inference runs per model (median reported)")
+    p.add_argument("--rounds", type=_int_in(1), default=5,
                    help="interleaved rounds: every model is timed once per round (default 5); medians over rounds")
-    p.add_argument("--threads", type=int, help="torch threads (default 2)")
+    p.add_argument("--threads", type=_int_in(1), help="torch threads (default 2)")
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
-    p.add_argument("--train-batch", type=int, help="training-step batch (default 32; paper preset on a CPU: 2)")
+    p.add_argument("--train-batch", type=_int_in(1), help="training-step batch (default 32; paper preset on a CPU: 2)")
     p.add_argument("--compile", action="store_true", help="torch.compile the control step")
     p.add_argument("--no-throughput", action="store_true", help="skip the data-loader and evaluation rows")
     p.add_argument("--serve", action="store_true", help="instead: `limode serve` on loopback, latency percentiles "

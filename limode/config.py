@@ -175,6 +175,15 @@ class RunConfig(_Typed):
             _at_least(self, name, low)
         if not self.seeds:
             raise ValueError("RunConfig.seeds must name at least one seed")
+        if any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in self.seeds):
+            raise ValueError(f"RunConfig.seeds must be non-negative integers, got {list(self.seeds)}")
+        if not self.methods:
+            raise ValueError("RunConfig.methods must name at least one method")
+        for name in ("seeds", "methods"):
+            values = list(getattr(self, name))
+            if len(set(values)) != len(values):
+                dup = sorted({str(v) for v in values if values.count(v) > 1})
+                raise ValueError(f"RunConfig.{name} names {', '.join(dup)} more than once")
         _check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes", "scratch"))
 
     def backbone_policy(self, backbone: str) -> PolicyConfig:

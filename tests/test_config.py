@@ -1,5 +1,6 @@
 """Typed configuration: `--set` and config files are checked against the fields' types and ranges
 before any work starts, through the real CLI and the real training loop."""
+import contextlib
 import json
 
 import pytest
@@ -135,3 +136,24 @@ def test_lifelong_refuses_pre_training_settings_it_would_ignore(tmp_path, capsys
                  "--out", str(tmp_path / "out")])
     assert code == 2 and "do not apply to `limode lifelong`" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["run", "--seeds", "0,0"], "RunConfig.seeds names 0 more than once"),
+    (["run", "--methods", "seqft,seqft"], "RunConfig.methods names seqft more than once"),
+    (["run", "--methods", ","], "RunConfig.methods must name at least one method"),
+    (["run", "--seeds", "-1"], "RunConfig.seeds must be non-negative integers"),
+    (["run", "--seeds", "x"], "--seeds: expected comma-separated integers"),
+    (["run", "--jobs", "0"], "RunConfig.jobs must be >= 1, got 0"),
+    (["eval", "--checkpoint", "nowhere", "--max-steps", "0"], "argument --max-steps: must be >= 1, got 0"),
+    (["serve", "nowhere", "--port", "70000"], "argument --port: must be in [0, 65535], got 70000"),
+])
+def test_arguments_that_would_change_an_experiment_are_refused_before_anything_is_written(tmp_path, capsys, argv, message):
+    from limode.cli import main
+
+    out = tmp_path / "run"
+    argv = argv + (["--out", str(out)] if argv[0] == "run" else [])
+    with pytest.raises(SystemExit) if argv[0] != "run" else contextlib.nullcontext():
+        assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
