@@ -389,6 +389,16 @@ def evidence() -> RunConfig:
 
 
 @preset
+def evidence_reverse() -> RunConfig:
+    """`evidence` with its five lifelong tasks in reverse order (LIBERO's task-order question):
+    the same base tasks, so `--pretrained` reuses an `evidence` run's pre-trained checkpoints."""
+    cfg = evidence()
+    cfg.name = "evidence-reverse"
+    cfg.lifelong_tasks = tuple(reversed(cfg.lifelong_tasks))
+    return cfg
+
+
+@preset
 def cw10() -> RunConfig:
     """The full protocol: 40 base tasks, the 10 CW10 tasks, 3 seeds, all methods."""
     from limode.benchmarks.metaworld import BASE_TASKS, CW10
