@@ -121,15 +121,35 @@ def load_state(path: Path) -> dict:
                          f"job from its first task") from None
 
 
+_IDENTITY: dict = {}  # (path, size, mtime) -> content hash of a checkpoint's files
+
+
+def checkpoint_identity(directory: Path) -> str:
+    """A hash of a checkpoint's contents (config.json and model.safetensors), not of where it lies:
+    a run directory that is moved or copied keeps its jobs' fingerprints."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name in ("config.json", "model.safetensors"):
+        path = Path(directory) / name
+        st = path.stat()
+        key = (str(path.resolve()), st.st_size, st.st_mtime_ns)
+        if key not in _IDENTITY:
+            _IDENTITY[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+        h.update(_IDENTITY[key].encode())
+    return h.hexdigest()[:16]
+
+
 def job_fingerprint(config: dict, method: str, seed: int, tasks, pretrained) -> str:
     """What a job's saved state and record depend on: the run's settings (less those that do not
-    change results: the method list, processes, threads), method, seed, tasks, the backbone."""
+    change results: the method list, processes, threads), method, seed,
+    tasks and the backbone's contents."""
     import hashlib
 
     keep = {k: v for k, v in config.items() if k not in ("methods", "jobs", "threads", "name")}
     keep["eval"] = {k: v for k, v in keep.get("eval", {}).items() if k != "workers"}
     blob = json.dumps({"config": keep, "method": method, "seed": seed, "tasks": list(tasks),
-                       "pretrained": str(Path(pretrained).resolve()) if pretrained is not None else None},
+                       "pretrained": checkpoint_identity(pretrained) if pretrained is not None else None},
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 

@@ -421,8 +421,20 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
                 if ck is not None:
                     reused[(s, b)] = ck
                     log(f"pre-trained {b} seed {s}: reusing {ck}")
-    done = {(s, m): rec for s in cfg.seeds for m in cfg.methods
-            if (rec := rundir.read_record(out, m, s)) is not None}
+    def finished(s: int, m: str) -> dict | None:
+        """The job's record if it finished with this run's settings and backbone (a record copied
+        from another run, or one whose backbone is gone, is refused, not merged)."""
+        if not rundir.record_path(out, m, s).exists():
+            return None
+        ck = reused.get((s, backbone_of(m, cfg)))
+        if ck is None:
+            raise ValueError(f"{rundir.record_path(out, m, s)}: its pre-trained backbone "
+                             f"({backbone_of(m, cfg)}, seed {s}) is not in {out / 'pretrain'}"
+                             + (f" nor {pretrained}" if pretrained is not None else "")
+                             + ", so the record cannot be checked; delete it to redo that job")
+        return rundir.read_record(out, m, s, rundir.job_fingerprint(cfg.to_dict(), m, s, list(life), ck))
+
+    done = {(s, m): rec for s in cfg.seeds for m in cfg.methods if (rec := finished(s, m)) is not None}
     if done:
         log(f"resumed: {len(done)} of {len(cfg.seeds) * len(cfg.methods)} (seed, method) jobs already finished")
     if cfg.jobs > 1:

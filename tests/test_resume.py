@@ -188,3 +188,23 @@ def test_a_saved_job_with_other_settings_is_refused(reference, tmp_path):
             lifelong(cfg, bench, "seqft", 0, ck, one, ev, tmp_path)
     finally:
         ev.close()
+
+
+def test_a_moved_run_resumes_and_a_foreign_record_is_refused(reference, tmp_path, capsys):
+    """The job fingerprint names the backbone by its contents, not its path: a run directory
+    copied elsewhere resumes (nothing redone); a record copied in from a run with other settings
+    is refused on --resume, naming the file, instead of being merged into results.json."""
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(reference, moved)
+    before = json.loads((moved / "results.json").read_text())
+    assert main(["run", "--resume", str(moved)]) == 0
+    assert _strip(json.loads((moved / "results.json").read_text())["methods"]) == _strip(before["methods"])
+    other = tmp_path / "other"
+    assert main(["run", "--preset", "smoke", "--methods", "er", "--set", "lifelong.epochs=1",
+                 "--out", str(other)]) == 0
+    shutil.copy(other / "records" / "er-seed0.json", moved / "records" / "er-seed0.json")
+    assert main(["run", "--resume", str(moved)]) == 2
+    err = capsys.readouterr().err
+    assert "er-seed0.json was saved by a job with other settings" in err
