@@ -93,6 +93,27 @@ def log_event(out: Path | None, event: str, **fields) -> None:
         os.close(fd)
 
 
+def earlier_wall_s(out: Path) -> float:
+    """Seconds the run's earlier sessions took, from log.jsonl: each from its "start" or
+    "resume" event to its last event before the next "resume" (the last one, this session's own
+    "resume", is not counted). A session killed between events loses the time after its last."""
+    path = Path(out) / "log.jsonl"
+    if not path.exists():
+        return 0.0
+    sessions: list[list[float]] = []
+    for line in path.read_text().splitlines():
+        try:
+            ev = json.loads(line)
+            t, kind = float(ev["time"]), ev["event"]
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            continue  # a line cut by a kill
+        if kind in ("start", "resume") or not sessions:
+            sessions.append([t, t])
+        else:
+            sessions[-1][1] = t
+    return sum(end - begin for begin, end in sessions[:-1])
+
+
 def job_name(method: str, seed: int) -> str:
     return f"{method}-seed{seed}"
 

@@ -476,7 +476,8 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
         "preset": cfg.name,
         "seeds": list(cfg.seeds),
         "methods": {m: aggregate(r, cfg.seeds) for m, r in per_method.items()},
-        "wall_s": round(time.time() - t0, 1),
+        # a resumed run: the time of its earlier sessions too (up to their last logged event)
+        "wall_s": round(time.time() - t0 + (rundir.earlier_wall_s(out) if resume else 0.0), 1),
         "config": cfg.to_dict(),
         "provenance": provenance(),
     }

@@ -75,6 +75,7 @@ def atomic_write(path: Path):
     tmp = atomic_path(path)
     try:
         yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())  # again: some writers (safetensors) replace the file with a 0600 one
         fd = os.open(tmp, os.O_RDONLY)
         try:
             os.fsync(fd)

@@ -225,3 +225,14 @@ def test_baselines_from_scratch_start_from_untrained_weights(tmp_path):
             assert torch.equal(t, fresh[name]), name
     res = json.loads((out / "results.json").read_text())
     assert set(res["methods"]) == {"seqft", "limode"}
+
+
+def test_checkpoint_files_get_the_mode_of_a_plainly_created_file(tmp_path):
+    import os
+
+    pcfg = PolicyConfig(embed_dim=16, n_layers=1, n_heads=2, history=3, language="onehot")
+    save_checkpoint(Policy(pcfg, SHAPES, 4, 3), tmp_path / "ck")
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in ("model.safetensors", "config.json"):
+        assert os.stat(tmp_path / "ck" / name).st_mode & 0o777 == 0o666 & ~mask, name

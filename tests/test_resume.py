@@ -126,6 +126,7 @@ def test_run_directory_rules(reference, tmp_path, capsys):
     assert main(["run", "--resume", str(reference)]) == 0
     after = json.loads((reference / "results.json").read_text())
     assert _strip(after["methods"]) == _strip(before["methods"])
+    assert after["wall_s"] >= before["wall_s"]  # the first session's time is kept
     assert not Path("MUJOCO_LOG.TXT").exists()
 
 
