@@ -72,3 +72,15 @@ def test_report_of_several_runs_side_by_side(two_runs, tmp_path, capsys):
     assert "±" in dom  # run b has two seeds: mean ± std
     assert main(["report", str(tmp_path / "missing")]) == 2
     assert "results.json not found" in capsys.readouterr().err
+    assert not (tmp_path / "missing").exists()  # nothing created where nothing was found
+    (tmp_path / "empty").mkdir()
+    assert main(["report", str(tmp_path / "empty")]) == 2
+    assert list((tmp_path / "empty").iterdir()) == []  # a later `limode run --out` there is not refused
+
+
+def test_runs_of_the_same_name_get_distinct_labels(tmp_path):
+    from limode.eval.html import _labels
+
+    runs = [tmp_path / "x" / "run", tmp_path / "y" / "run"]
+    assert _labels(runs, [{}, {}]) == ["x/run", "y/run"]
+    assert _labels(runs[:1], [{"preset": "smoke"}]) == ["smoke"]

@@ -43,8 +43,17 @@ def _fmt(m: dict, sd: dict | None, key: str) -> str:
     return f"{m[key]:.3f}" + (f" ± {sd[key]:.3f}" if sd else "")
 
 
-def _label(run_dir: Path, res: dict, n_runs: int) -> str:
-    return Path(run_dir).name if n_runs > 1 else (res.get("preset") or Path(run_dir).name)
+def _labels(run_dirs: list[Path], results: list[dict]) -> list[str]:
+    """One label per run: its preset when alone, else its directory name, made distinct by as
+    many parent folders as it takes (two runs both named `run` are `a/run` and `b/run`)."""
+    if len(run_dirs) == 1:
+        return [results[0].get("preset") or Path(run_dirs[0]).name]
+    parts = [Path(d).resolve().parts for d in run_dirs]
+    for depth in range(1, max(len(p) for p in parts) + 1):
+        labels = ["/".join(p[-depth:]) for p in parts]
+        if len(set(labels)) == len(labels):
+            return labels
+    return [f"{lab} ({i + 1})" for i, lab in enumerate(labels)]  # the same directory given twice
 
 
 def write_report(run_dirs: list[Path], out: Path, analyze_episodes: int = 0) -> Path:
@@ -55,12 +64,13 @@ def write_report(run_dirs: list[Path], out: Path, analyze_episodes: int = 0) -> 
     out = Path(out)
     if analyze_episodes > 0:
         _analyze_missing(run_dirs, analyze_episodes)
+    runs = [(Path(d), _load(d)) for d in run_dirs]  # every input read before anything is created
     out.mkdir(parents=True, exist_ok=True)
-    runs = [(Path(d), _load(d)) for d in run_dirs]
+    labels = _labels([d for d, _ in runs], [res for _, res in runs])
     figs: list[tuple[str, Path]] = []
     rows, bars, costs = [], [], []
     for i, (d, res) in enumerate(runs):
-        label = _label(d, res, len(runs))
+        label = labels[i]
         epochs = _eval_epochs(res)
         for m, rec in res["methods"].items():
             name = f"{label} / {m}" if len(runs) > 1 else m
