@@ -269,6 +269,9 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         selected.append(best)  # the restored checkpoint's success, before end_task
         selected_epoch.append(at)  # its index in the curve (0: before training)
         drift.append(learner.router_drift())
+        probe = learner.probe(k, evaluate, lambda j: learner.training_data(j, demo_list, lang, cfg.policy.history, keys))
+        if probe is not None:
+            rows.setdefault("probes", []).append(probe)
         log(f"[{method} seed {seed}] after task {k + 1}/{K} ({task}): curve {np.round(curve, 2).tolist()}, "
             f"selected {best:.2f}, row {np.round(S[k][:k + 1], 2).tolist()}")
         if spath is not None:  # everything the next task depends on, RNG states included
@@ -289,6 +292,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "selected_epoch": selected_epoch,
         "eval_epochs": eval_epochs(tc),
         "router_drift": drift if any(d is not None for d in drift) else None,
+        **({"probes": rows["probes"]} if rows.get("probes") else {}),
         "metrics": lifelong_metrics(S, curves),
         "trainable_params": learner.trainable_params(),
         "total_params": learner.total_params(),

@@ -214,7 +214,7 @@ def test_baselines_from_scratch_start_from_untrained_weights(tmp_path):
 
     out = tmp_path / "r"
     assert main(["run", "--preset", "smoke", "--methods", "seqft,limode", "--set", "baseline_backbone=scratch",
-                 "--set", "lifelong.epochs=1", "--out", str(out)]) == 0
+                 "--set", "lifelong.epochs=1", "--set", "limode.probe_forgetting=true", "--out", str(out)]) == 0
     cfg = get_preset("smoke")
     seed_everything(0)
     fresh = make_policy(cfg, get_benchmark("metaworld"), "scratch").state_dict()
@@ -225,6 +225,9 @@ def test_baselines_from_scratch_start_from_untrained_weights(tmp_path):
             assert torch.equal(t, fresh[name]), name
     res = json.loads((out / "results.json").read_text())
     assert set(res["methods"]) == {"seqft", "limode"}
+    probes = res["methods"]["limode"]["per_seed"][0]["probes"]  # the forgetting probe after task 2
+    assert [p["after_task"] for p in probes] == [1] and probes[0]["old"][0]["task"] == 0
+    assert {"success", "later_experts_out", "group_restored", "input_drift"} <= set(probes[0]["old"][0])
 
 
 def test_checkpoint_files_get_the_mode_of_a_plainly_created_file(tmp_path):

@@ -414,3 +414,40 @@ def test_er_memory_keeps_each_tasks_first_windows_as_libero_does():
         same = torch.equal(learner.memory["actions"], first["actions"])
         assert same == (memory == "first")
     assert stored["random"]["actions"].shape == stored["first"]["actions"].shape
+
+
+def test_forgetting_probe_restores_routing_group_by_group():
+    """limode.probe_forgetting: with every layer group's routing put back to its state after
+    task j the policy is exactly the one task j ended with (only routers change after a task);
+    one group restored changes only that group; the routers are as before once the probe ends."""
+    learner, c = make("limode")
+    c.learners["limode"].probe_forgetting = True
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    data_of = lambda j: learner.training_data(j, ds, lang, 3, list(SHAPES))  # noqa: E731
+    outputs = []
+    probe_batch = data_of(0).batch(np.arange(12))
+    for k in range(3):
+        _train(learner, data_of(k), k, epochs=2, seed=k)
+        learner.policy.eval()
+        with torch.no_grad():
+            outputs.append(learner.policy.distribution(probe_batch["obs"], probe_batch["lang"])[0].clone())
+    assert len(learner.router_states) == 3
+    before = {n: t.clone() for n, t in learner.policy.state_dict().items()}
+    with torch.no_grad():
+        with learner.routing_as_after(0):
+            torch.testing.assert_close(learner.policy.distribution(probe_batch["obs"], probe_batch["lang"])[0], outputs[0])
+        now = learner.policy.distribution(probe_batch["obs"], probe_batch["lang"])[0]
+        assert not torch.allclose(now, outputs[0])
+        with learner.routing_as_after(0, ["head"]):
+            partly = learner.policy.distribution(probe_batch["obs"], probe_batch["lang"])[0]
+        assert not torch.allclose(partly, now) and not torch.allclose(partly, outputs[0])
+    for n, t in learner.policy.state_dict().items():
+        assert torch.equal(t, before[n]), n
+    calls = []
+    probe = learner.probe(2, lambda j: calls.append(j) or 0.5, data_of)
+    groups = set(learner.bank_groups)
+    assert probe["after_task"] == 2 and [e["task"] for e in probe["old"]] == [0, 1]
+    assert set(probe["old"][0]["group_restored"]) == groups == set(probe["old"][0]["input_drift"])
+    assert len(calls) == 2 * (2 + len(groups))
+    assert all(v >= 0 for e in probe["old"] for v in e["input_drift"].values())

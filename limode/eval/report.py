@@ -23,7 +23,7 @@ def aggregate(per_seed: list[dict], seeds) -> dict:
     rec["selected_epoch"] = [r.get("selected_epoch") for r in per_seed]
     rec["eval_epochs"] = first.get("eval_epochs")
     rec["per_seed"] = [dict(seed=s, **{k: r.get(k) for k in ("success_matrix", "curves", "selected", "selected_epoch",
-                                                       "router_drift",
+                                                       "router_drift", "probes",
                                                        "metrics", "wall_s", "train_s", "eval_s")})
                        for s, r in zip(seeds, per_seed)]
     return rec

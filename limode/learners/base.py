@@ -96,6 +96,11 @@ class Learner:
     def replay_bytes_per_task(self) -> list[int]:
         return []
 
+    def probe(self, k: int, evaluate, data_of) -> dict | None:
+        """Diagnostics after task k's row (None: none); evaluate(j) rolls out task j on the current
+        policy, data_of(j) gives task j's training windows."""
+        return None
+
     def router_drift(self) -> dict | None:
         """How far the routing of earlier tasks has moved (learners with a router; None otherwise)."""
         return None

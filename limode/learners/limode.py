@@ -29,6 +29,7 @@ per layer and task (0: no cap; the memory-size ablation). Stored in fp16; its si
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,10 @@ class LiMoDEConfig(_Typed):
             coefficients of the earlier tasks (capped at the epochs per task; 0 = none).
         post_replay_epochs: router-only replay epochs after each task over the memory of every
             task so far (paper: 10; 0 = none).
+        probe_forgetting: diagnostics (costs rollouts): after each task, for every earlier task j,
+            its success with one layer group's routing put back to its state after task j (later
+            experts left out there), with later experts left out everywhere, and how far each
+            group's router inputs moved; written to the job record under "probes".
         scopes: the policy's sub-modules that get experts: "encoders" (observation encoders and
             their FiLM layers), "transformer" (the temporal decoder), "head" (every linear of the
             GMM head: without it the pre-trained head's near-deterministic mixtures (std ~1e-3)
@@ -94,6 +99,7 @@ class LiMoDEConfig(_Typed):
     replay_weight: float = 1.0
     replay_epochs: int = 10
     post_replay_epochs: int = 10
+    probe_forgetting: bool = False
     scopes: tuple[str, ...] = ("encoders", "transformer", "head")
     targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
 
@@ -107,6 +113,19 @@ class LiMoDEConfig(_Typed):
         _check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "random"))
         _check_choice("LiMoDEConfig.routing", self.routing, ("top_k", "top_any"))
         check_placement(type(self).__name__, self.scopes, self.targets)
+
+
+def layer_group(name: str) -> str:
+    """The layer group of an adapted linear, by its module name (forgetting diagnostics)."""
+    if name.startswith("encoders."):
+        if ".film." in name:
+            return "film"
+        return "proprio encoder" if name.startswith("encoders.proprio.") else "visual encoder"
+    if ".attn." in name:
+        return "attention"
+    if ".ffn." in name:
+        return "ffn"
+    return "head" if name.startswith("head.") else "other"
 
 
 @register("limode")
@@ -127,6 +146,9 @@ class LiMoDE(Learner):
         self.epoch = 0
         self.rng = np.random.default_rng(torch.initial_seed() + 2)  # the run's seed (seed_everything)
         self.post_replay_losses: list[list[float]] = []  # per task: L_RS on the memory after each replay epoch
+        names = {id(m): n for n, m in policy.named_modules()}
+        self.bank_groups = [layer_group(names[id(b)]) for b in self.banks]
+        self.router_states: list[list[list[torch.Tensor]]] = []  # probe_forgetting: per task, per bank
 
     def start_task(self, k, data=None):
         self.task, self.epoch = k, 0
@@ -218,11 +240,67 @@ class LiMoDE(Learner):
 
     def end_task(self, k, data):
         e = self.config
-        if not e.replay or e.shared_expert:
-            return
-        for b, (inputs, dyn) in zip(self.banks, self.router_inputs(data)):
-            b.remember(inputs, dyn)
-        self.post_replay()
+        if e.replay and not e.shared_expert:
+            for b, (inputs, dyn) in zip(self.banks, self.router_inputs(data)):
+                b.remember(inputs, dyn)
+            self.post_replay()
+        if e.probe_forgetting:
+            self.router_states.append([[p.detach().clone() for p in b.router_parameters()] for b in self.banks])
+
+    # ------------------------------------------------------------ forgetting diagnostics
+    @contextlib.contextmanager
+    def routing_as_after(self, j: int, groups=None, routers: bool = True):
+        """Inside, the layers of `groups` (None: all) route among experts 0..j alone and, with
+        `routers`, with their router (queries, threshold) as it was after task j: with every group
+        restored the policy is the one task j ended with (experts and backbone do not change)."""
+        picked = [(b, s) for b, g, s in zip(self.banks, self.bank_groups, self.router_states[j])
+                  if groups is None or g in groups]
+        saved = [[p.detach().clone() for p in b.router_parameters()] for b, _ in picked]
+        try:
+            with torch.no_grad():
+                for b, state in picked:
+                    b.expert_limit = j + 1
+                    if routers:
+                        for p, v in zip(b.router_parameters(), state):
+                            p[tuple(slice(0, n) for n in v.shape)].copy_(v)  # the router's first j+1 columns
+            yield
+        finally:
+            with torch.no_grad():
+                for (b, _), old in zip(picked, saved):
+                    b.expert_limit = None
+                    for p, v in zip(b.router_parameters(), old):
+                        p.copy_(v)
+
+    def probe(self, k: int, evaluate, data_of) -> dict | None:
+        """probe_forgetting: after task k, for each earlier task j: success as it is, with later
+        experts left out everywhere (admixture), with each layer group's routing as after task j
+        alone; and per group the mean relative distance between the router inputs stored for j
+        and the ones the current model computes on the same windows and tokens (input drift)."""
+        if not self.config.probe_forgetting or k == 0:
+            return None
+        groups = list(dict.fromkeys(self.bank_groups))
+        out = []
+        for j in range(k):
+            was = self.task
+            self.task = j  # router_inputs draws the same windows and tokens as when j was stored
+            try:
+                now = self.router_inputs(data_of(j))
+            finally:
+                self.task = was
+            drift: dict[str, list[float]] = {g: [] for g in groups}
+            for b, g, (x, _) in zip(self.banks, self.bank_groups, now):
+                if b.memory:
+                    e = b.memory[j][0].float()
+                    drift[g].append(float(((x - e).norm(dim=-1) / e.norm(dim=-1).clamp(min=1e-6)).mean()))
+            entry = {"task": j, "success": evaluate(j), "input_drift": {g: float(np.mean(v)) for g, v in drift.items() if v}}
+            with self.routing_as_after(j, routers=False):
+                entry["later_experts_out"] = evaluate(j)
+            entry["group_restored"] = {}
+            for g in groups:
+                with self.routing_as_after(j, [g]):
+                    entry["group_restored"][g] = evaluate(j)
+            out.append(entry)
+        return {"after_task": k, "old": out}
 
     def post_replay(self) -> list[float]:
         """The after-task coefficient replay: `post_replay_epochs` router-only epochs over every

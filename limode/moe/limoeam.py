@@ -166,6 +166,7 @@ class LiMoEAM(ExpertBank):
             raise ValueError(f"LiMoEAM routing must be 'top_k' or 'top_any', got {routing!r}")
         self.routing = routing
         self.register_parameter("router", None)  # W (C_in, n): column j is the query q_j
+        self.expert_limit: int | None = None  # diagnostics only: route among the first experts alone
         self.threshold = None
         if routing == "top_any":
             if dyn_dim is None:
@@ -246,6 +247,11 @@ class LiMoEAM(ExpertBank):
         return m * q
 
     def _coefs(self, logits: torch.Tensor, dyn: torch.Tensor | None) -> torch.Tensor:
+        limit = getattr(self, "expert_limit", None)  # absent on layers pickled before it existed
+        if limit is not None and limit < logits.shape[1]:
+            # diagnostics: the experts from `expert_limit` on are left out, as before they existed
+            logits = logits.masked_fill(torch.arange(logits.shape[1], device=logits.device) >= limit,
+                                        float("-inf"))
         if self.routing == "top_any" and dyn is not None:
             return self._top_any(logits, dyn)
         return self._topk_softmax(logits)
