@@ -451,3 +451,52 @@ def test_forgetting_probe_restores_routing_group_by_group():
     assert set(probe["old"][0]["group_restored"]) == groups == set(probe["old"][0]["input_drift"])
     assert len(calls) == 2 * (2 + len(groups))
     assert all(v >= 0 for e in probe["old"] for v in e["input_drift"].values())
+
+
+def test_limode_plus_keeps_old_queries_frozen_through_training_and_after_task_replay():
+    """limode_plus with old_queries=frozen: once a task ends its query never moves again (the
+    task's epochs, the after-task replay, AdamW's decay); the new task's query does."""
+    learner, c = make("limode_plus")
+    assert learner.config.old_queries == "frozen" and learner.replay_kind == "ce"
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    for k in range(3):
+        data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+        old = [None if b.router is None else b.router.detach().clone() for b in learner.banks]  # after task k-1
+        learner.start_task(k, data)
+        new = [b.router[:, k].detach().clone() for b in learner.banks]
+        rng = np.random.default_rng(k)
+        for epoch in (1, 2):
+            learner.start_epoch(epoch)
+            for batch in data.epoch(8, rng):
+                learner.observe(batch)
+        learner.end_task(k, data)  # the after-task replay included
+        if k:
+            for b, o in zip(learner.banks, old):
+                assert torch.equal(b.router[:, :k], o), "an old query moved"
+            assert any(not torch.equal(b.router[:, k], q) for b, q in zip(learner.banks, new))  # the new one trains
+    assert learner.post_replay_losses and all(np.isfinite(v) for h in learner.post_replay_losses for v in h)
+
+
+def test_cross_entropy_replay_reaches_an_expert_outside_the_top_k():
+    """The paper's L_RS (MSE on top-k coefficients) gives no gradient to a query whose expert has
+    left the top-k; the cross-entropy on the dense softmax pulls it back."""
+    torch.manual_seed(0)
+    b = LiMoEAM(torch.nn.Linear(8, 8), rank=2, top_k=2)
+    for _ in range(3):
+        b.add_expert()
+    e = torch.randn(64, 8) + 3.0  # inputs along one direction, as a task's are
+    d = e.mean(0) / e.mean(0).norm()
+    with torch.no_grad():
+        b.router.copy_(torch.randn(8, 3) * 0.1)
+        b.router[:, 0] = d  # expert 0 leads on the stored task's inputs
+    b.remember(e)  # its coefficients over 3 experts, top-2 each
+    with torch.no_grad():  # expert 0 now loses every top-2 place on the stored inputs
+        b.router[:, 0] = -d
+    assert (b.coefficients(e)[:, 0] == 0).all()
+    grads = {}
+    for kind in ("mse", "ce"):
+        b.router.grad = None
+        b.replay_loss(kind=kind).backward()
+        grads[kind] = b.router.grad[:, 0].norm().item()
+    assert grads["mse"] == 0.0 and grads["ce"] > 1e-3

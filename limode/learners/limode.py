@@ -176,8 +176,13 @@ class LiMoDE(Learner):
         return [torch.from_numpy(self.rng.integers(0, m, b)) if m > b else None
                 for m in self.banks[0].memory_sizes()]
 
+    replay_kind = "mse"  # the paper's L_RS (limode_plus: a choice)
+
     def replay_loss(self, picks=None) -> torch.Tensor:
-        return torch.stack([b.replay_loss(picks) for b in self.banks]).sum()
+        return torch.stack([b.replay_loss(picks, self.replay_kind) for b in self.banks]).sum()
+
+    def after_router_step(self) -> None:
+        """After every optimiser step that moves the routers (training and after-task replay)."""
 
     def loss(self, batch):
         loss, info = self.policy(batch)
@@ -334,6 +339,7 @@ class LiMoDE(Learner):
             for s in range(steps):
                 picks = [torch.from_numpy(p[s * bs:(s + 1) * bs]) for p in perms]
                 optimizer_step(opt, self.replay_loss(picks), self.train_cfg.grad_clip)
+                self.after_router_step()
             with torch.no_grad():
                 history.append((float(self.replay_loss()), [p.detach().clone() for p in params]))
 

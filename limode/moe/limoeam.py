@@ -311,11 +311,13 @@ class LiMoEAM(ExpertBank):
         d = d if self.routing == "top_any" else None
         self.memory.append((e.half(), None if d is None else d.half(), self.coefficients(e.float(), _f32(d)).half()))
 
-    def replay_loss(self, picks: list[torch.Tensor | None] | None = None) -> torch.Tensor:
-        """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2, tasks weighted equally; `picks`: per
-        stored task the rows of its memory to use (a mini-batch), None for all of them. Every
-        stored task's rows go through the router in one call: the targets C_j are padded to the
-        widest j and masked."""
+    def replay_loss(self, picks: list[torch.Tensor | None] | None = None, kind: str = "mse") -> torch.Tensor:
+        """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2 (kind "mse", the paper's), tasks
+        weighted equally; `picks`: per stored task the rows of its memory to use (a mini-batch),
+        None for all of them. Every stored task's rows go through the router in one call: the
+        targets C_j are padded to the widest j and masked. kind "ce" (beyond the paper): the
+        cross-entropy -sum_t C_j(e)_t log p(e)_t with p the dense softmax over every expert's
+        logit, whose gradient (p - C_j) neither saturates nor skips experts outside the top-k."""
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
         es, ds, targets, counts = [], [], [], []
@@ -331,12 +333,18 @@ class LiMoEAM(ExpertBank):
         J = max(c.shape[1] for c in targets)
         x = torch.cat(es).float()  # (M, C_in)
         dyn = None if ds[0] is None else torch.cat(ds).float()
-        c_now = self.coefficients(x, dyn)[:, :J]  # (M, J)
         target = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in targets]).float()  # (M, J)
         width = torch.tensor([c.shape[1] for c in targets]).repeat_interleave(torch.tensor(counts))  # (M,)
         mask = torch.arange(J)[None, :] < width[:, None]  # (M, J): columns 1..j of a task-j row
         w = torch.tensor([1.0 / (n * len(counts)) for n in counts]).repeat_interleave(torch.tensor(counts))  # (M,)
-        err = torch.where(mask, c_now - target, torch.zeros((), dtype=c_now.dtype))
+        zero = torch.zeros((), dtype=x.dtype)
+        if kind == "ce":
+            logp = torch.log_softmax(self.router_logits(x), dim=-1)[:, :J]  # (M, J) of the dense softmax
+            return (-torch.where(mask, target * logp, zero).sum(-1) * w).sum()
+        if kind != "mse":
+            raise ValueError(f"replay loss kind must be 'mse' or 'ce', got {kind!r}")
+        c_now = self.coefficients(x, dyn)[:, :J]  # (M, J)
+        err = torch.where(mask, c_now - target, zero)
         return (0.5 * (err ** 2).sum(-1) * w).sum()
 
     def memory_sizes(self) -> list[int]:

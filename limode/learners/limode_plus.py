@@ -1,0 +1,79 @@
+"""LiMoDE+ (beyond the paper): LiMoDE with routing that old tasks can rely on, no task id.
+
+`limode` stays the paper's method; this learner composes mechanisms aimed at the forgetting that
+LiMoDE shows through its router (the README's evidence tables: its own experts stay frozen, yet
+old tasks fall because the shared router that picks them keeps training). Each mechanism is a
+switch, so rows can be compared one at a time (`limode ablate` rows or `--set limode_plus.X=`):
+
+* `old_queries="frozen"`: a task's router query is frozen once the task ends (CLARE's
+  principle: nothing of task j is trained after task j). Only the new task's query trains, in
+  the task's epochs and in the after-task replay; coefficient replay then moves it off the old
+  tasks' inputs instead of moving the old queries. The frozen columns are put back after every
+  optimiser step (AdamW's moments and decay would otherwise move them), as PackNet does.
+* `replay_loss="ce"`: coefficient replay by the cross-entropy between the stored coefficients
+  and the router's dense softmax over every expert (`LiMoEAM.replay_loss`): the gradient
+  (p - C_j) does not vanish near a stored coefficient of 0.9 as the MSE's does, and it reaches
+  an expert that has left the top-k, which the paper's top-k MSE cannot pull back.
+
+Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from limode.learners import register
+from limode.learners.limode import LiMoDE, LiMoDEConfig
+from limode.typed import _check_choice
+
+
+@dataclass
+class LiMoDEPlusConfig(LiMoDEConfig):
+    """LiMoDE+'s settings (run config section `limode_plus`): LiMoDE's, and
+
+    Fields:
+        old_queries: "frozen" (a task's query no longer trains once the task ends) or "train"
+            (LiMoDE's: every query keeps training).
+        replay_loss: "ce" (cross-entropy to the stored coefficients on the dense softmax) or
+            "mse" (the paper's L_RS).
+    """
+
+    old_queries: str = "frozen"
+    replay_loss: str = "ce"
+
+    def validate(self):
+        super().validate()
+        _check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
+        _check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
+
+
+@register("limode_plus")
+class LiMoDEPlus(LiMoDE):
+    name = "limode_plus"
+    Config = LiMoDEPlusConfig
+
+    def __init__(self, policy, train=None, config=None):
+        super().__init__(policy, train, config)
+        self._fixed: list[torch.Tensor] = []  # per bank: the frozen queries (C_in, n - 1)
+
+    @property
+    def replay_kind(self) -> str:
+        return self.config.replay_loss
+
+    def start_task(self, k, data=None):
+        super().start_task(k, data)  # the new expert and query (LiMoDE's init from the task's inputs)
+        frozen = self.config.old_queries == "frozen"
+        self._fixed = [b.router.detach()[:, :-1].clone() if frozen and b.router is not None else None
+                       for b in self.banks]
+
+    def observe(self, batch):
+        info = super().observe(batch)
+        self.after_router_step()
+        return info
+
+    @torch.no_grad()
+    def after_router_step(self) -> None:
+        for b, old in zip(self.banks, self._fixed):
+            if old is not None and old.shape[1]:
+                b.router[:, :old.shape[1]] = old
