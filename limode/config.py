@@ -229,8 +229,10 @@ def learner_sections(given: dict) -> dict:
 
 def _migrate(d: dict) -> dict:
     """A config written before learners owned their settings (`experts`, `er_memories_per_task`),
-    or before LiMoDE's after-task replay and ER's memory choice existed: those get the values
-    that reproduce the run it describes (no after-task replay, ER's random memory)."""
+    or before LiMoDE's after-task replay and ER's memory choice existed: those get the values of
+    the run it describes (no after-task replay, ER's random memory). Its `limode.replay_tokens`
+    then caps the new memory (one input per window from the tokens that reach the loss) instead
+    of sampling 256 of all tokens of a few windows: such a run is reproduced at its own commit."""
     if not isinstance(d, dict):
         return d
     d = dict(d)

@@ -314,8 +314,10 @@ def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict,
     last; the best checkpoint is restored (LIBERO's rule: replaced only on a strict improvement,
     so on ties the earliest), then end_task runs. Returns the success curve, (the restored
     checkpoint's index in the curve, its success) and whether end_task left its weights as they
-    were. Training time is added to spent["train_s"]."""
-    learner.start_task(k, data)
+    were. Training time (start_task, the epochs, end_task) is added to spent["train_s"]."""
+    t = time.time()
+    learner.start_task(k, data)  # LiMoDE: a forward over the task's windows for its new query
+    spent["train_s"] += time.time() - t
     evals = eval_epochs(tc)
     curve = [evaluate(k)]  # epoch 0
     best, at, snap = curve[0], 0, learner.snapshot()
@@ -342,7 +344,9 @@ def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict,
         bar.set_postfix(loss=f"{info['loss']:.3f}", sr=f"{curve[-1]:.2f}")
     bar.close()
     learner.restore(snap)
-    learner.end_task(k, data)
+    t = time.time()
+    learner.end_task(k, data)  # memories; LiMoDE's after-task replay, PackNet's pruning and fine-tuning
+    spent["train_s"] += time.time() - t
     return curve, (at, best), learner.same_as(snap)
 
 

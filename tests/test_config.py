@@ -1,6 +1,5 @@
 """Typed configuration: `--set` and config files are checked against the fields' types and ranges
 before any work starts, through the real CLI and the real training loop."""
-import contextlib
 import json
 
 import pytest
@@ -153,7 +152,11 @@ def test_arguments_that_would_change_an_experiment_are_refused_before_anything_i
 
     out = tmp_path / "run"
     argv = argv + (["--out", str(out)] if argv[0] == "run" else [])
-    with pytest.raises(SystemExit) if argv[0] != "run" else contextlib.nullcontext():
+    if argv[0] == "run":
         assert main(argv) == 2
+        assert not out.exists()  # checked before the run directory is laid out
+    else:
+        with pytest.raises(SystemExit) as exit_info:  # argparse's usage error
+            main(argv)
+        assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
-    assert not out.exists()

@@ -451,6 +451,13 @@ def test_forgetting_probe_restores_routing_group_by_group():
     assert set(probe["old"][0]["group_restored"]) == groups == set(probe["old"][0]["input_drift"])
     assert len(calls) == 2 * (2 + len(groups))
     assert all(v >= 0 for e in probe["old"] for v in e["input_drift"].values())
+    # the probe redraws the windows and tokens a task stored: with nothing moved since, no drift
+    c.learners["limode"].post_replay_epochs = 0
+    _train(learner, data_of(0), 3, epochs=1, seed=3)
+    learner.task = 3
+    now = learner.router_inputs(data_of(0))
+    for b, (x, _) in zip(learner.banks, now):
+        torch.testing.assert_close(x.half(), b.memory[3][0], rtol=0, atol=0)
 
 
 def test_limode_plus_keeps_old_queries_frozen_through_training_and_after_task_replay():

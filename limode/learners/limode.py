@@ -327,7 +327,7 @@ class LiMoDE(Learner):
             if full < best:
                 best, kept = full, state
         with torch.no_grad():
-            for p, v in zip(params, kept):
+            for p, v in zip(params, kept or []):  # no finite epoch: the routers stay as the last one left them
                 p.copy_(v)
         losses = [full for full, _ in history]
         self.post_replay_losses.append(losses)

@@ -16,6 +16,8 @@ switch, so rows can be compared one at a time (`limode ablate` rows or `--set li
   an expert that has left the top-k, which the paper's top-k MSE cannot pull back.
 
 Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
+With `limode_plus.routing=top_any` the dynamics threshold, shared by every expert of a layer,
+keeps training: "nothing of task j trains after task j" then holds for the queries only.
 """
 from __future__ import annotations
 

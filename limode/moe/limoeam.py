@@ -324,6 +324,7 @@ class LiMoEAM(ExpertBank):
         for t, (e, d, c_old) in enumerate(self.memory):
             p = None if picks is None else picks[t]
             if p is not None:  # index_select: several times faster than advanced indexing here
+                p = p.to(e.device)
                 e, c_old = e.index_select(0, p), c_old.index_select(0, p)
                 d = None if d is None else d.index_select(0, p)
             es.append(e)
@@ -334,10 +335,11 @@ class LiMoEAM(ExpertBank):
         x = torch.cat(es).float()  # (M, C_in)
         dyn = None if ds[0] is None else torch.cat(ds).float()
         target = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in targets]).float()  # (M, J)
-        width = torch.tensor([c.shape[1] for c in targets]).repeat_interleave(torch.tensor(counts))  # (M,)
-        mask = torch.arange(J)[None, :] < width[:, None]  # (M, J): columns 1..j of a task-j row
-        w = torch.tensor([1.0 / (n * len(counts)) for n in counts]).repeat_interleave(torch.tensor(counts))  # (M,)
-        zero = torch.zeros((), dtype=x.dtype)
+        dev, reps = x.device, torch.tensor(counts, device=x.device)
+        width = torch.tensor([c.shape[1] for c in targets], device=dev).repeat_interleave(reps)  # (M,)
+        mask = torch.arange(J, device=dev)[None, :] < width[:, None]  # (M, J): columns 1..j of a task-j row
+        w = torch.tensor([1.0 / (n * len(counts)) for n in counts], device=dev).repeat_interleave(reps)  # (M,)
+        zero = torch.zeros((), dtype=x.dtype, device=dev)
         if kind == "ce":
             logp = torch.log_softmax(self.router_logits(x), dim=-1)[:, :J]  # (M, J) of the dense softmax
             return (-torch.where(mask, target * logp, zero).sum(-1) * w).sum()
