@@ -1,12 +1,14 @@
 """Merge the method records of several results.json files of one protocol into one file.
 
-    python scripts/merge_results.py OUT.json RESULTS.json [RESULTS.json ...]
+    python scripts/merge_results.py OUT.json RESULTS.json[:METHOD=NAME] [RESULTS.json ...]
 
 For methods added to a finished run later (e.g. `limode run --preset evidence --methods ewc
 --pretrained RUN_DIR`): the files must share benchmark, preset, seeds and every config section
 but the method list and the learners' own sections; each method keeps the provenance (commit) of
-the file it came from. Prints the table the README shows (mean ± std over seeds, per-seed AUC,
-final row, trainable parameters).
+the file it came from. `FILE:er=er-random` takes that file's `er` under another name (a variant
+run with other learner settings, e.g. `--set er.memory=random`). Prints the table the README
+shows, grouped by what a method is told at evaluation (mean ± std over seeds, per-seed AUC,
+final row, curve maximum per task, trainable parameters).
 """
 from __future__ import annotations
 
@@ -28,13 +30,20 @@ def _config(res: dict) -> dict:
     return {k: v for k, v in d.items() if k not in IGNORED_CONFIG}
 
 
-def merge(paths: list[Path]) -> dict:
-    files = [(p, json.loads(Path(p).read_text())) for p in paths]
-    first_p, first = files[0]
+def _split(arg: str) -> tuple[Path, dict]:
+    """FILE or FILE:method=name[,method=name]."""
+    path, _, renames = arg.partition(":")
+    return Path(path), dict(r.split("=", 1) for r in renames.split(",") if r)
+
+
+def merge(paths: list) -> dict:
+    specs = [_split(str(p)) for p in paths]
+    files = [(p, json.loads(Path(p).read_text()), ren) for p, ren in specs]
+    first_p, first, _ = files[0]
     base_cfg = _config(first)
     out = {k: first[k] for k in SHARED}
     out.update(methods={}, sources={}, config=first["config"])
-    for p, res in files:
+    for p, res, renames in files:
         for k in SHARED:
             if res[k] != first[k]:
                 raise SystemExit(f"{p}: {k} is {res[k]!r}, {first_p} has {first[k]!r}")
@@ -42,12 +51,13 @@ def merge(paths: list[Path]) -> dict:
         for k in sorted(set(cfg) | set(base_cfg)):
             if cfg.get(k) != base_cfg.get(k):
                 raise SystemExit(f"{p}: config section {k!r} differs from {first_p}'s")
-        for m, rec in res["methods"].items():
+        for method, rec in res["methods"].items():
+            m = renames.get(method, method)
             if m in out["methods"]:
                 raise SystemExit(f"{p}: method {m!r} is already in {out['sources'][m]['file']}")
             out["methods"][m] = rec
-            out["sources"][m] = {"file": str(p), "provenance": res.get("provenance"), "wall_s": res.get("wall_s"),
-                                 "learner_config": _learners(res).get(m)}
+            out["sources"][m] = {"file": str(p), "method": method, "provenance": res.get("provenance"),
+                                 "wall_s": res.get("wall_s"), "learner_config": _learners(res).get(method)}
     return out
 
 
@@ -58,15 +68,22 @@ def _learners(res: dict) -> dict:
 
 
 def table(res: dict) -> str:
-    rows = ["| method | FWT | NBT (lower is better) | AUC | AUC per seed | final row (mean over seeds) | trainable params |",
-            "|---|---|---|---|---|---|---|"]
-    for m, rec in res["methods"].items():
+    from limode.eval.report import TOLD_ORDER
+    from limode.learners import get_learner
+
+    rows = ["| method | told at evaluation | FWT | NBT (lower is better) | AUC | AUC per seed | final row (mean over seeds) "
+            "| curve max per task (mean) | trainable params |", "|---|---|---|---|---|---|---|---|---|"]
+    told = {m: get_learner(res.get("sources", {}).get(m, {}).get("method", m)).told for m in res["methods"]}
+    for m, rec in sorted(res["methods"].items(), key=lambda kv: TOLD_ORDER.index(told[kv[0]])):
         mt, sd = rec["metrics"], rec.get("metrics_std") or {k: 0.0 for k in rec["metrics"]}
         last = rec["success_matrix"][-1]
-        rows.append(f"| {m} | {mt['fwt']:.3f} ± {sd['fwt']:.3f} | {mt['nbt']:.3f} ± {sd['nbt']:.3f} | "
+        peak = [max(c) for c in rec["curves"]] if len(rec["per_seed"]) == 1 else \
+            [sum(max(p["curves"][k]) for p in rec["per_seed"]) / len(rec["per_seed"]) for k in range(len(last))]
+        rows.append(f"| {m} | {told[m]} | {mt['fwt']:.3f} ± {sd['fwt']:.3f} | {mt['nbt']:.3f} ± {sd['nbt']:.3f} | "
                     f"{mt['auc']:.3f} ± {sd['auc']:.3f} | "
                     + " / ".join(f"{p['metrics']['auc']:.3f}" for p in rec["per_seed"])
-                    + " | " + " / ".join(f"{v:.2f}" for v in last) + f" | {rec['trainable_params']:,} |")
+                    + " | " + " / ".join(f"{v:.2f}" for v in last) + " | " + " / ".join(f"{v:.2f}" for v in peak)
+                    + f" | {rec['trainable_params']:,} |")
     return "\n".join(rows)
 
 
