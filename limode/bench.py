@@ -32,6 +32,7 @@ from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 
 BENCH_PRESETS = ("small", "paper")
+REPLAY_WINDOWS = 1000  # the task size whose replay memory `limode bench` reports when it has no cap
 SPREAD_WARN = 0.15  # a ratio whose rounds differ by more than this (relative) is flagged as noisy
 CLIP_ID = "openai/clip-vit-base-patch32"
 
@@ -271,10 +272,14 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
         rows[name]["train_spread"] = _spread(t["train_rounds_ms"])
     for pol, _ in models.values():
         pol.to("cpu")
-    # coefficient replay memory of one task: replay_tokens router inputs per layer, fp16
+    # coefficient replay memory of one task, fp16: the learner stores replay_tokens_per_window
+    # router inputs per layer for each training window, at most replay_tokens; with no cap, a task
+    # of REPLAY_WINDOWS windows (ER's 1,000, LIBERO's memory per task) is what is reported
+    lc = s.cfg.learners["limode"]
+    stored = lc.replay_tokens or REPLAY_WINDOWS * lc.replay_tokens_per_window
     pol, lb = models["limode_stage2_10"]
     for b in lb:
-        b.remember(torch.randn(s.cfg.learners["limode"].replay_tokens, b.base.in_features))
+        b.remember(torch.randn(stored, b.base.in_features))
     replay = sum(b.memory_bytes()[0] for b in lb)
     def ratio(name, key):  # per round against TAIL's time in the same round, then the median over rounds
         per = [a / b for a, b in zip(timed[name][key], timed["tail"][key])]
@@ -292,7 +297,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
            "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
            "ratio_spreads": spreads, "noisy": noisy,
            "ratios_vs_tail": {k: ratios["limode_stage2_10"][k] for k in ("inference_latency", "train_step", "flops")},
-           "replay_mb_per_task": replay / 2**20}
+           "replay_mb_per_task": replay / 2**20, "replay_rows_per_task": stored}
     if throughput if throughput is not None else preset == "small":
         res["data_loader"] = data_loader_throughput(s, rows["limode_stage2_10"]["train_step_ms"] / 1e3, 32)
         res["eval_episodes_per_s"] = eval_throughput(models["limode_stage2_10"][0]) if preset == "small" else None
@@ -331,7 +336,8 @@ def format_bench(res: dict) -> str:
     if res["noisy"]:
         lines.append(f"WARNING: ratios of {', '.join(res['noisy'])} vary by more than {SPREAD_WARN:.0%} between "
                      f"rounds: the machine was busy; rerun on a quiet machine or with --threads 1")
-    lines.append(f"replay memory (LiMoDE coefficients): {res['replay_mb_per_task']:.2f} MB per task")
+    lines.append(f"replay memory (LiMoDE router inputs and coefficients): {res['replay_mb_per_task']:.2f} MB per task "
+                 f"of {res.get('replay_rows_per_task', '?')} stored windows")
     if res.get("data_loader"):
         d = res["data_loader"]
         lines.append(f"data loader: {d['samples_per_s']:,.0f} samples/s; LiMoDE-10 training consumes "

@@ -35,6 +35,8 @@ def test_bench_cli(tmp_path, capsys):
     res = json.loads(out.read_text())
     assert {"ratios_vs_tail", "replay_mb_per_task", "models", "data_loader", "eval_episodes_per_s"} <= set(res)
     assert set(res["eval_episodes_per_s"]) == {"1", "2", "4"}
+    # quick stores every window (no cap): the memory of a 1,000-window task is reported, not zero
+    assert res["replay_rows_per_task"] == 1000 and res["replay_mb_per_task"] > 1
     assert all(v > 0 for v in res["eval_episodes_per_s"].values())
 
 
