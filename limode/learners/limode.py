@@ -320,28 +320,23 @@ class LiMoDE(Learner):
         sizes = self.banks[0].memory_sizes()
         bs = e.replay_batch
         steps = -(-max(sizes) // bs)  # an epoch passes once over the largest memory; smaller ones wrap
-        best, kept, history = float("inf"), None, []
+        best, kept, losses = float("inf"), None, []
         with torch.enable_grad():  # end_task may be called under no_grad
-            self._replay_epochs(opt, params, sizes, bs, steps, history, e.post_replay_epochs)
-        for full, state in history:
-            if full < best:
-                best, kept = full, state
+            for _ in range(e.post_replay_epochs):
+                perms = [np.resize(self.rng.permutation(m), steps * bs) for m in sizes]
+                for s in range(steps):
+                    picks = [torch.from_numpy(p[s * bs:(s + 1) * bs]) for p in perms]
+                    optimizer_step(opt, self.replay_loss(picks), self.train_cfg.grad_clip)
+                    self.after_router_step()
+                with torch.no_grad():
+                    losses.append(float(self.replay_loss()))
+                if losses[-1] < best:
+                    best, kept = losses[-1], [p.detach().clone() for p in params]
         with torch.no_grad():
             for p, v in zip(params, kept or []):  # no finite epoch: the routers stay as the last one left them
                 p.copy_(v)
-        losses = [full for full, _ in history]
         self.post_replay_losses.append(losses)
         return losses
-
-    def _replay_epochs(self, opt, params, sizes, bs, steps, history, epochs):
-        for _ in range(epochs):
-            perms = [np.resize(self.rng.permutation(m), steps * bs) for m in sizes]
-            for s in range(steps):
-                picks = [torch.from_numpy(p[s * bs:(s + 1) * bs]) for p in perms]
-                optimizer_step(opt, self.replay_loss(picks), self.train_cfg.grad_clip)
-                self.after_router_step()
-            with torch.no_grad():
-                history.append((float(self.replay_loss()), [p.detach().clone() for p in params]))
 
     def router_drift(self):
         """Per stored task j (all tasks so far): the L2 distance between the stored coefficients and
