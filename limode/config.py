@@ -89,6 +89,10 @@ class TrainConfig(_Typed):
         _positive(self, "lr")
         _positive(self, "grad_clip", allow_inf=True)  # inf: no clipping
 
+    def eval_epochs(self) -> list[int]:
+        """The epochs after which a lifelong task's success is measured: 0, eval_every, ..., the last."""
+        return sorted(set(range(0, self.epochs + 1, self.eval_every or self.epochs or 1)) | {self.epochs})
+
 
 @dataclass
 class DataConfig(_Typed):

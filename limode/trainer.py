@@ -290,7 +290,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "curves": curves,
         "selected": selected,
         "selected_epoch": selected_epoch,
-        "eval_epochs": eval_epochs(tc),
+        "eval_epochs": tc.eval_epochs(),
         "router_drift": drift if any(d is not None for d in drift) else None,
         **({"probes": rows["probes"]} if rows.get("probes") else {}),
         "metrics": lifelong_metrics(S, curves),
@@ -318,7 +318,7 @@ def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict,
     t = time.time()
     learner.start_task(k, data)  # LiMoDE: a forward over the task's windows for its new query
     spent["train_s"] += time.time() - t
-    evals = eval_epochs(tc)
+    evals = tc.eval_epochs()
     curve = [evaluate(k)]  # epoch 0
     best, at, snap = curve[0], 0, learner.snapshot()
     bar = tqdm(range(1, tc.epochs + 1), desc=desc, unit="ep", **_BARS)
@@ -348,11 +348,6 @@ def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict,
     learner.end_task(k, data)  # memories; LiMoDE's after-task replay, PackNet's pruning and fine-tuning
     spent["train_s"] += time.time() - t
     return curve, (at, best), learner.same_as(snap)
-
-
-def eval_epochs(tc) -> list[int]:
-    """The epochs after which a task's success is measured: 0, eval_every, 2 eval_every, ..., the last."""
-    return sorted({e for e in range(0, tc.epochs + 1, tc.eval_every or tc.epochs or 1)} | {tc.epochs})
 
 
 def evaluate_row(k: int, best: float, unchanged: bool, evaluate) -> list[float]:
