@@ -1,7 +1,7 @@
 """`limode bench`: parameters, FLOPs, latency, training step and memory, side by side in one run.
 
 Models (all on the same policy config): the dense backbone, TAIL (task LoRA, 10 tasks learned,
-one active), LiMoDE after stage 1 (DyMoES), and LiMoDE in stage 2 with 1, 5 and 10 lifelong
+one active), LiMoDE after stage 1 (DyMoES), and LiMoDE in stage 2 with 1, 5, 10, 30 and 100 lifelong
 experts. Every ratio is against TAIL measured in the same process.
 
 A control step is what a rollout runs: the encoders on the one new frame (earlier frames' tokens
@@ -32,6 +32,7 @@ from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 
 BENCH_PRESETS = ("small", "paper")
+SCALING = (10, 30, 100)  # lifelong expert counts of the cost-versus-tasks figures ("scaling")
 REPLAY_WINDOWS = 1000  # the task size whose replay memory `limode bench` reports when it has no cap
 SPREAD_WARN = 0.15  # a ratio whose rounds differ by more than this (relative) is flagged as noisy
 CLIP_ID = "openai/clip-vit-base-patch32"
@@ -104,9 +105,14 @@ def build_models(s: BenchSetup) -> dict[str, tuple[Policy, list]]:
     models = {"dense": (_policy(cfg, s.shapes, s.action_dim, "dense"), []),
               "tail": _adapted("tail", cfg, _policy(cfg, s.shapes, s.action_dim, "dense"), 10),
               "limode_stage1": (_policy(cfg, s.shapes, s.action_dim, "dymoes"), [])}
-    for n in (1, 5, 10):
+    for n in sorted({1, 5, *SCALING}):
         models[f"limode_stage2_{n}"] = _adapted("limode", cfg, _policy(cfg, s.shapes, s.action_dim, "dymoes"), n)
     return models
+
+
+def _model_mb(pol: Policy) -> float:
+    """Weights and buffers (every expert, router and the frozen backbone), MB."""
+    return sum(t.numel() * t.element_size() for t in (*pol.parameters(), *pol.buffers())) / 2**20
 
 
 def _obs(shapes, lead: tuple[int, ...], device):
@@ -292,12 +298,20 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
                         "flops": r["flops_per_step"] / rows["tail"]["flops_per_step"]}
         spreads[name] = {"inference_latency": lat_s, "train_step": tr_s}
     noisy = sorted({n for n, sp in spreads.items() for v in sp.values() if v > SPREAD_WARN})
+    # cost against the number of tasks learned: per round against LiMoDE-10 in the same round
+    scaling = []
+    for n in SCALING:
+        name, pol = f"limode_stage2_{n}", models[f"limode_stage2_{n}"][0]
+        scaling.append({"experts": n, "control_step_ms": rows[name]["latency_ms"], "train_step_ms": rows[name]["train_step_ms"],
+                        "model_mb": _model_mb(pol), "replay_mb_all_tasks": (n - 1) * replay / 2**20,
+                        "vs_10": {k: statistics.median(a / b for a, b in zip(timed[name][key], timed[f"limode_stage2_{SCALING[0]}"][key]))
+                                  for k, key in (("control_step", "latency_rounds_ms"), ("train_step", "train_rounds_ms"))}})
     res = {"preset": preset, "device": _device_name(device), "threads": torch.get_num_threads(),
            "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
            "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
            "ratio_spreads": spreads, "noisy": noisy,
            "ratios_vs_tail": {k: ratios["limode_stage2_10"][k] for k in ("inference_latency", "train_step", "flops")},
-           "replay_mb_per_task": replay / 2**20, "replay_rows_per_task": stored}
+           "replay_mb_per_task": replay / 2**20, "replay_rows_per_task": stored, "scaling": scaling}
     if throughput if throughput is not None else preset == "small":
         res["data_loader"] = data_loader_throughput(s, rows["limode_stage2_10"]["train_step_ms"] / 1e3, 32)
         res["eval_episodes_per_s"] = eval_throughput(models["limode_stage2_10"][0]) if preset == "small" else None
@@ -333,6 +347,14 @@ def format_bench(res: dict) -> str:
     q = res["ratios"]["limode_stage2_10"]
     lines.append(f"LiMoDE-10 / TAIL: latency {q['inference_latency']:.2f}x (spread {sp['inference_latency']:.0%}), "
                  f"training step {q['train_step']:.2f}x (spread {sp['train_step']:.0%})")
+    if res.get("scaling"):
+        lines.append("cost against tasks learned (LiMoDE with n lifelong experts; ratios per round against n = "
+                     f"{res['scaling'][0]['experts']}):")
+        for e in res["scaling"]:
+            lines.append(f"  {e['experts']:>4} experts: control step {e['control_step_ms']:.2f} ms "
+                         f"({e['vs_10']['control_step']:.2f}x), training step {e['train_step_ms']:.1f} ms "
+                         f"({e['vs_10']['train_step']:.2f}x), weights {e['model_mb']:.1f} MB, "
+                         f"replay memory of the earlier tasks {e['replay_mb_all_tasks']:.0f} MB")
     if res["noisy"]:
         lines.append(f"WARNING: ratios of {', '.join(res['noisy'])} vary by more than {SPREAD_WARN:.0%} between "
                      f"rounds: the machine was busy; rerun on a quiet machine or with --threads 1")

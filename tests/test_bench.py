@@ -14,7 +14,15 @@ def test_bench_small_policy_writes_ratios(tmp_path):
                     learners={"limode": {"rank": 4, "replay_tokens": 16}, "tail": {"rank": 4}})
     res = run_bench("small", repeats=3, warmup=1, cfg=cfg, throughput=False)
     assert set(res["models"]) == {"dense", "tail", "limode_stage1", "limode_stage2_1", "limode_stage2_5",
-                                  "limode_stage2_10"}
+                                  "limode_stage2_10", "limode_stage2_30", "limode_stage2_100"}
+    # cost against the tasks learned: one entry per expert count, times of the same models' rows
+    sc = res["scaling"]
+    assert [e["experts"] for e in sc] == [10, 30, 100]
+    for e in sc:
+        row = res["models"][f"limode_stage2_{e['experts']}"]
+        assert e["control_step_ms"] == row["latency_ms"] and e["train_step_ms"] == row["train_step_ms"] > 0
+    assert sc[0]["vs_10"] == {"control_step": 1.0, "train_step": 1.0}
+    assert sc[0]["model_mb"] < sc[1]["model_mb"] < sc[2]["model_mb"]
     m = res["models"]
     assert m["tail"]["trainable_params"] < m["dense"]["trainable_params"] == m["dense"]["total_params"]
     # the lifelong experts add parameters and FLOPs as they grow
@@ -32,6 +40,7 @@ def test_bench_cli(tmp_path, capsys):
     assert main(["bench", "--repeats", "3", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "limode_stage2_10" in text and "episodes/s" in text and "samples/s" in text
+    assert "100 experts: control step" in text  # the 100 / 10 ratios are printed
     res = json.loads(out.read_text())
     assert {"ratios_vs_tail", "replay_mb_per_task", "models", "data_loader", "eval_episodes_per_s"} <= set(res)
     assert set(res["eval_episodes_per_s"]) == {"1", "2", "4"}

@@ -292,3 +292,63 @@ def test_top_any_gates_a_single_expert_as_its_replay_memory_records_it():
     torch.testing.assert_close(y[0], layer.base(x[0]) + C * (x[0] @ A @ B), rtol=1e-5, atol=1e-6)
     layer.remember(x[0], dyn[0])
     torch.testing.assert_close(layer.memory[0][2].float(), C, atol=1e-3, rtol=0)
+
+
+@pytest.mark.parametrize("top_k", [1, 2, 3])
+def test_grouped_path_equals_the_dense_path_in_value_and_gradient(top_k):
+    """From GROUPED_MIN_EXPERTS experts on, a large enough call computes only each token's own
+    experts; training and inference must give what the dense all-experts path gives, gradients
+    included, with experts no token picks (empty groups) among them."""
+    from limode.moe import limoeam
+
+    b = bank(top_k=top_k)
+    for _ in range(limoeam.GROUPED_MIN_EXPERTS + 4):
+        b.add_expert()
+    randomize(b)
+    with torch.no_grad():
+        b.router[:, 5] = -10.0  # on the inputs x > 0 below, expert 5 is nobody's choice
+        b.router[:, -1] = b.router[:, -1].abs()  # and the trainable newest one often is
+    x = torch.randn(64, 80, 16).abs().requires_grad_(True)
+    n_rows = 64 * 80
+    assert b.grouped(n_rows) and not b.grouped(3)  # chosen by size
+    trained = (x, b.A_new, b.B_new, b.router)
+
+    def run(grouped: bool):
+        keep = limoeam.GROUPED_MIN_WORK
+        limoeam.GROUPED_MIN_WORK = 0 if grouped else float("inf")
+        try:
+            b.train()
+            out = b(x)
+            g = torch.autograd.grad((out * w).sum(), trained)
+            b.eval()
+            with torch.no_grad():
+                inf = b(x)
+        finally:
+            limoeam.GROUPED_MIN_WORK = keep
+        return out, g, inf
+
+    w = torch.randn(64, 80, 8)
+    out_g, g_g, inf_g = run(True)
+    out_d, g_d, inf_d = run(False)
+    torch.testing.assert_close(out_g, out_d, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(inf_g, inf_d, rtol=1e-4, atol=1e-4)
+    for i, (a, c) in enumerate(zip(g_g, g_d)):
+        assert c.abs().sum() > 0 or (i == 3 and top_k == 1)  # top-1's coefficient is 1: no router gradient
+        torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-4)
+
+
+def test_grouped_path_is_not_taken_below_its_expert_count_or_while_top_any_trains():
+    from limode.moe import limoeam
+
+    b = bank(top_k=2)
+    for _ in range(limoeam.GROUPED_MIN_EXPERTS - 1):
+        b.add_expert()
+    assert not b.grouped(10 ** 9)  # the runs of 5 and 10 tasks keep the dense path, bit for bit
+    b.add_expert()
+    assert b.grouped(10 ** 9)
+    t = LiMoEAM(torch.nn.Linear(16, 8), rank=4, routing="top_any", dyn_dim=3)
+    for _ in range(limoeam.GROUPED_MIN_EXPERTS):
+        t.add_expert()
+    assert not t.grouped(10 ** 9)  # straight-through gradient to inactive experts
+    with torch.no_grad():
+        assert t.grouped(10 ** 9)

@@ -86,6 +86,27 @@ def lowrank_mix(x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, weights: torc
     return z @ B if add is None else torch.addmm(add, z, B)  # (N, C_out)
 
 
+def grouped_lowrank_mix(x: torch.Tensor, A3: torch.Tensor, B3: torch.Tensor, weights: torch.Tensor,
+                        add: torch.Tensor | None = None) -> torch.Tensor:
+    """sum_j weights_j B_j A_j x (+ `add`) computed only where a token's weight is non-zero: the
+    (token, expert) pairs, sorted by expert, go through two grouped matmuls, so the cost grows with
+    the pairs (N k under top-k routing), not with the experts (N n). Equal to lowrank_mix in value
+    and in the gradients of x, the weights' non-zero entries and A3, B3 (a zero weight's gradient,
+    <dL/dy, dE_j(x)>, is not computed: top-k's zeros pass none on).
+
+    x: (N, C_in); A3: (n, C_in, r), B3: (n, r, C_out) contiguous; weights: (N, n); add: (N, C_out)."""
+    N, n = weights.shape
+    e, tok = weights.T.nonzero(as_tuple=True)  # (M,) each, expert-major: the grouped layout
+    counts = torch.bincount(e, minlength=n)  # (n,)
+    used = counts.nonzero().squeeze(1)  # (g,) experts some token picked: a matmul per group is the cost
+    ends = counts.index_select(0, used).cumsum(0).to(torch.int32)  # (g,) end row of each group
+    A3, B3 = A3.index_select(0, used), B3.index_select(0, used)  # (g, C_in, r), (g, r, C_out)
+    z = torch._grouped_mm(x.index_select(0, tok), A3, offs=ends) * weights[tok, e].unsqueeze(-1)  # (M, r)
+    ys = torch._grouped_mm(z, B3, offs=ends)  # (M, C_out)
+    base = x.new_zeros(N, B3.shape[-1]) if add is None else add
+    return base.index_add(0, tok, ys)
+
+
 def softmax_rows(x: torch.Tensor) -> torch.Tensor:
     """torch.softmax(x, -1) for x (N, k) with few columns (routing coefficients), equal up to float
     rounding. The CPU kernel vectorises along the softmax dimension, so with k of 2-10 it runs

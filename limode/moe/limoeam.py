@@ -31,7 +31,14 @@ import math
 import torch
 import torch.nn as nn
 
-from limode.moe.dymoes import lowrank_mix, softmax_rows
+from limode.moe.dymoes import grouped_lowrank_mix, lowrank_mix, softmax_rows
+
+# From this many experts on, and where the dense path's work N n r (C_in + C_out) reaches
+# GROUPED_MIN_WORK, LiMoEAM computes each token's selected experts only (grouped_lowrank_mix), so
+# its cost stays flat in the number of tasks learned; below, computing every expert's slice is
+# cheaper than sorting tokens by expert (README, Efficiency: `limode bench` scaling).
+GROUPED_MIN_EXPERTS = 16
+GROUPED_MIN_WORK = 2 ** 23
 
 
 # (dyn (B, L, C), keep (Lq,) or None): the visual dynamics of the tokens the policy is running
@@ -122,6 +129,7 @@ class ExpertBank(nn.Module):
     def __getstate__(self):
         state = super().__getstate__().copy()
         state["_cache"] = None  # derived: not shipped to rollout workers
+        state.pop("_grouped_cache", None)
         return state
 
     def _stacked(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -262,16 +270,43 @@ class LiMoEAM(ExpertBank):
             return x.new_ones(x.shape[0], 1)
         return self._coefs(self.router_logits(x), dyn)
 
+    def grouped(self, n_rows: int) -> bool:
+        """Whether a call on n_rows tokens takes the grouped path (see GROUPED_MIN_EXPERTS). Not
+        while top-any routing trains: its straight-through gradient reaches inactive experts too."""
+        n, per16 = self.n_experts, 16 // self.base.weight.element_size()
+        return (n >= GROUPED_MIN_EXPERTS and not self.shared_expert
+                # grouped matmuls need 16-byte aligned rows: narrow input layers stay dense
+                and all(d % per16 == 0 for d in (self.base.in_features, self.base.out_features, self.rank))
+                and (self.routing == "top_k" or not torch.is_grad_enabled())
+                and n_rows * n * self.rank * (self.base.in_features + self.base.out_features) >= GROUPED_MIN_WORK)
+
     def mix(self, xf: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         # top-any gates even a single expert (what `remember` stores for the first task is gated too)
-        if self.routing == "top_any" and not self.shared_expert:
-            C = self.coefficients(xf, dynamics_rows(xf.shape[0]))
-            A, B, idx = self._stacked()
-            return lowrank_mix(xf, A, B, C, idx, add=y)
-        return super().mix(xf, y)
+        top_any = self.routing == "top_any" and not self.shared_expert
+        if not top_any and (self.n_experts == 1 or self.shared_expert):
+            return super().mix(xf, y)
+        C = self.coefficients(xf, dynamics_rows(xf.shape[0]) if top_any else None)  # (N, n)
+        if self.grouped(xf.shape[0]):
+            # the frozen experts grouped (their weights need no gradient), the trainable one as a LoRA
+            A3, B3 = self._old_grouped()
+            y = grouped_lowrank_mix(xf, A3, B3, C[:, :-1], add=y)
+            return torch.addmm(y, (xf @ self.A_new) * C[:, -1:], self.B_new)
+        A, B, idx = self._stacked()
+        return lowrank_mix(xf, A, B, C, idx, add=y)
+
+    def _old_grouped(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The frozen experts as A3 (n-1, C_in, r), B3 (n-1, r, C_out), cached until they change."""
+        key = (self.n_experts, self.A_old.data_ptr(), self.A_old._version, self.B_old.data_ptr(), self.B_old._version)
+        cached = getattr(self, "_grouped_cache", None)
+        if cached is None or cached[0] != key:
+            n, r = self.n_experts - 1, self.rank
+            cached = self._grouped_cache = (key, self.A_old.reshape(-1, n, r).transpose(0, 1).contiguous(),
+                                            self.B_old.reshape(n, r, -1).contiguous())
+        return cached[1], cached[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert:
+        if (self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert
+                or self.grouped(x.numel() // x.shape[-1])):
             return super().forward(x)
         # inference: W_pre, all experts' A and the router in ONE matmul (weights fused and cached),
         # so a LiMoEAM layer issues as many matmuls as a LoRA layer does
