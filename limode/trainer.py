@@ -448,8 +448,8 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
                    for b in backbones if (s, b) not in reused
                    and any((s, m) not in done and backbone_of(m, cfg) == b for m in cfg.methods)}
             futs = {}
-            for s in cfg.seeds:
-                for m in cfg.methods:
+            for s in cfg.seeds:  # per seed, the longest jobs first: the pool runs them in this order
+                for m in sorted(cfg.methods, key=lambda m: -get_learner(m).cost):
                     if (s, m) in done:
                         continue
                     key = (s, backbone_of(m, cfg))

@@ -33,6 +33,9 @@ class Learner:
     # "instruction lookup" (a per-task module picked by matching the instruction), "task id"
     # (the oracle task id picks per-task weights) or "all data" (joint training: an upper bound)
     told = "nothing"
+    # a job's run time relative to SeqFT's: parallel runs start the longest jobs first, so no core
+    # idles at the end waiting for one (a scheduling hint; results do not depend on it)
+    cost = 1.0
 
     def __init__(self, policy, train: TrainConfig | None = None, config=None):
         self.policy = policy

@@ -52,6 +52,7 @@ def _nbytes(batch) -> int:
 @register("er")
 class ER(Learner):
     name = "er"
+    cost = 1.3
     Config = ERConfig
 
     def __init__(self, policy, train=None, config=None):

@@ -131,6 +131,7 @@ def layer_group(name: str) -> str:
 @register("limode")
 class LiMoDE(Learner):
     name = "limode"
+    cost = 2.0
     backbone = "dymoes"
     Config = LiMoDEConfig
 

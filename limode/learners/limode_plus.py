@@ -53,6 +53,7 @@ class LiMoDEPlusConfig(LiMoDEConfig):
 @register("limode_plus")
 class LiMoDEPlus(LiMoDE):
     name = "limode_plus"
+    cost = 2.0
     Config = LiMoDEPlusConfig
 
     def __init__(self, policy, train=None, config=None):
