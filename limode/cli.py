@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from limode.config import PRESETS, RunConfig, apply_set, get_preset
@@ -106,7 +107,7 @@ def cmd_run(args) -> None:
     else:
         cfg = build_config(args)
         out, pretrained = Path(args.out or f"runs/{cfg.name}"), args.pretrained
-    args.resume_hint = f"limode run --resume {out}"
+    args.resume_hint, args.run_dir = f"limode run --resume {out}", out
     results = run(cfg, out, Path(pretrained) if pretrained else None, resume=bool(args.resume))
     print(format_table(results))
     print(f"wall time {results['wall_s']:.0f} s; results in {out / 'results.json'}")
@@ -232,7 +233,7 @@ def cmd_lifelong(args) -> None:
         out = Path(args.out or f"runs/{cfg.name}-lifelong")
         opts = {"method": args.method, "seed": args.seed, "checkpoint": str(Path(args.checkpoint).resolve())}
         rundir.start_run(out, "lifelong", cfg.to_dict(), opts)
-    args.resume_hint = f"limode lifelong --resume {out}"
+    args.resume_hint, args.run_dir = f"limode lifelong --resume {out}", out
     method, seed = opts["method"], opts["seed"]
     route_mujoco_log(out / "mujoco.log")
     torch.set_num_threads(cfg.threads)
@@ -446,6 +447,12 @@ def cmd_bench(args) -> None:
         print(f"written {args.json}")
 
 
+def _resume_hint(args) -> str | None:
+    """The command that continues the failed run, when its directory was laid out."""
+    run_dir = getattr(args, "run_dir", None)
+    return args.resume_hint if run_dir is not None and (Path(run_dir) / "run.json").exists() else None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="limode", description="LiMoDE: lifelong robot manipulation with a "
                                  "mixture of dynamic experts (pre-training with DyMoES, lifelong learning with LiMoEAM).")
@@ -615,8 +622,18 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, IndexError) as e:
         print(f"limode {args.cmd}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # no space, read-only, name too long: the file and what to do, no traceback
+        from limode.utils import describe_os_error
+
+        print(f"limode {args.cmd}: error: {describe_os_error(e, _resume_hint(args))}", file=sys.stderr)
+        return 2
+    except BrokenProcessPool:
+        hint = _resume_hint(args)
+        print(f"limode {args.cmd}: error: a worker process died (out of memory, or killed)"
+              + (f"; finished work is kept: continue with `{hint}`" if hint else "; run the command again"), file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
-        hint = getattr(args, "resume_hint", None)
+        hint = _resume_hint(args)
         print(f"limode {args.cmd}: interrupted" + (f"; continue with `{hint}`" if hint else ""), file=sys.stderr)
         return 130
     return 0

@@ -413,6 +413,10 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
     torch.set_num_threads(cfg.threads)
     t0 = time.time()
     base = prepare_demos(cfg, bench, cfg.base_tasks, strict=False)
+    # only a task the scripted expert cannot solve is left out (any other failure is an error)
+    left_out = [t for t in cfg.base_tasks if t not in base]
+    if left_out:
+        rundir.log_event(out, "base_tasks_left_out", tasks=left_out, reason="the scripted expert solved none")
     life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
     per_method: dict[str, list] = {m: [] for m in cfg.methods}
     backbones = sorted({backbone_of(m, cfg) for m in cfg.methods})
@@ -479,6 +483,8 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
         "preset": cfg.name,
         "seeds": list(cfg.seeds),
         "methods": {m: aggregate(r, cfg.seeds) for m, r in per_method.items()},
+        "base_tasks_used": list(base),
+        "base_tasks_left_out": left_out,
         # a resumed run: the time of its earlier sessions too (up to their last logged event)
         "wall_s": round(time.time() - t0 + (rundir.earlier_wall_s(out) if resume else 0.0), 1),
         "config": cfg.to_dict(),

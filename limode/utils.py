@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import random
@@ -74,7 +75,17 @@ def atomic_write(path: Path):
     path = Path(path)
     tmp = atomic_path(path)
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as e:
+            if e.filename is None:  # name the file (some writers raise OSError without it)
+                raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+            raise
+        except Exception as e:
+            # writers that hide ENOSPC in their own error type (safetensors, torch.save, h5py)
+            if disk_full(path.parent):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path)) from e
+            raise
         os.chmod(tmp, 0o666 & ~_umask())  # again: some writers (safetensors) replace the file with a 0600 one
         fd = os.open(tmp, os.O_RDONLY)
         try:
@@ -85,6 +96,41 @@ def atomic_write(path: Path):
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def disk_full(folder: Path, below: int = 2**20) -> bool:
+    """Whether the filesystem of `folder` has less than `below` bytes left for this user."""
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return False
+    return st.f_bavail * st.f_frsize < below
+
+
+def require_space(path: Path, nbytes: int) -> None:
+    """Raise ENOSPC naming `path` before writing it when its filesystem has less than nbytes (+1
+    MiB) left: some writers (h5py) fail half-way on a full disk with errors that name no file."""
+    try:
+        st = os.statvfs(Path(path).parent)
+    except OSError:
+        return
+    if st.f_bavail * st.f_frsize < nbytes + 2**20:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+
+def describe_os_error(e: OSError, hint: str | None = None) -> str:
+    """One line for an OSError of a run: the file, what happened, what to do."""
+    where = f"{e.filename}: " if e.filename else ""
+    what = os.strerror(e.errno) if e.errno else (e.strerror or str(e)).splitlines()[0]  # h5py's spans lines
+    if e.errno == errno.ENOSPC or e.errno == errno.EDQUOT:
+        todo = "free some space" + (f", then continue with `{hint}`" if hint else " and run it again")
+    elif e.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+        todo = "give an --out (or cache folder, $LIMODE_CACHE) you can write to"
+    elif e.errno == errno.ENAMETOOLONG:
+        todo = "use a shorter --out path"
+    else:
+        todo = f"continue with `{hint}` once it is fixed" if hint else "fix it and run again"
+    return f"{where}{what}: {todo}"
 
 
 def read_json(path: Path, hint: str = ""):

@@ -6,13 +6,20 @@ Generation is resumable (a task whose file already holds >= n demos is skipped) 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import errno
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
 from limode.data.hdf5 import Demos, Episode, count_demos, recorded_by_limode, write_demos
-from limode.utils import cache_dir, worker_pool
+from limode.utils import cache_dir, disk_full, worker_pool
+
+
+class ExpertFailed(RuntimeError):
+    """The scripted expert solved none of its episodes of a task (the only reason a task may be
+    left out of pre-training; a worker that dies or a write that fails is an error)."""
 
 
 def demo_path(data_dir: str | Path | None, bench, task: str, obs_mode: str, image_size: int,
@@ -83,7 +90,7 @@ def record_task(benchmark_name: str, task: str, n: int, path: str, obs_mode: str
     info = {"task": task, "kept": len(episodes), "attempts": attempts, "success_rate": len(episodes) / attempts,
             "steps": int(sum(len(e) for e in episodes)), "seconds": round(time.time() - t0, 1)}
     if not episodes:
-        raise RuntimeError(f"the scripted expert solved none of {attempts} episodes of {task}")
+        raise ExpertFailed(f"the scripted expert solved none of {attempts} episodes of {task}")
     attrs = {**bench.file_attrs(task), "action_noise": float(action_noise)}
     write_demos(Path(path), Demos(task, bench.instruction(task), episodes), benchmark_name, attrs)
     return info
@@ -123,7 +130,12 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
             for fut in cf.as_completed(futs):
                 try:
                     info = fut.result()
-                except (RuntimeError, NotImplementedError) as e:
+                except cf.process.BrokenProcessPool:
+                    if disk_full(paths[futs[fut]].parent):  # h5py can crash its process on a full disk
+                        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(paths[futs[fut]])) from None
+                    raise ValueError(f"the worker recording demos of {futs[fut]} died (out of memory, or killed): "
+                                     f"nothing was written for it ({paths[futs[fut]]}); run the command again") from None
+                except (ExpertFailed, NotImplementedError) as e:
                     if strict:
                         raise
                     info = {"task": futs[fut], "kept": 0, "attempts": 0, "success_rate": 0.0, "steps": 0,

@@ -19,7 +19,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from limode.utils import atomic_write
+from limode.utils import atomic_write, require_space
 
 
 @dataclass
@@ -44,6 +44,11 @@ RECORDED_BY = "limode"
 
 def write_demos(path: Path, demos: Demos, benchmark: str, attrs: dict | None = None) -> None:
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # uncompressed arrays at their size (gzip'd images are smaller): a full disk fails here, cleanly
+    require_space(path, sum(a.nbytes for ep in demos.episodes for a in (*ep.obs.values(), ep.actions,
+                                                                        *(() if ep.states is None else (ep.states,)))
+                            if a.dtype != np.uint8))
     with atomic_write(path) as tmp, h5py.File(tmp, "w") as f:
         g = f.create_group("data")
         g.attrs["instruction"] = demos.instruction
