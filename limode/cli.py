@@ -248,6 +248,7 @@ def cmd_lifelong(args) -> None:
                "methods": {method: aggregate([rec], [seed])}, "config": cfg.to_dict(), "provenance": provenance()}
     write_json_atomic(out / "results.json", results)
     rundir.log_event(out, "done")
+    rundir.unlock(out)
     print(format_table(results))
     print(f"results in {out / 'results.json'}; final checkpoint in {out / method / f'seed{seed}'}")
 

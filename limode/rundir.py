@@ -1,6 +1,7 @@
 """A run directory: what `limode run` and `limode lifelong` write, and how a stopped run resumes.
 
     DIR/run.json                        the command, its options and resolved config (written first)
+    DIR/.lock                           held (flock) by the process running or resuming the run
     DIR/log.jsonl                       one JSON line per epoch, evaluation, task and job
     DIR/mujoco.log                      the simulator's warnings (not MUJOCO_LOG.TXT in the cwd)
     DIR/pretrain/<backbone>-seed<s>/    stage-1 checkpoints (config.json written last: complete ones are reused)
@@ -13,6 +14,7 @@ file whole or absent, and `--resume DIR` continues from the last finished (seed,
 """
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import time
@@ -25,9 +27,48 @@ from limode.utils import atomic_write, read_json, write_json_atomic
 RUN_FILE = "run.json"
 
 
+LOCK_FILE = ".lock"
+_HELD: dict[str, int] = {}  # run directory -> the fd of its lock, held by this process
+
+
 def _check_out(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; a run needs a directory")
+
+
+def lock(out: Path) -> bool:
+    """Take the run directory's lock for this process (until `unlock` or the process ends); a
+    directory another live process holds is refused, naming its pid. Returns whether this call
+    created the lock file. A lock is an flock: a killed process releases it."""
+    out = Path(out)
+    key = str(out.resolve())
+    if key in _HELD:
+        if (out / LOCK_FILE).exists():
+            return False
+        os.close(_HELD.pop(key))  # the directory was removed under this process: lock it anew
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK_FILE
+    created = not path.exists()
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        pid = os.read(fd, 32).decode(errors="replace").strip() or "?"
+        os.close(fd)
+        raise ValueError(f"{out} is in use by a running limode process (pid {pid}); wait for it to end, or stop "
+                         f"it and then resume") from None
+    os.ftruncate(fd, 0)
+    os.write(fd, str(os.getpid()).encode())
+    _HELD[key] = fd
+    return created
+
+
+def unlock(out: Path, remove: bool = False) -> None:
+    fd = _HELD.pop(str(Path(out).resolve()), None)
+    if fd is not None:
+        if remove:
+            (Path(out) / LOCK_FILE).unlink(missing_ok=True)
+        os.close(fd)
 
 
 def start_run(out: Path, command: str, config: dict, options: dict) -> None:
@@ -35,14 +76,22 @@ def start_run(out: Path, command: str, config: dict, options: dict) -> None:
     holds a run (finished or not: --resume continues it) and a non-empty directory without one."""
     out = Path(out)
     _check_out(out)
-    spec_path = out / RUN_FILE
-    if spec_path.exists():
-        state = "a finished" if (out / "results.json").exists() else "an unfinished"
-        raise ValueError(f"--out {out} already holds {state} run ({spec_path}); continue it with "
-                         f"`limode {command} --resume {out}`, or choose another --out")
-    if out.is_dir() and any(out.iterdir()):
-        raise ValueError(f"--out {out} is not empty and holds no limode run ({RUN_FILE}); choose a new or empty "
-                         f"directory (nothing in it is overwritten)")
+    existed = out.exists()
+    created = lock(out)  # before the checks: two processes started at once cannot both pass them
+    try:
+        spec_path = out / RUN_FILE
+        if spec_path.exists():
+            state = "a finished" if (out / "results.json").exists() else "an unfinished"
+            raise ValueError(f"--out {out} already holds {state} run ({spec_path}); continue it with "
+                             f"`limode {command} --resume {out}`, or choose another --out")
+        if any(p.name != LOCK_FILE for p in out.iterdir()):
+            raise ValueError(f"--out {out} is not empty and holds no limode run ({RUN_FILE}); choose a new or empty "
+                             f"directory (nothing in it is overwritten)")
+    except ValueError:
+        unlock(out, remove=created)  # leave a refused directory as it was
+        if not existed:
+            out.rmdir()
+        raise
     write_json_atomic(spec_path, {"command": command, "options": options, "config": config})
     log_event(out, "start", command=command)
 
@@ -67,12 +116,13 @@ def read_run(out: Path, command: str) -> tuple[dict, dict]:
 
 
 def check_resumed(out: Path, command: str, config: dict) -> None:
-    """A resumed run must have the configuration it started with."""
+    """A resumed run must have the configuration it started with, and no live process on it."""
     stored, _ = read_run(out, command)
     if json.loads(json.dumps(config)) != stored:
         diff = sorted(k for k in set(stored) | set(config) if json.loads(json.dumps(config.get(k))) != stored.get(k))
         raise ValueError(f"{Path(out) / RUN_FILE}: the run was started with other settings ({', '.join(diff)} "
                          f"differ); resume it with its own (`limode {command} --resume {out}`)")
+    lock(out)  # before the temporaries below are deleted: a live run may own them
     for tmp in Path(out).rglob(".*.tmp"):  # a killed session's half-written temporaries (atomic_write)
         tmp.unlink()
     log_event(out, "resume", command=command)

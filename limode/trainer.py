@@ -498,4 +498,5 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
         success_heatmap(rec["success_matrix"], rec["tasks"], f"{m} ({cfg.name})", out / f"heatmap_{m}.png")
     write_json_atomic(out / "results.json", results)
     rundir.log_event(out, "done", wall_s=results["wall_s"])
+    rundir.unlock(out)
     return results

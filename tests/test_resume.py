@@ -209,3 +209,38 @@ def test_a_moved_run_resumes_and_a_foreign_record_is_refused(reference, tmp_path
     assert main(["run", "--resume", str(moved)]) == 2
     err = capsys.readouterr().err
     assert "er-seed0.json was saved by a job with other settings" in err
+
+
+def _start(args):
+    return subprocess.Popen([sys.executable, "-W", "ignore", "-m", "limode", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def test_a_live_run_directory_is_locked_against_a_second_process(tmp_path):
+    """Two real processes started at once on one new directory: exactly one runs, the other is
+    refused; while the winner lives, neither a new run nor --resume may use its directory."""
+    out = tmp_path / "run"
+    procs = [_start(ARGS + ["--out", str(out)]) for _ in range(2)]
+    try:
+        t0 = time.time()
+        while all(p.poll() is None for p in procs):
+            assert time.time() - t0 < 120, "neither process was refused"
+            time.sleep(0.05)
+        loser = next(p for p in procs if p.poll() is not None)
+        winner = next(p for p in procs if p is not loser)
+        err = loser.stderr.read()
+        assert loser.returncode == 2 and "Traceback" not in err, err
+        assert "in use by a running limode process" in err or "already holds" in err, err
+        assert winner.poll() is None
+        while not (out / "run.json").exists():
+            time.sleep(0.05)
+        for args in (["run", "--resume", str(out)], ARGS + ["--out", str(out)]):
+            r = subprocess.run([sys.executable, "-W", "ignore", "-m", "limode", *args], capture_output=True, text=True,
+                               timeout=120)
+            assert r.returncode == 2 and f"(pid {winner.pid})" in r.stderr, r.stderr[-2000:]
+        assert winner.poll() is None  # untouched by the refused ones
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+            p.stderr.close()
