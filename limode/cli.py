@@ -366,7 +366,8 @@ def cmd_serve(args) -> None:
     except OSError as e:
         raise ValueError(f"cannot listen on {cfg.host}:{cfg.port} ({e})") from None
     except KeyboardInterrupt:
-        print("limode serve: stopped", file=sys.stderr)
+        pass
+    print("limode serve: stopped", file=sys.stderr)
 
 
 def cmd_ablate(args) -> None:

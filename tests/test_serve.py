@@ -142,6 +142,8 @@ def test_malformed_messages_get_structured_errors_and_the_server_keeps_answering
         (packb({"obs": {**good, "object": np.zeros(34, np.float32)}, "task": "hammer-v3"}), "bad_shape"),
         (packb({"obs": {**good, "object": np.zeros(35, np.int64)}, "task": "hammer-v3"}), "bad_dtype"),
         (packb({"obs": {**good, "object": np.full(35, np.nan, np.float32)}, "task": "hammer-v3"}), "non_finite"),
+        # finite in float64, inf in float32: checked after the cast
+        (packb({"obs": {**good, "object": np.full(35, 1e300)}, "task": "hammer-v3"}), "non_finite"),
         (msgpack.packb({"obs": {**{k: v.tolist() for k, v in good.items()}, "object": bad_array},
                         "task": "hammer-v3"}), "bad_message"),
         (packb({"obs": good, "task": "hammer-v2"}), "unknown_task"),
@@ -151,13 +153,16 @@ def test_malformed_messages_get_structured_errors_and_the_server_keeps_answering
         (packb({"reset": [1, 2]}), "bad_message"),
         (packb({"obs": {**good, "object": [[1.0, 2.0]] * 35}, "task": "hammer-v3"}), "bad_shape"),
         ("a text frame", "bad_message"),
+        # finite input the network turns into NaN: an error, and the history does not advance (the
+        # good observation below is answered as a first frame)
+        (packb({"obs": {**good, "object": np.full(35, 3e38, np.float32)}, "task": "hammer-v3"}), "non_finite_action"),
     ]
     with connect(server.url) as ws:
         unpackb(ws.recv())  # metadata
         for frame, code in cases:
             ws.send(frame)
             reply = unpackb(ws.recv())
-            assert reply["error"]["code"] == code, (frame[:40], reply)
+            assert reply.get("error", {}).get("code") == code, (frame[:40], reply)
             assert "Traceback" not in reply["error"]["message"]
         ws.send(cases[3][0])
         err = unpackb(ws.recv())["error"]
@@ -305,3 +310,56 @@ def test_packnet_is_served_with_each_tasks_own_network(tmp_path):
                     assert not np.allclose(full, want, atol=1e-6)
     finally:
         s.stop()
+
+
+def test_an_abrupt_disconnect_is_one_info_line(server, caplog):
+    import logging
+    import time
+
+    from websockets.sync.client import connect
+
+    with caplog.at_level(logging.INFO, logger="limode.serve"):
+        for _ in range(3):
+            ws = connect(server.url)
+            unpackb(ws.recv())
+            ws.send(packb({"reset": True}))
+            ws.socket.close()  # no close frame
+        time.sleep(1.0)
+    bad = [r for r in caplog.records if r.levelno >= logging.WARNING or r.exc_info]
+    assert not bad, [r.getMessage() for r in bad]
+    assert sum("disconnected" in r.getMessage() for r in caplog.records) >= 1
+
+
+def test_sigterm_stops_the_server_like_ctrl_c(checkpoint):
+    """A real `limode serve` process: on SIGTERM the client gets a close frame, the process says
+    it stopped and exits 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from websockets.exceptions import ConnectionClosedOK
+    from websockets.sync.client import connect
+
+    proc = subprocess.Popen([sys.executable, "-W", "ignore", "-m", "limode", "serve", str(checkpoint),
+                             "--port", "0", "--task", "hammer-v3"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        line = proc.stdout.readline()
+        assert "ws://" in line, line + proc.stderr.read()[-2000:]
+        url = line.split(" on ", 1)[1].split(" ", 1)[0]
+        good = env_observations("hammer-v3", 5, 1)[0]
+        with connect(url) as ws:
+            unpackb(ws.recv())
+            ws.send(packb({"obs": good}))
+            assert "actions" in unpackb(ws.recv())
+            proc.send_signal(signal.SIGTERM)
+            with pytest.raises(ConnectionClosedOK):
+                ws.recv(timeout=30)
+        assert proc.wait(30) == 0
+        err = proc.stderr.read()
+        assert "stopped" in err and "Traceback" not in err, err[-2000:]
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()

@@ -25,6 +25,7 @@ import asyncio
 import hmac
 import logging
 import os
+import signal
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -208,16 +209,18 @@ class PolicyServer:
                 if v.dtype.kind != "f":
                     raise RequestError("bad_dtype", f"{key!r} is {v.dtype}, expected a float array", key=key,
                                        expected=want, got=got)
+                v = v.astype(np.float32)  # checked after the cast: 1e300 (float64) is inf in float32
                 if not np.isfinite(v).all():
-                    raise RequestError("non_finite", f"{key!r} holds NaN or inf", key=key, expected=want, got=got)
-                v = v.astype(np.float32)
+                    raise RequestError("non_finite", f"{key!r} holds NaN or inf (or a value beyond float32's range)",
+                                       key=key, expected=want, got=got)
             out[key] = torch.from_numpy(np.array(v))  # a copy: frombuffer arrays are read-only
         return out
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def _infer(self, batch: list[_Request]) -> list[np.ndarray]:
-        """One batched forward per task id group (one group unless the policy needs task ids)."""
+    def _infer(self, batch: list[_Request]) -> list[np.ndarray | RequestError]:
+        """One batched forward per task id group (one group unless the policy needs task ids). A
+        request whose action is not finite gets an error, and its history does not advance."""
         from limode.moe import select_task
 
         results: list[np.ndarray | None] = [None] * len(batch)
@@ -235,7 +238,12 @@ class PolicyServer:
                 windows.append(tok[j].unsqueeze(0).repeat(self.T, 1, 1) if w is None
                                else torch.cat([w[1:], tok[j:j + 1]]))  # slide by one frame
             actions = policy.act_from_tokens(torch.stack(windows)).numpy()  # (n, A)
-            for j, i in enumerate(idx):  # histories advance only once their actions exist
+            finite = np.isfinite(actions).all(-1)  # (n,)
+            for j, i in enumerate(idx):  # histories advance only once their (finite) actions exist
+                if not finite[j]:
+                    results[i] = RequestError("non_finite_action", "the policy's action is NaN or inf for this "
+                                              "observation; the history was not advanced")
+                    continue
                 batch[i].conn.window = windows[j]
                 results[i] = actions[j].astype(np.float32)
         return results
@@ -268,7 +276,11 @@ class PolicyServer:
             self.stats["requests"] += len(batch)
             self.stats["max_batch_seen"] = max(self.stats["max_batch_seen"], len(batch))
             for r, a in zip(batch, actions):
-                if not r.future.done():
+                if r.future.done():
+                    continue
+                if isinstance(a, RequestError):
+                    r.future.set_exception(a)
+                else:
                     r.future.set_result((a, infer_ms, len(batch), (t0 - r.t_in) * 1000))
 
     # ------------------------------------------------------------------ connections
@@ -280,6 +292,12 @@ class PolicyServer:
             self._connections -= 1
 
     async def _session(self, ws, queue: asyncio.Queue) -> None:
+        try:
+            await self._frames(ws, queue)
+        except ConnectionClosed as e:  # a client that leaves without a close frame: one line, no traceback
+            log.info("client %s disconnected (%s)", _peer(ws), e)
+
+    async def _frames(self, ws, queue: asyncio.Queue) -> None:
         conn = _Conn()
         await ws.send(packb(self.metadata()))
         async for frame in ws:
@@ -358,6 +376,15 @@ class PolicyServer:
         torch.set_num_threads(self.cfg.threads)
         queue: asyncio.Queue = asyncio.Queue(maxsize=self.cfg.max_queue)
         self._stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        on_main = threading.current_thread() is threading.main_thread()
+        if on_main:  # SIGTERM (docker stop, systemd) stops like Ctrl-C: close frames sent, exit 0
+
+            def on_term():
+                log.info("SIGTERM: closing connections and stopping")
+                self._stop.set()
+
+            loop.add_signal_handler(signal.SIGTERM, on_term)
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="limode-infer") as executor:
             batcher = asyncio.create_task(self._batcher(queue, executor))
             try:
@@ -370,6 +397,8 @@ class PolicyServer:
                     await self._stop.wait()
             finally:
                 batcher.cancel()
+                if on_main:
+                    loop.remove_signal_handler(signal.SIGTERM)
 
     # ------------------------------------------------------------------ background thread
     def start(self) -> "PolicyServer":
@@ -400,6 +429,14 @@ class PolicyServer:
     @property
     def url(self) -> str:
         return f"ws://{self.cfg.host}:{self.port}"
+
+
+def _peer(ws) -> str:
+    try:
+        host, port = ws.remote_address[:2]
+        return f"{host}:{port}"
+    except (TypeError, ValueError, AttributeError):
+        return "?"
 
 
 def api_key_from_env(given: str | None) -> str | None:
