@@ -121,7 +121,8 @@ def check_resumed(out: Path, command: str, config: dict) -> None:
     if json.loads(json.dumps(config)) != stored:
         diff = sorted(k for k in set(stored) | set(config) if json.loads(json.dumps(config.get(k))) != stored.get(k))
         raise ValueError(f"{Path(out) / RUN_FILE}: the run was started with other settings ({', '.join(diff)} "
-                         f"differ); resume it with its own (`limode {command} --resume {out}`)")
+                         f"differ), or by another limode version that wrote them differently; resume it with its "
+                         f"own settings (`limode {command} --resume {out}`) at the limode commit that started it")
     lock(out)  # before the temporaries below are deleted: a live run may own them
     for tmp in Path(out).rglob(".*.tmp"):  # a killed session's half-written temporaries (atomic_write)
         tmp.unlink()
@@ -231,12 +232,53 @@ def check_fingerprint(path: Path, have: str | None, want: str) -> None:
                          f"to redo that job, or use another output directory")
 
 
+def _expect(path: Path, where: str, value, kind: type, what: str, hint: str = "") -> None:
+    if not isinstance(value, kind):
+        got = "nothing" if value is None else f"{type(value).__name__} {json.dumps(value)[:60]}"
+        raise ValueError(f"{path}: {where}: expected {what}, got {got}{hint}")
+
+
+def _check_job(path: Path, rec, where: str, hint: str = "") -> None:
+    """The keys every reader of a job's (or method's) record relies on."""
+    _expect(path, where or "the file", rec, dict, "a JSON object (a job record)", hint)
+    pre = f"{where}." if where else ""
+    for key, kind, what in (("tasks", list, "a list of task names"), ("success_matrix", list, "a list of rows"),
+                            ("curves", list, "a list of success curves"), ("selected", list, "a list of successes"),
+                            ("metrics", dict, "an object with fwt, nbt, auc")):
+        _expect(path, pre + key, rec.get(key), kind, what, hint)
+    for m in ("fwt", "nbt", "auc"):
+        _expect(path, f"{pre}metrics.{m}", rec["metrics"].get(m), (int, float), "a number", hint)
+    if len(rec["success_matrix"]) != len(rec["tasks"]):
+        raise ValueError(f"{path}: {pre}success_matrix has {len(rec['success_matrix'])} rows for "
+                         f"{len(rec['tasks'])} tasks{hint}")
+
+
+def read_results(path: Path) -> dict:
+    """A run's results.json, checked: every key the report, ablations and sweeps read; errors name
+    the file and the key."""
+    path = Path(path)
+    res = read_json(path)
+    _expect(path, "the file", res, dict, "a JSON object (limode results)")
+    _expect(path, "methods", res.get("methods"), dict, "an object of method records")
+    if not res["methods"]:
+        raise ValueError(f"{path}: 'methods' is empty: no finished method to read")
+    for m, rec in res["methods"].items():
+        _check_job(path, rec, f"methods.{m}")
+        _expect(path, f"methods.{m}.per_seed", rec.get("per_seed"), list, "a list of per-seed records")
+        for i, r in enumerate(rec["per_seed"]):
+            _expect(path, f"methods.{m}.per_seed[{i}]", r, dict, "a JSON object")
+            _expect(path, f"methods.{m}.per_seed[{i}].metrics", r.get("metrics"), dict, "an object with fwt, nbt, auc")
+    return res
+
+
 def read_record(out: Path, method: str, seed: int, fingerprint: str | None = None) -> dict | None:
     """The finished job's record, or None; with `fingerprint`, one saved with other settings is refused."""
     path = record_path(out, method, seed)
     if not path.exists():
         return None
-    rec = read_json(path, "; delete it to redo that job")
+    hint = "; delete it to redo that job"
+    rec = read_json(path, hint)
+    _check_job(path, rec, "", hint)
     have = rec.pop("fingerprint", None)
     if fingerprint is not None:
         check_fingerprint(path, have, fingerprint)

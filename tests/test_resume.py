@@ -244,3 +244,29 @@ def test_a_live_run_directory_is_locked_against_a_second_process(tmp_path):
             p.kill()
             p.wait()
             p.stderr.close()
+
+
+def test_damaged_run_files_are_named_with_their_key(reference, tmp_path, capsys):
+    """A hand-edited or damaged results.json or job record: `report` and `--resume` end in one
+    line naming the file and the key, and create nothing."""
+    import shutil
+
+    cases = {
+        "results.json": ([], "the file: expected a JSON object"),
+        "records/er-seed0.json": ([], "the file: expected a JSON object (a job record)"),
+    }
+    rec = json.loads((reference / "records" / "tail-seed0.json").read_text())
+    del rec["success_matrix"]
+    cases["records/tail-seed0.json"] = (rec, "success_matrix: expected a list of rows, got nothing")
+    res = json.loads((reference / "results.json").read_text())
+    del res["methods"]["er"]["metrics"]
+    cases["results.json "] = (res, "methods.er.metrics: expected an object")
+    for name, (content, message) in cases.items():
+        run = tmp_path / f"case{len(list(tmp_path.iterdir()))}"
+        shutil.copytree(reference, run)
+        (run / name.strip()).write_text(json.dumps(content))
+        cmd = ["report", str(run)] if name.startswith("results") else ["run", "--resume", str(run)]
+        assert main(cmd) == 2, name
+        err = capsys.readouterr().err
+        assert str(run / name.strip()) in err and message in err, err
+        assert not (run / "report").exists()

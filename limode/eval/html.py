@@ -17,17 +17,16 @@ from pathlib import Path
 import numpy as np
 
 from limode.eval import plots
-from limode.utils import atomic_write, read_json
+from limode.utils import atomic_write
 
 
 def _load(run_dir: Path) -> dict:
     path = Path(run_dir) / "results.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: `limode report` reads finished runs (limode run / lifelong)")
-    res = read_json(path)
-    if not isinstance(res.get("methods"), dict) or not res["methods"]:
-        raise ValueError(f"{path}: no 'methods' records")
-    return res
+    from limode.rundir import read_results
+
+    return read_results(path)
 
 
 def _eval_epochs(res: dict) -> list[int] | None:
