@@ -405,6 +405,18 @@ def evidence_reverse() -> RunConfig:
 
 
 @preset
+def cw10_evidence() -> RunConfig:
+    """`evidence` on all ten CW10 tasks (the sequence the paper's Meta-World claims are about):
+    the same base tasks, so `--pretrained` reuses an `evidence` run's pre-trained checkpoints."""
+    from limode.benchmarks.metaworld import CW10
+
+    cfg = evidence()
+    cfg.name = "cw10-evidence"
+    cfg.lifelong_tasks = CW10
+    return cfg
+
+
+@preset
 def cw10() -> RunConfig:
     """The full protocol: 40 base tasks, the 10 CW10 tasks, 3 seeds, all methods."""
     from limode.benchmarks.metaworld import BASE_TASKS, CW10
