@@ -18,7 +18,7 @@ from pathlib import Path
 
 
 SHARED = ("benchmark", "preset", "seeds")
-IGNORED_CONFIG = {"methods", "learners"}
+IGNORED_CONFIG = {"methods", "learners", "jobs"}  # results do not depend on the number of parallel jobs
 
 
 def _config(res: dict) -> dict:

@@ -507,3 +507,32 @@ def test_cross_entropy_replay_reaches_an_expert_outside_the_top_k():
         b.replay_loss(kind=kind).backward()
         grads[kind] = b.router.grad[:, 0].norm().item()
     assert grads["mse"] == 0.0 and grads["ce"] > 1e-3
+
+
+def test_limode_plus_worst_task_keep_rule_never_ends_worse_than_the_task_left_it():
+    """replay_keep=worst_task: the after-task replay ends in the state (the routers as the task
+    left them, or an epoch's) whose worst task keeps the largest share of its stored routing, so
+    that share never falls below the starting state's."""
+    learner, c = make("limode_plus")
+    learner.config.replay_keep = "worst_task"
+    learner.config.post_replay_epochs = 4
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    for k in range(3):
+        data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+        learner.start_task(k, data)
+        rng = np.random.default_rng(k)
+        for epoch in (1, 2):
+            learner.start_epoch(epoch)
+            for batch in data.epoch(8, rng):
+                learner.observe(batch)
+        if k:
+            # what the replay starts from: the memory stored, the routers as training left them
+            for b, (inputs, dyn) in zip(learner.banks, learner.router_inputs(data)):
+                b.remember(inputs, dyn)
+            start = -learner.replay_epoch_score(0.0)
+            learner.post_replay()
+            assert -learner.replay_epoch_score(0.0) >= start - 1e-9
+            for b in learner.banks:
+                b.memory.pop()  # end_task stores it again
+        learner.end_task(k, data)

@@ -352,3 +352,20 @@ def test_grouped_path_is_not_taken_below_its_expert_count_or_while_top_any_train
     assert not t.grouped(10 ** 9)  # straight-through gradient to inactive experts
     with torch.no_grad():
         assert t.grouped(10 ** 9)
+
+
+def test_routing_agreement_counts_stored_inputs_routed_to_their_stored_experts():
+    b = bank(top_k=2)
+    for _ in range(2):
+        b.add_expert()
+    e = torch.randn(200, 16)
+    b.remember(e)
+    assert b.routing_agreement() == [1.0]  # right after storing: every input as stored
+    b.add_expert()
+    with torch.no_grad():
+        b.router[:, 2] = 0.0
+        b.router[:, 2] += 100.0 * e.mean(0) / e.mean(0).norm()  # a new expert intrudes where e points
+    share = b.routing_agreement()[0]
+    C = b.coefficients(e)
+    intruded = float((C[:, 2] > 0).float().mean())
+    assert 0 < intruded and share == pytest.approx(1.0 - intruded, abs=1e-6)

@@ -322,6 +322,9 @@ class LiMoDE(Learner):
         bs = e.replay_batch
         steps = -(-max(sizes) // bs)  # an epoch passes once over the largest memory; smaller ones wrap
         best, kept, losses = float("inf"), None, []
+        if self.keep_replay_start:  # the routers as the task left them compete with the epochs
+            with torch.no_grad():
+                best, kept = self.replay_epoch_score(float(self.replay_loss())), [p.detach().clone() for p in params]
         with torch.enable_grad():  # end_task may be called under no_grad
             for _ in range(e.post_replay_epochs):
                 perms = [np.resize(self.rng.permutation(m), steps * bs) for m in sizes]
@@ -331,13 +334,20 @@ class LiMoDE(Learner):
                     self.after_router_step()
                 with torch.no_grad():
                     losses.append(float(self.replay_loss()))
-                if losses[-1] < best:
-                    best, kept = losses[-1], [p.detach().clone() for p in params]
+                    score = self.replay_epoch_score(losses[-1])
+                if score < best:
+                    best, kept = score, [p.detach().clone() for p in params]
         with torch.no_grad():
             for p, v in zip(params, kept or []):  # no finite epoch: the routers stay as the last one left them
                 p.copy_(v)
         self.post_replay_losses.append(losses)
         return losses
+
+    keep_replay_start = False  # the paper's (DMPEL's) recipe keeps one of the replay epochs
+
+    def replay_epoch_score(self, loss: float) -> float:
+        """What the after-task replay keeps the lowest of: L_RS on the whole memory (DMPEL)."""
+        return loss
 
     def router_drift(self):
         """Per stored task j (all tasks so far): the L2 distance between the stored coefficients and

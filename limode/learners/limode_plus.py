@@ -15,6 +15,12 @@ switch, so rows can be compared one at a time (`limode ablate` rows or `--set li
   (p - C_j) does not vanish near a stored coefficient of 0.9 as the MSE's does, and it reaches
   an expert that has left the top-k, which the paper's top-k MSE cannot pull back.
 
+* `replay_keep="worst_task"`: the after-task replay keeps, among the routers as the task left
+  them and after each replay epoch, the state whose worst task (the one just learned included)
+  has the most stored inputs routed to their stored experts. On the evidence preset LiMoDE+'s
+  replay, keeping the lowest loss, moved a third of the new task's own inputs off its expert
+  (the last task fell from its selected success in the row after it: README, LiMoDE+).
+
 Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
 With `limode_plus.routing=top_any` the dynamics threshold, shared by every expert of a layer,
 keeps training: "nothing of task j trains after task j" then holds for the queries only.
@@ -23,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from limode.learners import register
@@ -39,15 +46,21 @@ class LiMoDEPlusConfig(LiMoDEConfig):
             (LiMoDE's: every query keeps training).
         replay_loss: "ce" (cross-entropy to the stored coefficients on the dense softmax) or
             "mse" (the paper's L_RS).
+        replay_keep: which state the after-task replay ends in: "loss" (LiMoDE's: the epoch with
+            the lowest replay loss) or "worst_task" (the routers as the task left them and after
+            each epoch compete; kept is the one whose worst task, the new one included, has the
+            largest share of its stored inputs routed to their stored set of experts).
     """
 
     old_queries: str = "frozen"
     replay_loss: str = "ce"
+    replay_keep: str = "loss"
 
     def validate(self):
         super().validate()
         _check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
         _check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
+        _check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task"))
 
 
 @register("limode_plus")
@@ -63,6 +76,17 @@ class LiMoDEPlus(LiMoDE):
     @property
     def replay_kind(self) -> str:
         return self.config.replay_loss
+
+    @property
+    def keep_replay_start(self) -> bool:
+        return self.config.replay_keep == "worst_task"
+
+    def replay_epoch_score(self, loss: float) -> float:
+        if self.config.replay_keep == "loss":
+            return loss
+        # the worst task's agreement (mean over layers), as a loss to minimise
+        per_layer = [b.routing_agreement() for b in self.banks]
+        return -min(float(np.mean([layer[j] for layer in per_layer])) for j in range(len(per_layer[0])))
 
     def start_task(self, k, data=None):
         super().start_task(k, data)  # the new expert and query (LiMoDE's init from the task's inputs)

@@ -406,6 +406,19 @@ class LiMoEAM(ExpertBank):
             out.append((float(dist), float((c_now[:, j - 1] > 0).float().mean())))
         return out
 
+    @torch.no_grad()
+    def routing_agreement(self) -> list[float]:
+        """Per stored task: the fraction of its stored inputs whose set of active experts (top-k, or
+        top-any's) is the stored one, with every expert learned since competing: what the policy
+        executes depends on that set."""
+        out = []
+        for e, d, c_old in self.memory:
+            j = c_old.shape[1]
+            now = self.coefficients(e.float(), _f32(d)) > 0  # (m, n)
+            same = (now[:, :j] == (c_old > 0)).all(-1) & ~now[:, j:].any(-1)
+            out.append(float(same.float().mean()))
+        return out
+
     def memory_bytes(self) -> list[int]:
         return [sum(t.numel() * t.element_size() for t in entry if t is not None) for entry in self.memory]
 
