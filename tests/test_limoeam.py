@@ -369,3 +369,27 @@ def test_routing_agreement_counts_stored_inputs_routed_to_their_stored_experts()
     C = b.coefficients(e)
     intruded = float((C[:, 2] > 0).float().mean())
     assert 0 < intruded and share == pytest.approx(1.0 - intruded, abs=1e-6)
+
+
+def test_centred_query_init_starts_the_new_query_off_the_old_tasks_inputs():
+    """Two tasks whose inputs share a large common direction: the task-mean init points the new
+    query at it too, so it also wins on the old task's inputs; the centred init points it where
+    the new task differs, and it stays out of the old task's top-1."""
+    torch.manual_seed(0)
+    common, a, c = torch.zeros(16), torch.zeros(16), torch.zeros(16)
+    common[0], a[1], c[2] = 5.0, 1.0, 1.0
+    old_x = common + a + 0.1 * torch.randn(300, 16)
+    new_x = common + c + 0.1 * torch.randn(300, 16)
+    wins = {}
+    for init in ("task", "centred"):
+        b = bank(top_k=1)
+        b.add_expert()
+        with torch.no_grad():
+            b.router[:, 0] = (common + a) / (common + a).norm()
+        b.remember(old_x)
+        b.add_expert()
+        b.init_query_from(new_x, centre=b.memory_mean() if init == "centred" else None)
+        C_old, C_new = b.coefficients(old_x), b.coefficients(new_x)
+        wins[init] = (float((C_old[:, 1] > 0).float().mean()), float((C_new[:, 1] > 0).float().mean()))
+    assert wins["task"][0] > 0.2  # the plain init takes over part of the old task's inputs
+    assert wins["centred"][0] < 0.1 < wins["task"][0] and wins["centred"][1] > 0.5

@@ -57,8 +57,10 @@ class LiMoDEConfig(_Typed):
         frozen_router: ablation, router queries receive no gradient.
         shared_expert: ablation, one expert shared by all tasks (coefficient 1, no router).
         query_init: "task" (the new query points at the new task's mean router input, scaled to win
-            the top-k on most of its tokens; see LiMoEAM.init_query_from) or "random" (the paper
-            does not say how q_n is initialised).
+            the top-k on most of its tokens; see LiMoEAM.init_query_from), "centred" (beyond the
+            paper: at where the new task's mean input differs from the stored inputs of the
+            earlier tasks, so the new query starts off their inputs) or "random" (the paper does
+            not say how q_n is initialised).
         replay: coefficient replay on or off (L_RS in training and the after-task replay; off:
             nothing is stored).
         replay_windows: share of a task's training windows whose router inputs are stored (1.0:
@@ -110,7 +112,7 @@ class LiMoDEConfig(_Typed):
             _at_least(self, name, 0)
         if not 0 < self.replay_windows <= 1:
             raise ValueError(f"LiMoDEConfig.replay_windows must be in (0, 1], got {self.replay_windows}")
-        _check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "random"))
+        _check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "centred", "random"))
         _check_choice("LiMoDEConfig.routing", self.routing, ("top_k", "top_any"))
         check_placement(type(self).__name__, self.scopes, self.targets)
 
@@ -153,14 +155,15 @@ class LiMoDE(Learner):
 
     def start_task(self, k, data=None):
         self.task, self.epoch = k, 0
-        init = data is not None and self.config.query_init == "task" and self.banks[0].n_experts > 0
+        init = data is not None and self.config.query_init in ("task", "centred") and self.banks[0].n_experts > 0
         # the new task's router inputs under the model learned so far, before its query exists
         inputs = self.router_inputs(data) if init else None
         for b in self.banks:
             b.add_expert()
         if inputs is not None:
+            centred = self.config.query_init == "centred"
             for b, (x, _) in zip(self.banks, inputs):
-                b.init_query_from(x)
+                b.init_query_from(x, centre=b.memory_mean() if centred else None)
         super().start_task(k, data)
 
     def start_epoch(self, epoch):

@@ -204,7 +204,7 @@ class LiMoEAM(ExpertBank):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()
-    def init_query_from(self, x: torch.Tensor, quantile: float = 0.9) -> None:
+    def init_query_from(self, x: torch.Tensor, quantile: float = 0.9, centre: torch.Tensor | None = None) -> None:
         """Point the newest query at the new task's router inputs x (m, C_in), recorded from the
         model learned so far (before this task's expert and query existed), with a norm such that
         on a token of median projection its logit tops the `quantile` of the old experts' best
@@ -212,12 +212,14 @@ class LiMoEAM(ExpertBank):
         Fig. 5c), instead of the new expert losing the top-k to older, longer-trained queries and
         learning from a small share. (The scale is set from the median projection, not from the
         per-token ratio best_old / projection, which explodes on tokens nearly orthogonal to the
-        mean direction and then gives q_n a norm that saturates every softmax it enters.)"""
+        mean direction and then gives q_n a norm that saturates every softmax it enters.)
+        With `centre` (C_in,), the earlier tasks' mean stored input, the direction is where the
+        new task's mean differs from it."""
         n = self.n_experts
         if n < 2 or self.shared_expert:
             return
         x = x.float()
-        mu = x.mean(0)
+        mu = x.mean(0) - (0.0 if centre is None else centre.float())
         mu = mu / mu.norm().clamp(min=1e-8)
         proj = x @ mu  # (m,)
         best_old = (x @ self.router[:, : n - 1]).max(-1).values  # (m,)
@@ -383,6 +385,12 @@ class LiMoEAM(ExpertBank):
         c_now = self.coefficients(x, dyn)[:, :J]  # (M, J)
         err = torch.where(mask, c_now - target, zero)
         return (0.5 * (err ** 2).sum(-1) * w).sum()
+
+    def memory_mean(self) -> torch.Tensor | None:
+        """The mean of the stored tasks' mean router inputs (C_in,), tasks weighted equally; or None."""
+        if not self.memory:
+            return None
+        return torch.stack([e.float().mean(0) for e, _, _ in self.memory]).mean(0)
 
     def memory_sizes(self) -> list[int]:
         """Stored router inputs per task."""
