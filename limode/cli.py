@@ -459,12 +459,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="limode", description="LiMoDE: lifelong robot manipulation with a "
                                  "mixture of dynamic experts (pre-training with DyMoES, lifelong learning with LiMoEAM).")
     sub = ap.add_subparsers(dest="cmd", required=True)
+    from limode.learners import available
+
+    methods = available()  # the registry, so a new learner appears in the help without an edit here
 
     p = sub.add_parser("run", help="the whole pipeline: demos, pre-training, lifelong learning for every method, "
                        "metrics table, results.json and heatmaps")
     add_common(p)
     p.add_argument("--out", help="run directory (default: runs/<preset>)")
-    p.add_argument("--methods", help="comma-separated methods (limode, seqft, er, tail, multitask)")
+    p.add_argument("--methods", help=f"comma-separated methods, of: {', '.join(methods)} (default: the preset's)")
     p.add_argument("--seeds", help="comma-separated seeds")
     p.add_argument("--jobs", type=int, help="parallel processes for the (seed, method) runs, 1 torch thread each "
                    "(default 1; results do not depend on the number of jobs > 1)")
@@ -506,7 +509,7 @@ def main(argv=None) -> int:
     add_common(p)
     p.add_argument("--checkpoint", help="pre-trained checkpoint directory (from `limode pretrain`); required "
                    "unless --resume")
-    p.add_argument("--method", default="limode", help="limode, seqft, er, tail or multitask")
+    p.add_argument("--method", default="limode", help=f"one of: {', '.join(methods)} (default limode)")
     p.add_argument("--tasks", help="comma-separated lifelong tasks in order (default: the preset's)")
     p.add_argument("--seed", type=_int_in(0), default=0)
     p.add_argument("--out", help="run directory (default: runs/<preset>-lifelong)")
