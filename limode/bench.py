@@ -115,6 +115,18 @@ def _model_mb(pol: Policy) -> float:
     return sum(t.numel() * t.element_size() for t in (*pol.parameters(), *pol.buffers())) / 2**20
 
 
+def _count_grouped_mm() -> None:
+    """FLOPs of torch._grouped_mm (LiMoEAM's grouped path), which flop_counter has no formula for."""
+    from torch.utils.flop_counter import register_flop_formula
+
+    try:
+        @register_flop_formula(torch.ops.aten._grouped_mm)
+        def _flops(a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+            return 2 * a_shape[0] * a_shape[1] * b_shape[-1]  # (M, K) rows against (g, K, N)
+    except RuntimeError:  # registered already (a second bench in this process)
+        pass
+
+
 def _obs(shapes, lead: tuple[int, ...], device):
     return {k: (torch.randint(0, 256, (*lead, *v), dtype=torch.uint8) if len(v) == 3 else torch.randn(*lead, *v)).to(device)
             for k, v in shapes.items()}
@@ -139,6 +151,7 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
     model: a control step and a training step."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    _count_grouped_mm()
     T = s.cfg.policy.history
     pol.to(device)
     cuda = device.startswith("cuda")

@@ -90,7 +90,10 @@ def start_run(out: Path, command: str, config: dict, options: dict) -> None:
     except ValueError:
         unlock(out, remove=created)  # leave a refused directory as it was
         if not existed:
-            out.rmdir()
+            try:
+                out.rmdir()
+            except OSError:  # another process wrote into it meanwhile: leave it
+                pass
         raise
     write_json_atomic(spec_path, {"command": command, "options": options, "config": config})
     log_event(out, "start", command=command)
@@ -243,7 +246,7 @@ def _check_job(path: Path, rec, where: str, hint: str = "") -> None:
     _expect(path, where or "the file", rec, dict, "a JSON object (a job record)", hint)
     pre = f"{where}." if where else ""
     for key, kind, what in (("tasks", list, "a list of task names"), ("success_matrix", list, "a list of rows"),
-                            ("curves", list, "a list of success curves"), ("selected", list, "a list of successes"),
+                            ("curves", list, "a list of success curves"),
                             ("metrics", dict, "an object with fwt, nbt, auc")):
         _expect(path, pre + key, rec.get(key), kind, what, hint)
     for m in ("fwt", "nbt", "auc"):

@@ -409,94 +409,97 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
         rundir.check_resumed(out, "run", cfg.to_dict())
     else:
         rundir.start_run(out, "run", cfg.to_dict(), options)
-    route_mujoco_log(out / "mujoco.log")
-    torch.set_num_threads(cfg.threads)
-    t0 = time.time()
-    base = prepare_demos(cfg, bench, cfg.base_tasks, strict=False)
-    # only a task the scripted expert cannot solve is left out (any other failure is an error)
-    left_out = [t for t in cfg.base_tasks if t not in base]
-    if left_out:
-        rundir.log_event(out, "base_tasks_left_out", tasks=left_out, reason="the scripted expert solved none")
-    life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
-    per_method: dict[str, list] = {m: [] for m in cfg.methods}
-    backbones = sorted({backbone_of(m, cfg) for m in cfg.methods})
-    reused = {}
-    for root in ([pretrained] if pretrained is not None else []) + ([out] if resume else []):
-        for s in cfg.seeds:
-            for b in backbones:
-                ck = None if (s, b) in reused else reusable_pretrain(cfg, bench, b, s, list(base), root)
-                if ck is not None:
-                    reused[(s, b)] = ck
-                    log(f"pre-trained {b} seed {s}: reusing {ck}")
-    def finished(s: int, m: str) -> dict | None:
-        """The job's record if it finished with this run's settings and backbone (a record copied
-        from another run, or one whose backbone is gone, is refused, not merged)."""
-        if not rundir.record_path(out, m, s).exists():
-            return None
-        ck = reused.get((s, backbone_of(m, cfg)))
-        if ck is None:
-            raise ValueError(f"{rundir.record_path(out, m, s)}: its pre-trained backbone "
-                             f"({backbone_of(m, cfg)}, seed {s}) is not in {out / 'pretrain'}"
-                             + (f" nor {pretrained}" if pretrained is not None else "")
-                             + ", so the record cannot be checked; delete it to redo that job")
-        return rundir.read_record(out, m, s, rundir.job_fingerprint(cfg.to_dict(), m, s, list(life), ck))
-
-    done = {(s, m): rec for s in cfg.seeds for m in cfg.methods if (rec := finished(s, m)) is not None}
-    if done:
-        log(f"resumed: {len(done)} of {len(cfg.seeds) * len(cfg.methods)} (seed, method) jobs already finished")
-    if cfg.jobs > 1:
-        d = cfg.to_dict()
-        pool = spawn_pool(cfg.jobs, _job_init)
-        try:
-            pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out), list(base)) for s in cfg.seeds
-                   for b in backbones if (s, b) not in reused
-                   and any((s, m) not in done and backbone_of(m, cfg) == b for m in cfg.methods)}
-            futs = {}
-            for s in cfg.seeds:  # per seed, the longest jobs first: the pool runs them in this order
-                for m in sorted(cfg.methods, key=lambda m: -get_learner(m).cost):
-                    if (s, m) in done:
-                        continue
-                    key = (s, backbone_of(m, cfg))
-                    ckpt = str(reused[key]) if key in reused else pre[key].result()
-                    futs[(s, m)] = pool.submit(_lifelong_job, d, m, s, ckpt, str(out))
+    try:  # the run directory's lock is held from here (start_run / check_resumed) to the end
+        route_mujoco_log(out / "mujoco.log")
+        torch.set_num_threads(cfg.threads)
+        t0 = time.time()
+        base = prepare_demos(cfg, bench, cfg.base_tasks, strict=False)
+        # only a task the scripted expert cannot solve is left out (any other failure is an error)
+        left_out = [t for t in cfg.base_tasks if t not in base]
+        if left_out:
+            rundir.log_event(out, "base_tasks_left_out", tasks=left_out,
+                             reason="no demonstrations: the scripted expert solved none, or the dataset has none")
+        life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+        per_method: dict[str, list] = {m: [] for m in cfg.methods}
+        backbones = sorted({backbone_of(m, cfg) for m in cfg.methods})
+        reused = {}
+        for root in ([pretrained] if pretrained is not None else []) + ([out] if resume else []):
             for s in cfg.seeds:
-                for m in cfg.methods:
-                    per_method[m].append(done[(s, m)] if (s, m) in done else futs[(s, m)].result())
-        except BaseException:  # a failed job or Ctrl-C: drop the queued jobs and stop the running ones
-            stop_pool(pool)
-            raise
-        pool.shutdown()
-    else:
-        evaluator = Evaluator.from_config(bench, cfg)
-        try:
-            for seed in cfg.seeds:
-                todo = [m for m in cfg.methods if (seed, m) not in done]
-                ckpts = {b: reused.get((seed, b)) or pretrain(cfg, bench, b, seed, base, out) for b in backbones
-                         if any(backbone_of(m, cfg) == b for m in todo)}
-                for m in cfg.methods:
-                    per_method[m].append(done.get((seed, m)) or
-                                         lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
-        finally:
-            evaluator.close()
-    results = {
-        "benchmark": cfg.benchmark,
-        "preset": cfg.name,
-        "seeds": list(cfg.seeds),
-        "methods": {m: aggregate(r, cfg.seeds) for m, r in per_method.items()},
-        "base_tasks_used": list(base),
-        "base_tasks_left_out": left_out,
-        # a resumed run: the time of its earlier sessions too (up to their last logged event)
-        "wall_s": round(time.time() - t0 + (rundir.earlier_wall_s(out) if resume else 0.0), 1),
-        "config": cfg.to_dict(),
-        "provenance": provenance(),
-    }
-    if resume:
-        results["resumed"] = True
-    from limode.eval.plots import success_heatmap
+                for b in backbones:
+                    ck = None if (s, b) in reused else reusable_pretrain(cfg, bench, b, s, list(base), root)
+                    if ck is not None:
+                        reused[(s, b)] = ck
+                        log(f"pre-trained {b} seed {s}: reusing {ck}")
+        def finished(s: int, m: str) -> dict | None:
+            """The job's record if it finished with this run's settings and backbone (a record copied
+            from another run, or one whose backbone is gone, is refused, not merged)."""
+            if not rundir.record_path(out, m, s).exists():
+                return None
+            ck = reused.get((s, backbone_of(m, cfg)))
+            if ck is None:
+                raise ValueError(f"{rundir.record_path(out, m, s)}: its pre-trained backbone "
+                                 f"({backbone_of(m, cfg)}, seed {s}) is not in {out / 'pretrain'}"
+                                 + (f" nor {pretrained}" if pretrained is not None else "")
+                                 + ", so the record cannot be checked; delete it to redo that job")
+            return rundir.read_record(out, m, s, rundir.job_fingerprint(cfg.to_dict(), m, s, list(life), ck))
 
-    for m, rec in results["methods"].items():
-        success_heatmap(rec["success_matrix"], rec["tasks"], f"{m} ({cfg.name})", out / f"heatmap_{m}.png")
-    write_json_atomic(out / "results.json", results)
-    rundir.log_event(out, "done", wall_s=results["wall_s"])
-    rundir.unlock(out)
+        done = {(s, m): rec for s in cfg.seeds for m in cfg.methods if (rec := finished(s, m)) is not None}
+        if done:
+            log(f"resumed: {len(done)} of {len(cfg.seeds) * len(cfg.methods)} (seed, method) jobs already finished")
+        if cfg.jobs > 1:
+            d = cfg.to_dict()
+            pool = spawn_pool(cfg.jobs, _job_init)
+            try:
+                pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out), list(base)) for s in cfg.seeds
+                       for b in backbones if (s, b) not in reused
+                       and any((s, m) not in done and backbone_of(m, cfg) == b for m in cfg.methods)}
+                futs = {}
+                for s in cfg.seeds:  # per seed, the longest jobs first: the pool runs them in this order
+                    for m in sorted(cfg.methods, key=lambda m: -get_learner(m).cost):
+                        if (s, m) in done:
+                            continue
+                        key = (s, backbone_of(m, cfg))
+                        ckpt = str(reused[key]) if key in reused else pre[key].result()
+                        futs[(s, m)] = pool.submit(_lifelong_job, d, m, s, ckpt, str(out))
+                for s in cfg.seeds:
+                    for m in cfg.methods:
+                        per_method[m].append(done[(s, m)] if (s, m) in done else futs[(s, m)].result())
+            except BaseException:  # a failed job or Ctrl-C: drop the queued jobs and stop the running ones
+                stop_pool(pool)
+                raise
+            pool.shutdown()
+        else:
+            evaluator = Evaluator.from_config(bench, cfg)
+            try:
+                for seed in cfg.seeds:
+                    todo = [m for m in cfg.methods if (seed, m) not in done]
+                    ckpts = {b: reused.get((seed, b)) or pretrain(cfg, bench, b, seed, base, out) for b in backbones
+                             if any(backbone_of(m, cfg) == b for m in todo)}
+                    for m in cfg.methods:
+                        per_method[m].append(done.get((seed, m)) or
+                                             lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
+            finally:
+                evaluator.close()
+        results = {
+            "benchmark": cfg.benchmark,
+            "preset": cfg.name,
+            "seeds": list(cfg.seeds),
+            "methods": {m: aggregate(r, cfg.seeds) for m, r in per_method.items()},
+            "base_tasks_used": list(base),
+            "base_tasks_left_out": left_out,
+            # a resumed run: the time of its earlier sessions too (up to their last logged event)
+            "wall_s": round(time.time() - t0 + (rundir.earlier_wall_s(out) if resume else 0.0), 1),
+            "config": cfg.to_dict(),
+            "provenance": provenance(),
+        }
+        if resume:
+            results["resumed"] = True
+        from limode.eval.plots import success_heatmap
+
+        for m, rec in results["methods"].items():
+            success_heatmap(rec["success_matrix"], rec["tasks"], f"{m} ({cfg.name})", out / f"heatmap_{m}.png")
+        write_json_atomic(out / "results.json", results)
+        rundir.log_event(out, "done", wall_s=results["wall_s"])
+    finally:
+        rundir.unlock(out)
     return results

@@ -393,3 +393,51 @@ def test_centred_query_init_starts_the_new_query_off_the_old_tasks_inputs():
         wins[init] = (float((C_old[:, 1] > 0).float().mean()), float((C_new[:, 1] > 0).float().mean()))
     assert wins["task"][0] > 0.2  # the plain init takes over part of the old task's inputs
     assert wins["centred"][0] < 0.1 < wins["task"][0] and wins["centred"][1] > 0.5
+
+
+def test_grouped_path_under_bf16_autocast_matches_the_dense_path():
+    """`limode bench` runs the GPU in bf16 autocast: the grouped path must cast by hand (grouped
+    matmuls have no autocast rule) and agree with the dense path under the same autocast."""
+    from limode.moe import limoeam
+
+    torch.manual_seed(0)
+    b = LiMoEAM(torch.nn.Linear(16, 16), rank=8, top_k=2)
+    for _ in range(limoeam.GROUPED_MIN_EXPERTS + 2):
+        b.add_expert()
+    randomize(b)
+    x = torch.randn(32, 256, 16)
+    outs = {}
+    for grouped in (True, False):
+        keep = limoeam.GROUPED_MIN_WORK
+        limoeam.GROUPED_MIN_WORK = 0 if grouped else float("inf")
+        try:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                assert b.grouped(x.shape[0] * x.shape[1]) is grouped
+                b.train()
+                y = b(x)
+                y.float().sum().backward()
+                b.eval()
+                with torch.no_grad():
+                    outs[grouped] = (y.float(), b(x).float(), b.B_new.grad.clone())
+                b.B_new.grad = None
+        finally:
+            limoeam.GROUPED_MIN_WORK = keep
+    for a, c in zip(outs[True], outs[False]):
+        torch.testing.assert_close(a, c, rtol=0.05, atol=0.05)
+
+
+def test_centred_init_falls_back_to_the_task_mean_when_the_difference_cannot_win():
+    """Logits have no bias: when the new task's tokens project negatively on (its mean - the old
+    mean), the centred direction cannot make its query win; the task-mean direction is used."""
+    torch.manual_seed(0)
+    common, c = torch.zeros(16), torch.zeros(16)
+    common[0], c[2] = 1.0, 1.0
+    b = bank(top_k=1)
+    b.add_expert()
+    b.remember(10.0 * common + 0.1 * torch.randn(300, 16))
+    b.add_expert()
+    new_x = 5.0 * common + c + 0.1 * torch.randn(300, 16)
+    before = b.router[:, 1].detach().clone()
+    b.init_query_from(new_x, centre=b.memory_mean())
+    assert not torch.equal(b.router[:, 1], before)  # not left at its random start
+    assert float((b.coefficients(new_x)[:, 1] > 0).float().mean()) > 0.5

@@ -219,7 +219,14 @@ class LiMoEAM(ExpertBank):
         if n < 2 or self.shared_expert:
             return
         x = x.float()
-        mu = x.mean(0) - (0.0 if centre is None else centre.float())
+        mu = x.mean(0)
+        if centre is not None:
+            d = mu - centre.float()
+            d = d / d.norm().clamp(min=1e-8)
+            # logits have no bias: a difference the new task's tokens mostly project negatively
+            # on cannot make its query win; then the plain task-mean direction is used
+            if (x @ d > 1e-6).float().mean() >= 0.5:
+                mu = d
         mu = mu / mu.norm().clamp(min=1e-8)
         proj = x @ mu  # (m,)
         best_old = (x @ self.router[:, : n - 1]).max(-1).values  # (m,)
@@ -275,8 +282,14 @@ class LiMoEAM(ExpertBank):
     def grouped(self, n_rows: int) -> bool:
         """Whether a call on n_rows tokens takes the grouped path (see GROUPED_MIN_EXPERTS). Not
         while top-any routing trains: its straight-through gradient reaches inactive experts too."""
-        n, per16 = self.n_experts, 16 // self.base.weight.element_size()
-        return (n >= GROUPED_MIN_EXPERTS and not self.shared_expert
+        n, w = self.n_experts, self.base.weight
+        dev = w.device.type
+        autocast = torch.is_autocast_enabled(dev)
+        dt = torch.get_autocast_dtype(dev) if autocast else w.dtype
+        per16 = 16 // torch.empty((), dtype=dt).element_size()
+        # on a GPU only bf16 has a grouped kernel (fp32 falls back to a loop over experts)
+        kernel = dev == "cpu" or dt == torch.bfloat16
+        return (n >= GROUPED_MIN_EXPERTS and not self.shared_expert and kernel
                 # grouped matmuls need 16-byte aligned rows: narrow input layers stay dense
                 and all(d % per16 == 0 for d in (self.base.in_features, self.base.out_features, self.rank))
                 and (self.routing == "top_k" or not torch.is_grad_enabled())
@@ -422,7 +435,7 @@ class LiMoEAM(ExpertBank):
         out = []
         for e, d, c_old in self.memory:
             j = c_old.shape[1]
-            now = self.coefficients(e.float(), _f32(d)) > 0  # (m, n)
+            now = self.coefficients(e.float(), _f32(d)).half() > 0  # (m, n), as stored (fp16)
             same = (now[:, :j] == (c_old > 0)).all(-1) & ~now[:, j:].any(-1)
             out.append(float(same.float().mean()))
         return out

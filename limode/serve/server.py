@@ -384,6 +384,7 @@ class PolicyServer:
                 log.info("SIGTERM: closing connections and stopping")
                 self._stop.set()
 
+            previous = signal.getsignal(signal.SIGTERM)
             loop.add_signal_handler(signal.SIGTERM, on_term)
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="limode-infer") as executor:
             batcher = asyncio.create_task(self._batcher(queue, executor))
@@ -399,6 +400,7 @@ class PolicyServer:
                 batcher.cancel()
                 if on_main:
                     loop.remove_signal_handler(signal.SIGTERM)
+                    signal.signal(signal.SIGTERM, previous)  # the caller's handler back
 
     # ------------------------------------------------------------------ background thread
     def start(self) -> "PolicyServer":
