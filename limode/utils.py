@@ -213,6 +213,11 @@ def stop_pool(pool) -> None:
             p.kill()
     for p in procs:
         p.join(10)
+    # let the pool's manager thread finish tearing down: if it still runs at interpreter exit,
+    # concurrent.futures' exit hook races it on a closing pipe and prints a traceback (EBADF)
+    manager = getattr(pool, "_executor_manager_thread", None)
+    if manager is not None and manager.is_alive():
+        manager.join(10)
 
 
 class worker_pool:
