@@ -110,11 +110,7 @@ def disk_full(folder: Path, below: int = 2**20) -> bool:
 def require_space(path: Path, nbytes: int) -> None:
     """Raise ENOSPC naming `path` before writing it when its filesystem has less than nbytes (+1
     MiB) left: some writers (h5py) fail half-way on a full disk with errors that name no file."""
-    try:
-        st = os.statvfs(Path(path).parent)
-    except OSError:
-        return
-    if st.f_bavail * st.f_frsize < nbytes + 2**20:
+    if disk_full(Path(path).parent, nbytes + 2**20):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
 

@@ -286,7 +286,7 @@ class LiMoEAM(ExpertBank):
         dev = w.device.type
         autocast = torch.is_autocast_enabled(dev)
         dt = torch.get_autocast_dtype(dev) if autocast else w.dtype
-        per16 = 16 // torch.empty((), dtype=dt).element_size()
+        per16 = 16 // dt.itemsize
         # on a GPU only bf16 has a grouped kernel (fp32 falls back to a loop over experts)
         kernel = dev == "cpu" or dt == torch.bfloat16
         return (n >= GROUPED_MIN_EXPERTS and not self.shared_expert and kernel
