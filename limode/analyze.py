@@ -63,35 +63,35 @@ def record_episode(policy, bench, task: str, seed: int, lang: np.ndarray, max_st
 
     policy.eval()
     env = _envs(bench, task, 1, policy.cfg.obs_mode, policy.cfg.image_size, keep_other_tasks=bench.light_envs)[0]
+    from limode.policy.rollout import RolloutPolicy
+
     keys = list(policy.obs_shapes)
-    lang_t = torch.as_tensor(lang, dtype=torch.float32)[None]
     moe = policy.transformer.moe_layers()
     rec = _Recorder(policy)
+    rp = RolloutPolicy(policy, torch.as_tensor(lang, dtype=torch.float32)[None], all_tokens=True)  # routing of every token
 
-    def encode(o):
-        obs = {k: torch.from_numpy(np.asarray(o[k]))[None] for k in keys}
-        return policy.encode_frames(obs, lang_t)  # (1, n_tok, C)
+    def frame(o):
+        return {k: torch.from_numpy(np.asarray(o[k]))[None] for k in keys}
 
     steps = {"sigma_M": [], "K": [], "scores": [], "active": [], "dyn": [], "gripper": [], "coef": []}
     success = False
     try:
-        first = bench.to_policy_obs(env.reset(seed))
-        window = encode(first).unsqueeze(1).repeat(1, policy.cfg.history, 1, 1)  # (1, T, n_tok, C)
+        rp.observe(frame(bench.to_policy_obs(env.reset(seed))))
         n = policy.n_tok
         for _ in range(max_steps):
-            action = policy.act_from_tokens(window, all_tokens=True)[0].numpy()  # routing of every token
+            action = rp.act()[0].numpy()
             if moe:
                 st = [m.last_stats for m in moe]  # tokens of the window; the newest step's are last
                 steps["sigma_M"].append(float(np.mean([torch.sigmoid(s["M"][-n:]).mean() for s in st])))
                 steps["K"].append(torch.stack([s["K"][-n:] for s in st]).mean(0).tolist())  # (n_tok,)
                 steps["scores"].append(torch.stack([s["scores"][-n:] for s in st]).mean(0).tolist())  # (n_tok, E)
                 steps["active"].append(torch.stack([s["active"][-n:] for s in st]).mean(0).tolist())  # (n_tok, E)
-            steps["dyn"].append(float(policy.dynamics(window)[0, -1].norm()))
+            steps["dyn"].append(float(policy.dynamics(rp.window)[0, -1].norm()))
             c = rec.take()
             steps["coef"].append(None if c is None else c.tolist())
             steps["gripper"].append(float(action[-1]))
             o, ok = env.step(action)
-            window = torch.cat([window[:, 1:], encode(bench.to_policy_obs(o)).unsqueeze(1)], dim=1)
+            rp.observe(frame(bench.to_policy_obs(o)))
             if ok:
                 success = True
                 break

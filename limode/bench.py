@@ -30,6 +30,7 @@ from limode.config import PolicyConfig, RunConfig, get_preset
 from limode.learners import make_learner
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
+from limode.policy.rollout import RolloutPolicy
 
 BENCH_PRESETS = ("small", "paper")
 SCALING = (10, 30, 100)  # lifelong expert counts of the cost-versus-tasks figures ("scaling")
@@ -161,17 +162,15 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
     frame = _obs(s.shapes, (1,), device)
     window_obs = _obs(s.shapes, (1, T), device)
     pol.eval()
-    with torch.no_grad():
-        window = torch.stack([pol.encode_frames(frame, lang1)] * T, dim=1)  # (1, T, n_tok, C) cached tokens
-
-    encode, act = pol.encode_frames, pol.act_from_tokens
+    rp = RolloutPolicy(pol, lang1)
+    rp.observe(frame)  # (1, T, n_tok, C) cached tokens
     if compile:
-        encode, act = torch.compile(encode), torch.compile(act)
+        rp.compile()
 
     def control_step():  # one new frame through the encoders, the window through the transformer
         with torch.no_grad(), autocast():
-            new = encode(frame, lang1)
-            return act(torch.cat([window[:, 1:], new.unsqueeze(1)], dim=1))
+            rp.observe(frame)
+            return rp.act()
 
     with FlopCounterMode(display=False) as fc:
         control_step()
@@ -412,9 +411,9 @@ def serve_bench(clients=(1, 8, 32), steps: int = 40, progress=lambda name: None)
             with torch.no_grad():  # the in-process control step the served one wraps
                 lang = server._resolve_task(task, None)[1][None]
                 frame = {k: torch.from_numpy(v)[None] for k, v in obs[0].items()}
-                window = server.policy.encode_frames(frame, lang).unsqueeze(1).repeat(1, s.cfg.policy.history, 1, 1)
-                out["in_process_ms"] = _median_time(lambda: (server.policy.encode_frames(frame, lang),
-                                                             server.policy.act_from_tokens(window)), 50, 5) * 1000
+                rp = RolloutPolicy(server.policy, lang)
+                rp.observe(frame)
+                out["in_process_ms"] = _median_time(lambda: (rp.observe(frame), rp.act()), 50, 5) * 1000
             for n in clients:
                 progress(f"serve, {n} clients")
                 lat: list[float] = []

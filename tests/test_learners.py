@@ -304,9 +304,9 @@ def test_memory_holds_one_router_input_per_training_window_that_reaches_the_loss
     assert learner.banks[0].memory_sizes() == [len(data)] and len(data) == 36
     c.learners["limode"].replay_windows = 0.5
     c.learners["limode"].replay_tokens_per_window = 2
-    assert all(x.shape[0] == 36 for x, _ in learner.router_inputs(data))  # 18 windows x 2 tokens
+    assert all(x.shape[0] == 36 for x, _, _ in learner.router_inputs(data))  # 18 windows x 2 tokens
     c.learners["limode"].replay_tokens = 10
-    assert all(x.shape[0] == 10 for x, _ in learner.router_inputs(data))
+    assert all(x.shape[0] == 10 for x, _, _ in learner.router_inputs(data))
 
 
 def test_replay_epochs_count_from_each_tasks_first_epoch():
@@ -337,7 +337,7 @@ def test_task_query_init_reads_the_old_models_router_inputs():
     learner.task = 2
     expected = learner.router_inputs(data2)
     learner.start_task(2, data2)
-    for b, (x, _) in zip(learner.banks, expected):
+    for b, (x, _, _) in zip(learner.banks, expected):
         assert b.n_experts == 3
         mu = x.mean(0) / x.mean(0).norm()
         q = b.router[:, 2].detach()
@@ -456,7 +456,7 @@ def test_forgetting_probe_restores_routing_group_by_group():
     _train(learner, data_of(0), 3, epochs=1, seed=3)
     learner.task = 3
     now = learner.router_inputs(data_of(0))
-    for b, (x, _) in zip(learner.banks, now):
+    for b, (x, _, _) in zip(learner.banks, now):
         torch.testing.assert_close(x.half(), b.memory[3][0], rtol=0, atol=0)
 
 
@@ -528,7 +528,7 @@ def test_limode_plus_worst_task_keep_rule_never_ends_worse_than_the_task_left_it
                 learner.observe(batch)
         if k:
             # what the replay starts from: the memory stored, the routers as training left them
-            for b, (inputs, dyn) in zip(learner.banks, learner.router_inputs(data)):
+            for b, (inputs, dyn, _) in zip(learner.banks, learner.router_inputs(data)):
                 b.remember(inputs, dyn)
             start = -learner.replay_epoch_score(0.0)
             learner.post_replay()
@@ -536,3 +536,54 @@ def test_limode_plus_worst_task_keep_rule_never_ends_worse_than_the_task_left_it
             for b in learner.banks:
                 b.memory.pop()  # end_task stores it again
         learner.end_task(k, data)
+
+
+def test_limode_plus_instruction_routing_separates_tasks_by_their_instruction(tmp_path):
+    """router_context=instruction: every LiMoEAM router reads W^T x + V^T l; V trains and its old
+    columns freeze with the queries; the memory stores each task's instruction once; the
+    checkpoint rebuilds the same layers and a cached-window rollout gives select_action's action;
+    a batch of two instructions routes each sample by its own."""
+    from limode.checkpoint import load_checkpoint, save_checkpoint
+    from limode.moe import adapter_spec
+    from limode.policy.rollout import RolloutPolicy
+
+    learner, c = make("limode_plus")
+    pcfg = PolicyConfig(**{**c.policy.__dict__, "moe": DyMoESConfig()})
+    assert learner.config.router_context == "none" and learner.banks[0].context_router is None  # LiMoDE's routing
+    c.learners["limode_plus"].router_context = "instruction"
+    torch.manual_seed(0)
+    learner = make_learner("limode_plus", Policy(pcfg, SHAPES, 4, 3), c)
+    assert all(b.context_dim == 3 for b in learner.banks)
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    for k in range(3):
+        data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+        old = [b.context_router.detach().clone() if b.context_router is not None else None for b in learner.banks]
+        _train(learner, data, k, epochs=2, seed=k)
+        assert all(b.context_router.shape == (3, k + 1) for b in learner.banks)
+        if k:
+            assert all(torch.equal(b.context_router[:, :k], o) for b, o in zip(learner.banks, old))
+            assert any(b.context_router[:, k].abs().sum() > 0 for b in learner.banks)  # the new column trains
+    b0 = learner.banks[0]
+    assert len(b0.memory_instruction) == 3
+    torch.testing.assert_close(b0.memory_instruction[2].float(), torch.tensor(lang[2]))
+    assert np.isfinite(float(learner.replay_loss().detach()))
+    spec = adapter_spec(learner.policy)
+    assert spec["context_dim"] == 3
+    save_checkpoint(learner.policy, tmp_path / "ck", spec)
+    pol, _ = load_checkpoint(tmp_path / "ck")
+    obs = {k: torch.randn(2, 3, *s) for k, s in SHAPES.items()}
+    two = torch.as_tensor(lang[[0, 2]])
+    with torch.no_grad():
+        want = learner.policy.eval().select_action(obs, two)
+        torch.testing.assert_close(pol.select_action(obs, two), want)
+        for i in range(2):  # each sample of the batch routed by its own instruction
+            one = {k: v[i:i + 1] for k, v in obs.items()}
+            torch.testing.assert_close(pol.select_action(one, two[i:i + 1])[0], want[i], rtol=1e-5, atol=1e-6)
+        rp = RolloutPolicy(pol, two)
+        rp.observe({k: v[:, 0] for k, v in obs.items()})
+        for t in (1, 2):
+            rp.observe({k: v[:, t] for k, v in obs.items()})
+        torch.testing.assert_close(rp.act(), want, rtol=1e-5, atol=1e-6)
+        with pytest.raises(RuntimeError, match="routes on the instruction"):
+            pol.act_from_tokens(rp.window)  # no instruction given: a clear error, not a silent default

@@ -1,4 +1,5 @@
 """Rollouts encode each frame once and keep the window's tokens: same actions as the full window."""
+import pytest
 import torch
 
 from limode.config import DyMoESConfig, PolicyConfig
@@ -73,3 +74,42 @@ def test_last_block_computes_only_the_outputs_the_head_reads():
             pol.eval()
             torch.testing.assert_close(pol.act_from_tokens(tokens), pol.act_from_tokens(tokens, all_tokens=True),
                                        rtol=1e-5, atol=1e-6)
+
+
+def test_rollout_policy_windows_equal_the_full_window_action():
+    """RolloutPolicy (eval, analyze, serve, bench): starting an episode repeats its first frame,
+    sliding some rows leaves the others alone, a fresh row restarts; each row's action equals
+    `select_action` on the frames its window holds."""
+    from limode.policy.rollout import RolloutPolicy
+
+    torch.manual_seed(0)
+    shapes = {"proprio": (4,), "object": (35,)}
+    T, n, steps = 3, 4, 5
+    pol = Policy(PolicyConfig(embed_dim=32, n_layers=2, n_heads=2, history=T, moe=DyMoESConfig(), language="onehot"),
+                 shapes, 4, 6).eval()
+    lang = torch.randn(n, 6)
+    frames = [{k: torch.randn(n, *s) for k, s in shapes.items()} for _ in range(steps)]
+    rp = RolloutPolicy(pol, lang)
+    with pytest.raises(ValueError, match="before observe"):
+        rp.act()
+    rp.observe(frames[0])
+    history = [[{k: v[i] for k, v in frames[0].items()}] * T for i in range(n)]  # per row: its window's T frames
+
+    def want(i):
+        obs = {k: torch.stack([f[k] for f in history[i]])[None] for k in shapes}
+        return pol.select_action(obs, lang[i:i + 1])[0]
+
+    rows = torch.tensor([0, 2, 3])
+    for t in range(1, steps):
+        got = rp.act(rows)
+        for j, i in enumerate(rows.tolist()):
+            torch.testing.assert_close(got[j], want(i), rtol=1e-5, atol=1e-6)
+        sub = {k: v[rows] for k, v in frames[t].items()}
+        fresh = torch.tensor([False, t == 3, False])  # row 2 starts a new episode at step 3
+        rp.observe(sub, rows=rows, fresh=fresh)
+        for j, i in enumerate(rows.tolist()):
+            one = {k: v[i] for k, v in frames[t].items()}
+            history[i] = [one] * T if fresh[j] else history[i][1:] + [one]
+    frames_1 = {k: torch.stack([f[k] for f in history[1]])[None] for k in shapes}
+    torch.testing.assert_close(rp.act()[1], pol.select_action(frames_1, lang[1:2])[0], rtol=1e-5, atol=1e-6)
+    assert torch.equal(rp.window[1], rp.window[1, :1].expand(T, -1, -1))  # row 1 never moved: its first frame x T

@@ -54,21 +54,19 @@ def run_episodes(policy, benchmark_name: str, task: str, seeds: list[int], lang:
 
 
 def _lockstep(policy, bench, task, seeds, lang, max_steps, obs_mode, image_size, keep_other_tasks) -> list[bool]:
+    from limode.policy.rollout import RolloutPolicy
+
     policy.eval()
     envs = _envs(bench, task, len(seeds), obs_mode, image_size, keep_other_tasks)
-    T = policy.cfg.history
     keys = list(policy.obs_shapes)
-    lang_t = torch.as_tensor(lang, dtype=torch.float32)[None]
+    rp = RolloutPolicy(policy, torch.as_tensor(lang, dtype=torch.float32)[None].expand(len(envs), -1))
 
-    def encode(frames: list[dict]) -> torch.Tensor:  # one encoder pass for the new frames -> (n, n_tok, C)
-        obs = {k: torch.from_numpy(np.stack([f[k] for f in frames])) for k in keys}
-        with torch.no_grad():
-            return policy.encode_frames(obs, lang_t.expand(len(frames), -1))
+    def stack(frames: list[dict]) -> dict:
+        return {k: torch.from_numpy(np.stack([f[k] for f in frames])) for k in keys}
 
     first = [bench.to_policy_obs(env.reset(s)) for env, s in zip(envs, seeds)]
     policy.check_obs({k: torch.from_numpy(first[0][k])[None, None] for k in keys})  # clear error on a mismatch
-    # window of cached frame tokens; the episode start repeats the first frame, as in training
-    window = encode(first).unsqueeze(1).repeat(1, T, 1, 1)  # (n, T, n_tok, C)
+    rp.observe(stack(first))
     done = np.zeros(len(envs), dtype=bool)
     success = np.zeros(len(envs), dtype=bool)
     for _ in range(max_steps):
@@ -76,14 +74,14 @@ def _lockstep(policy, bench, task, seeds, lang, max_steps, obs_mode, image_size,
         if act_idx.size == 0:
             break
         idx = torch.from_numpy(act_idx)
-        actions = policy.act_from_tokens(window[idx]).numpy()
+        actions = rp.act(idx).numpy()
         frames = []
         for a, i in zip(actions, act_idx):
             o, ok = envs[i].step(a)
             frames.append(bench.to_policy_obs(o))
             if ok:
                 success[i] = done[i] = True
-        window[idx] = torch.cat([window[idx, 1:], encode(frames).unsqueeze(1)], dim=1)  # slide by one frame
+        rp.observe(stack(frames), rows=idx)
     return success.tolist()
 
 

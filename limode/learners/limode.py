@@ -38,7 +38,7 @@ import torch
 from limode.learners import register
 from limode.learners.base import Learner
 from limode.moe import LiMoEAM, attach_adapters, check_placement
-from limode.moe.limoeam import dynamics_rows
+from limode.moe.limoeam import dynamics_rows, instruction_rows
 from limode.typed import _at_least, _check_choice, _Typed
 from limode.utils import optimizer_step
 
@@ -145,13 +145,17 @@ class LiMoDE(Learner):
         self.banks: list[LiMoEAM] = attach_adapters(policy, "limoeam", e.scopes, e.targets, rank=e.rank,
                                                     top_k=e.top_k, frozen_router=e.frozen_router,
                                                     shared_expert=e.shared_expert, routing=e.routing,
-                                                    dyn_dim=policy.cfg.embed_dim)
+                                                    dyn_dim=policy.cfg.embed_dim, **self.adapter_options(policy))
         self.epoch = 0
         self.rng = np.random.default_rng(torch.initial_seed() + 2)  # the run's seed (seed_everything)
         self.post_replay_losses: list[list[float]] = []  # per task: L_RS on the memory after each replay epoch
         names = {id(m): n for n, m in policy.named_modules()}
         self.bank_groups = [layer_group(names[id(b)]) for b in self.banks]
         self.router_states: list[list[list[torch.Tensor]]] = []  # probe_forgetting: per task, per bank
+
+    def adapter_options(self, policy) -> dict:
+        """LiMoEAM options beyond the paper's (LiMoDE+: the instruction in the router input)."""
+        return {}
 
     def start_task(self, k, data=None):
         self.task, self.epoch = k, 0
@@ -162,8 +166,8 @@ class LiMoDE(Learner):
             b.add_expert()
         if inputs is not None:
             centred = self.config.query_init == "centred"
-            for b, (x, _) in zip(self.banks, inputs):
-                b.init_query_from(x, centre=b.memory_mean() if centred else None)
+            for b, (x, _, c) in zip(self.banks, inputs):
+                b.init_query_from(x, centre=b.memory_mean() if centred else None, ctx=c)
         super().start_task(k, data)
 
     def start_epoch(self, epoch):
@@ -197,11 +201,12 @@ class LiMoDE(Learner):
         return loss, info
 
     @torch.no_grad()
-    def router_inputs(self, data, chunk: int = 256) -> list[tuple[torch.Tensor, torch.Tensor | None]]:
+    def router_inputs(self, data, chunk: int = 256) -> list[tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]]:
         """Per layer: router inputs (m, C_in) from `replay_windows` of this task's training windows,
         `replay_tokens_per_window` per window drawn among the tokens that reach the loss (the
         policy's training forward), with their tokens' dynamics (m, C) for top-any layers that
-        route on them (else None); at most `replay_tokens` rows when that is set."""
+        route on them and their instructions (m, D) for layers that route on those (else None);
+        at most `replay_tokens` rows when that is set."""
         e = self.config
         rng = torch.Generator().manual_seed(1000 + self.task)
         n = len(data)
@@ -217,9 +222,11 @@ class LiMoDE(Learner):
             x = args[0].reshape(-1, args[0].shape[-1])  # (B * r, C_in), window-major
             r = x.shape[0] // B
             d = dynamics_rows(x.shape[0]) if mod.routing == "top_any" else None
+            c = instruction_rows(x.shape[0]) if mod.context_router is not None else None
             pick = (torch.arange(B)[:, None] * r
                     + torch.randint(0, r, (B, e.replay_tokens_per_window), generator=rng)).reshape(-1)
-            rows[id(mod)].append((x[pick].clone(), None if d is None else d[pick].clone()))
+            rows[id(mod)].append((x[pick].clone(), None if d is None else d[pick].clone(),
+                                  None if c is None else c[pick].clone()))
 
         hooks = [b.register_forward_pre_hook(keep) for b in self.banks]
         was_training = self.policy.training
@@ -240,18 +247,18 @@ class LiMoDE(Learner):
         cap = torch.randperm(m, generator=rng)[:e.replay_tokens].sort().values if e.replay_tokens and m > e.replay_tokens else None
         out = []
         for b in self.banks:
-            x = torch.cat([x for x, _ in rows[id(b)]])
-            d = None if rows[id(b)][0][1] is None else torch.cat([d for _, d in rows[id(b)]])
+            parts = rows[id(b)]
+            x, d, c = (None if parts[0][i] is None else torch.cat([p[i] for p in parts]) for i in range(3))
             if cap is not None:
-                x, d = x[cap], None if d is None else d[cap]
-            out.append((x, d))
+                x, d, c = (None if t is None else t[cap] for t in (x, d, c))
+            out.append((x, d, c))
         return out
 
     def end_task(self, k, data):
         e = self.config
         if e.replay and not e.shared_expert:
-            for b, (inputs, dyn) in zip(self.banks, self.router_inputs(data)):
-                b.remember(inputs, dyn)
+            for b, (inputs, dyn, ctx) in zip(self.banks, self.router_inputs(data)):
+                b.remember(inputs, dyn, ctx)
             self.post_replay()
         if e.probe_forgetting:
             self.router_states.append([[p.detach().clone() for p in b.router_parameters()] for b in self.banks])
@@ -297,7 +304,7 @@ class LiMoDE(Learner):
             finally:
                 self.task = was
             drift: dict[str, list[float]] = {g: [] for g in groups}
-            for b, g, (x, _) in zip(self.banks, self.bank_groups, now):
+            for b, g, (x, _, _) in zip(self.banks, self.bank_groups, now):
                 if b.memory:
                     e = b.memory[j][0].float()
                     drift[g].append(float(((x - e).norm(dim=-1) / e.norm(dim=-1).clamp(min=1e-6)).mean()))
@@ -369,7 +376,7 @@ class LiMoDE(Learner):
     def trainable_params(self):
         """All lifelong experts (every task's) and the router queries."""
         per_expert = sum(b.A_new.numel() + b.B_new.numel() for b in self.banks)
-        routers = sum(b.router.numel() for b in self.banks if b.router is not None)
+        routers = sum(p.numel() for b in self.banks for p in (b.router, b.context_router) if p is not None)
         thresholds = sum(p.numel() for b in self.banks if b.threshold is not None for p in b.threshold.parameters())
         return per_expert * self.banks[0].n_experts + routers + thresholds
 

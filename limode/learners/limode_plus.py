@@ -21,6 +21,13 @@ switch, so rows can be compared one at a time (`limode ablate` rows or `--set li
   replay, keeping the lowest loss, moved a third of the new task's own inputs off its expert
   (the last task fell from its selected success in the row after it: README, LiMoDE+).
 
+* `router_context="instruction"` (the issue's mechanism e): every router also reads the sample's
+  instruction embedding (logits W^T x + V^T l, `LiMoEAM(context_dim=)`), so layers whose tokens
+  look alike across tasks (the proprio encoder, the action-query token, tasks with near-identical
+  instructions) can still route them apart; V's column of a task freezes with its query. The
+  instruction is what every method's policy is conditioned on (FiLM), not a task id: nothing is
+  looked up, the router learns how much to follow it.
+
 Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
 With `limode_plus.routing=top_any` the dynamics threshold, shared by every expert of a layer,
 keeps training: "nothing of task j trains after task j" then holds for the queries only.
@@ -50,17 +57,21 @@ class LiMoDEPlusConfig(LiMoDEConfig):
             the lowest replay loss) or "worst_task" (the routers as the task left them and after
             each epoch compete; kept is the one whose worst task, the new one included, has the
             largest share of its stored inputs routed to their stored set of experts).
+        router_context: what the routers read besides their layer's input: "none" (LiMoDE's) or
+            "instruction" (the sample's instruction embedding too).
     """
 
     old_queries: str = "frozen"
     replay_loss: str = "ce"
     replay_keep: str = "loss"
+    router_context: str = "none"
 
     def validate(self):
         super().validate()
         _check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
         _check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
         _check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task"))
+        _check_choice("LiMoDEPlusConfig.router_context", self.router_context, ("none", "instruction"))
 
 
 @register("limode_plus")
@@ -71,7 +82,11 @@ class LiMoDEPlus(LiMoDE):
 
     def __init__(self, policy, train=None, config=None):
         super().__init__(policy, train, config)
-        self._fixed: list[torch.Tensor] = []  # per bank: the frozen queries (C_in, n - 1)
+        # per bank: (router attribute, its frozen columns); by name: restoring a checkpoint replaces the parameters
+        self._fixed: list[list[tuple[str, torch.Tensor]]] = []
+
+    def adapter_options(self, policy) -> dict:
+        return {"context_dim": policy.lang_dim} if self.config.router_context == "instruction" else {}
 
     @property
     def replay_kind(self) -> str:
@@ -91,8 +106,8 @@ class LiMoDEPlus(LiMoDE):
     def start_task(self, k, data=None):
         super().start_task(k, data)  # the new expert and query (LiMoDE's init from the task's inputs)
         frozen = self.config.old_queries == "frozen"
-        self._fixed = [b.router.detach()[:, :-1].clone() if frozen and b.router is not None else None
-                       for b in self.banks]
+        self._fixed = [[(name, getattr(b, name).detach()[:, :-1].clone()) for name in ("router", "context_router")
+                        if getattr(b, name) is not None] if frozen else [] for b in self.banks]
 
     def observe(self, batch):
         info = super().observe(batch)
@@ -101,6 +116,7 @@ class LiMoDEPlus(LiMoDE):
 
     @torch.no_grad()
     def after_router_step(self) -> None:
-        for b, old in zip(self.banks, self._fixed):
-            if old is not None and old.shape[1]:
-                b.router[:, :old.shape[1]] = old
+        for b, fixed in zip(self.banks, self._fixed):
+            for name, old in fixed:
+                if old.shape[1]:
+                    getattr(b, name)[:, :old.shape[1]] = old

@@ -19,6 +19,11 @@ decide the coefficients C(x):
   when none is: the pre-trained layer alone). The policy publishes the dynamics of the tokens
   it runs through `dynamics_context`; layers outside it (the observation encoders, which encode
   a frame before its window exists) keep top-k.
+  `context_dim` (beyond the paper; LiMoDE+'s `router_context="instruction"`): the router also
+  reads the sample's instruction embedding l, logits W^T x + V^T l, V (D, n) growing by one zero
+  column per task; the policy publishes l through `instruction_context`. A layer whose tokens of
+  two tasks look alike (the proprio encoder, the action-query token) can then still tell them
+  apart. It is the instruction every method's policy is conditioned on, not a task id.
 * `TaskLoRA` (TAIL): one adapter per task, selected by the oracle task id `active`; only that
   expert's rank slice is computed.
 """
@@ -43,6 +48,33 @@ GROUPED_MIN_WORK = 2 ** 23
 
 # (dyn (B, L, C), keep (Lq,) or None): the visual dynamics of the tokens the policy is running
 _DYNAMICS: contextvars.ContextVar = contextvars.ContextVar("limode_dynamics", default=None)
+
+
+# (B, D) instruction embeddings of the samples the policy is running (one row per sample)
+_INSTRUCTION: contextvars.ContextVar = contextvars.ContextVar("limode_instruction", default=None)
+
+
+@contextlib.contextmanager
+def instruction_context(lang: torch.Tensor | None):
+    """Inside, a LiMoEAM layer with `context_dim` reads its tokens' instruction from lang (B, D):
+    a layer's flattened input rows are sample-major, so each sample's rows share its row of lang."""
+    token = _INSTRUCTION.set(lang)
+    try:
+        yield
+    finally:
+        _INSTRUCTION.reset(token)
+
+
+def instruction_rows(n_rows: int) -> torch.Tensor:
+    """The published instructions as (n_rows, D) rows matching a layer's flattened input."""
+    lang = _INSTRUCTION.get()
+    if lang is None:
+        raise RuntimeError("a LiMoEAM layer routes on the instruction, but none was published (the policy runs "
+                           "its layers inside instruction_context; Policy.act_from_tokens needs lang=)")
+    B = lang.shape[0]
+    if n_rows % B:
+        raise RuntimeError(f"instruction routing: the layer has {n_rows} rows, not a multiple of the {B} samples")
+    return lang.repeat_interleave(n_rows // B, dim=0) if n_rows != B else lang
 
 
 @contextlib.contextmanager
@@ -165,7 +197,8 @@ class LiMoEAM(ExpertBank):
     """Mixture of lifelong experts with a growing router and coefficient replay."""
 
     def __init__(self, base: nn.Linear, rank: int = 8, top_k: int = 2, frozen_router: bool = False,
-                 shared_expert: bool = False, routing: str = "top_k", dyn_dim: int | None = None):
+                 shared_expert: bool = False, routing: str = "top_k", dyn_dim: int | None = None,
+                 context_dim: int | None = None):
         super().__init__(base, rank)
         self.top_k = top_k
         self.frozen_router = frozen_router
@@ -174,6 +207,8 @@ class LiMoEAM(ExpertBank):
             raise ValueError(f"LiMoEAM routing must be 'top_k' or 'top_any', got {routing!r}")
         self.routing = routing
         self.register_parameter("router", None)  # W (C_in, n): column j is the query q_j
+        self.context_dim = context_dim
+        self.register_parameter("context_router", None)  # V (D, n): the instruction's part of each logit
         self.expert_limit: int | None = None  # diagnostics only: route among the first experts alone
         self.threshold = None
         if routing == "top_any":
@@ -187,6 +222,7 @@ class LiMoEAM(ExpertBank):
         # replay memory M: per task j, router inputs e (m, C_in), their dynamics d (m, C) with top-any
         # routing (else None) and coefficients C_j(e) (m, j), fp16
         self.memory: list[tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]] = []
+        self.memory_instruction: list[torch.Tensor | None] = []  # per task: its instruction (D,) with context_dim
 
     def add_expert(self) -> None:
         if self.shared_expert and self.n_experts == 1:
@@ -196,15 +232,21 @@ class LiMoEAM(ExpertBank):
         q = self.base.weight.new_empty(d_in, 1).normal_(0, 1 / math.sqrt(d_in))
         W = q if self.router is None else torch.cat([self.router.detach(), q], dim=1)
         self.router = nn.Parameter(W, requires_grad=not self.frozen_router)
+        if self.context_dim:
+            v = self.base.weight.new_zeros(self.context_dim, 1)  # the instruction starts with no say
+            V = v if self.context_router is None else torch.cat([self.context_router.detach(), v], dim=1)
+            self.context_router = nn.Parameter(V, requires_grad=not self.frozen_router)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        if prefix + "router" in state_dict and self.router is not None:
-            self.router = nn.Parameter(torch.empty_like(state_dict[prefix + "router"]),
-                                       requires_grad=self.router.requires_grad)
+        for name in ("router", "context_router"):
+            if prefix + name in state_dict and getattr(self, name) is not None:
+                setattr(self, name, nn.Parameter(torch.empty_like(state_dict[prefix + name]),
+                                                 requires_grad=getattr(self, name).requires_grad))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()
-    def init_query_from(self, x: torch.Tensor, quantile: float = 0.9, centre: torch.Tensor | None = None) -> None:
+    def init_query_from(self, x: torch.Tensor, quantile: float = 0.9, centre: torch.Tensor | None = None,
+                        ctx: torch.Tensor | None = None) -> None:
         """Point the newest query at the new task's router inputs x (m, C_in), recorded from the
         model learned so far (before this task's expert and query existed), with a norm such that
         on a token of median projection its logit tops the `quantile` of the old experts' best
@@ -214,7 +256,8 @@ class LiMoEAM(ExpertBank):
         per-token ratio best_old / projection, which explodes on tokens nearly orthogonal to the
         mean direction and then gives q_n a norm that saturates every softmax it enters.)
         With `centre` (C_in,), the earlier tasks' mean stored input, the direction is where the
-        new task's mean differs from it."""
+        new task's mean differs from it. With `context_dim`, ctx (m, D) are the inputs' instructions
+        (the old experts' logits include their instruction part; the new one's starts at 0)."""
         n = self.n_experts
         if n < 2 or self.shared_expert:
             return
@@ -229,7 +272,10 @@ class LiMoEAM(ExpertBank):
                 mu = d
         mu = mu / mu.norm().clamp(min=1e-8)
         proj = x @ mu  # (m,)
-        best_old = (x @ self.router[:, : n - 1]).max(-1).values  # (m,)
+        old = x @ self.router[:, : n - 1]  # (m, n-1)
+        if self.context_router is not None and ctx is not None:
+            old = old + ctx.float() @ self.context_router[:, : n - 1]
+        best_old = old.max(-1).values  # (m,)
         pos = proj[proj > 1e-6]
         if pos.numel() == 0:
             return
@@ -237,8 +283,16 @@ class LiMoEAM(ExpertBank):
         scale = (target / pos.median()).clamp(min=1e-3)
         self.router[:, n - 1] = mu * scale * 1.05
 
-    def router_logits(self, x: torch.Tensor) -> torch.Tensor:
-        return x @ self.router  # (N, n)
+    def router_logits(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, n) logits for router inputs x (N, C_in) and, with `context_dim`, their instructions
+        ctx (N, D) (None: the published ones, `instruction_context`)."""
+        logits = x @ self.router
+        if self.context_router is None:
+            return logits
+        return logits + self._ctx(x.shape[0], ctx) @ self.context_router
+
+    def _ctx(self, n_rows: int, ctx: torch.Tensor | None) -> torch.Tensor:
+        return instruction_rows(n_rows).to(self.context_router.dtype) if ctx is None else ctx
 
     def _topk_softmax(self, logits: torch.Tensor) -> torch.Tensor:
         k = min(self.top_k, logits.shape[1])
@@ -273,11 +327,13 @@ class LiMoEAM(ExpertBank):
             return self._top_any(logits, dyn)
         return self._topk_softmax(logits)
 
-    def coefficients(self, x: torch.Tensor, dyn: torch.Tensor | None = None) -> torch.Tensor:
-        """C(x) (N, n) for router inputs x (N, C_in) and, with top-any routing, their dynamics dyn (N, C)."""
+    def coefficients(self, x: torch.Tensor, dyn: torch.Tensor | None = None,
+                     ctx: torch.Tensor | None = None) -> torch.Tensor:
+        """C(x) (N, n) for router inputs x (N, C_in), with top-any routing their dynamics dyn (N, C),
+        with `context_dim` their instructions ctx (N, D) (None: the published ones)."""
         if self.shared_expert:
             return x.new_ones(x.shape[0], 1)
-        return self._coefs(self.router_logits(x), dyn)
+        return self._coefs(self.router_logits(x, ctx), dyn)
 
     def grouped(self, n_rows: int) -> bool:
         """Whether a call on n_rows tokens takes the grouped path (see GROUPED_MIN_EXPERTS). Not
@@ -330,7 +386,10 @@ class LiMoEAM(ExpertBank):
         n, r, d_out = self.n_experts, self.rank, self.base.out_features
         h = torch.addmm(b, x.reshape(-1, shape[-1]), W)  # (N, C_out + n r + n)
         dyn = dynamics_rows(h.shape[0]) if self.routing == "top_any" else None
-        C = self._coefs(h[:, d_out + n * r:], dyn)  # (N, n)
+        logits = h[:, d_out + n * r:]  # (N, n)
+        if self.context_router is not None:
+            logits = logits + self._ctx(h.shape[0], None) @ self.context_router
+        C = self._coefs(logits, dyn)  # (N, n)
         z = h[:, d_out:d_out + n * r].reshape(-1, n, r) * C.unsqueeze(-1)  # (N, n, r)
         y = torch.addmm(h[:, :d_out], z.reshape(-1, n * r), B)
         return y.reshape(*shape[:-1], d_out)
@@ -355,11 +414,27 @@ class LiMoEAM(ExpertBank):
 
     # ------------------------------------------------------------ coefficient replay
     @torch.no_grad()
-    def remember(self, e: torch.Tensor, d: torch.Tensor | None = None) -> None:
+    def remember(self, e: torch.Tensor, d: torch.Tensor | None = None, ctx: torch.Tensor | None = None) -> None:
         """Store router inputs e (m, C_in) of the task just learned (with their dynamics d (m, C)
-        under top-any routing) and their coefficients."""
+        under top-any routing, their instructions ctx (m, D) with `context_dim`: one task, one
+        instruction, stored once) and their coefficients."""
         d = d if self.routing == "top_any" else None
-        self.memory.append((e.half(), None if d is None else d.half(), self.coefficients(e.float(), _f32(d)).half()))
+        lang = None
+        if self.context_router is not None:
+            if ctx is None:
+                raise ValueError("LiMoEAM.remember: this layer routes on the instruction; give the rows' ctx")
+            lang = ctx[0]
+            if not torch.equal(ctx, lang.expand_as(ctx)):
+                raise ValueError("LiMoEAM.remember: the stored inputs of one task must share one instruction")
+            lang = lang.half()
+        c = self.coefficients(e.float(), _f32(d), None if lang is None else lang.float().expand(e.shape[0], -1))
+        self.memory.append((e.half(), None if d is None else d.half(), c.half()))
+        self.memory_instruction.append(lang)
+
+    def _memory_ctx(self, t: int, m: int) -> torch.Tensor | None:
+        """The instruction rows (m, D) of stored task t (None without `context_dim`)."""
+        lang = self.memory_instruction[t] if t < len(self.memory_instruction) else None
+        return None if lang is None else lang.float().expand(m, -1)
 
     def replay_loss(self, picks: list[torch.Tensor | None] | None = None, kind: str = "mse") -> torch.Tensor:
         """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2 (kind "mse", the paper's), tasks
@@ -370,7 +445,7 @@ class LiMoEAM(ExpertBank):
         logit, whose gradient (p - C_j) neither saturates nor skips experts outside the top-k."""
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
-        es, ds, targets, counts = [], [], [], []
+        es, ds, cs, targets, counts = [], [], [], [], []
         for t, (e, d, c_old) in enumerate(self.memory):
             p = None if picks is None else picks[t]
             if p is not None:  # index_select: several times faster than advanced indexing here
@@ -379,11 +454,13 @@ class LiMoEAM(ExpertBank):
                 d = None if d is None else d.index_select(0, p)
             es.append(e)
             ds.append(d)
+            cs.append(self._memory_ctx(t, e.shape[0]))
             targets.append(c_old)
             counts.append(e.shape[0])
         J = max(c.shape[1] for c in targets)
         x = torch.cat(es).float()  # (M, C_in)
         dyn = None if ds[0] is None else torch.cat(ds).float()
+        ctx = None if cs[0] is None else torch.cat(cs)  # (M, D)
         target = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in targets]).float()  # (M, J)
         dev, reps = x.device, torch.tensor(counts, device=x.device)
         width = torch.tensor([c.shape[1] for c in targets], device=dev).repeat_interleave(reps)  # (M,)
@@ -391,11 +468,11 @@ class LiMoEAM(ExpertBank):
         w = torch.tensor([1.0 / (n * len(counts)) for n in counts], device=dev).repeat_interleave(reps)  # (M,)
         zero = torch.zeros((), dtype=x.dtype, device=dev)
         if kind == "ce":
-            logp = torch.log_softmax(self.router_logits(x), dim=-1)[:, :J]  # (M, J) of the dense softmax
+            logp = torch.log_softmax(self.router_logits(x, ctx), dim=-1)[:, :J]  # (M, J) of the dense softmax
             return (-torch.where(mask, target * logp, zero).sum(-1) * w).sum()
         if kind != "mse":
             raise ValueError(f"replay loss kind must be 'mse' or 'ce', got {kind!r}")
-        c_now = self.coefficients(x, dyn)[:, :J]  # (M, J)
+        c_now = self.coefficients(x, dyn, ctx)[:, :J]  # (M, J)
         err = torch.where(mask, c_now - target, zero)
         return (0.5 * (err ** 2).sum(-1) * w).sum()
 
@@ -411,7 +488,7 @@ class LiMoEAM(ExpertBank):
 
     def router_parameters(self) -> list[nn.Parameter]:
         """What coefficient replay trains: the queries and, with top-any routing, the threshold."""
-        ps = [self.router] if self.router is not None else []
+        ps = [p for p in (self.router, self.context_router) if p is not None]
         return ps + (list(self.threshold.parameters()) if self.threshold is not None else [])
 
     @torch.no_grad()
@@ -420,9 +497,9 @@ class LiMoEAM(ExpertBank):
         C(e)_{1:j} and the stored C_j(e) on its stored inputs e, and the fraction of those tokens
         whose own expert j is still among the active experts."""
         out = []
-        for e, d, c_old in self.memory:
+        for t, (e, d, c_old) in enumerate(self.memory):
             j = c_old.shape[1]
-            c_now = self.coefficients(e.float(), _f32(d))
+            c_now = self.coefficients(e.float(), _f32(d), self._memory_ctx(t, e.shape[0]))
             dist = (c_now[:, :j] - c_old.float()).norm(dim=-1).mean()
             out.append((float(dist), float((c_now[:, j - 1] > 0).float().mean())))
         return out
@@ -433,15 +510,17 @@ class LiMoEAM(ExpertBank):
         top-any's) is the stored one, with every expert learned since competing: what the policy
         executes depends on that set."""
         out = []
-        for e, d, c_old in self.memory:
+        for t, (e, d, c_old) in enumerate(self.memory):
             j = c_old.shape[1]
-            now = self.coefficients(e.float(), _f32(d)).half() > 0  # (m, n), as stored (fp16)
+            now = self.coefficients(e.float(), _f32(d), self._memory_ctx(t, e.shape[0])).half() > 0  # (m, n), as stored (fp16)
             same = (now[:, :j] == (c_old > 0)).all(-1) & ~now[:, j:].any(-1)
             out.append(float(same.float().mean()))
         return out
 
     def memory_bytes(self) -> list[int]:
-        return [sum(t.numel() * t.element_size() for t in entry if t is not None) for entry in self.memory]
+        lang = self.memory_instruction + [None] * (len(self.memory) - len(self.memory_instruction))
+        return [sum(t.numel() * t.element_size() for t in (*entry, c) if t is not None)
+                for entry, c in zip(self.memory, lang)]
 
 
 def _f32(t: torch.Tensor | None) -> torch.Tensor | None:

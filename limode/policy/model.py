@@ -22,7 +22,7 @@ import torch
 import torch.nn as nn
 
 from limode.config import PolicyConfig
-from limode.moe.limoeam import dynamics_context
+from limode.moe.limoeam import dynamics_context, instruction_context
 from limode.policy.encoders import ConvEncoder, StateEncoder
 from limode.policy.gmm import GMMHead
 from limode.policy.transformer import TemporalTransformer
@@ -97,9 +97,11 @@ class Policy(nn.Module):
                 x = (x.float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}")
             return self.encoders[k](x, lang)  # (N, C)
 
-        visual = torch.stack([run(k) for k in self.visual_keys], dim=1)  # (N, V, C)
+        with instruction_context(lang):  # for LiMoEAM layers that route on the instruction too
+            visual = torch.stack([run(k) for k in self.visual_keys], dim=1)  # (N, V, C)
+            proprio = run(PROPRIO).unsqueeze(1)  # (N, 1, C)
         N, _, C = visual.shape
-        return torch.cat([self.action_query.expand(N, 1, C), visual, run(PROPRIO).unsqueeze(1)], dim=1)
+        return torch.cat([self.action_query.expand(N, 1, C), visual, proprio], dim=1)
 
     @staticmethod
     def dynamics(tokens: torch.Tensor) -> torch.Tensor:
@@ -117,12 +119,17 @@ class Policy(nn.Module):
         return tokens, self.dynamics(tokens)
 
     def distribution(self, obs, lang, last_only: bool = False, all_tokens: bool = False):
-        return self._head(*self.encode(obs, lang), last_only, all_tokens)
+        return self._head(*self.encode(obs, lang), last_only, all_tokens, lang)
 
-    def _head(self, tokens, dyn, last_only: bool, all_tokens: bool = False):
+    def _head(self, tokens, dyn, last_only: bool, all_tokens: bool = False, lang: torch.Tensor | None = None):
         """The GMM of every timestep (B, T, ...) or of the newest (B, 1, ...). The transformer
         computes only the action-query outputs the head reads, unless `all_tokens` (every token
-        through every block: for hooks and routing statistics that look at all tokens)."""
+        through every block: for hooks and routing statistics that look at all tokens). `lang`
+        (B, D) is published to layers that route on the instruction."""
+        with instruction_context(lang):
+            return self._transform(tokens, dyn, last_only, all_tokens)
+
+    def _transform(self, tokens, dyn, last_only: bool, all_tokens: bool):
         if all_tokens:
             h = self.transformer(tokens, dyn)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
             h = h[:, -1:] if last_only else h
@@ -150,10 +157,11 @@ class Policy(nn.Module):
         return GMMHead.mode_action(means[:, -1], stds[:, -1], logits[:, -1])
 
     @torch.no_grad()
-    def act_from_tokens(self, tokens: torch.Tensor, all_tokens: bool = False) -> torch.Tensor:
+    def act_from_tokens(self, tokens: torch.Tensor, all_tokens: bool = False, lang: torch.Tensor | None = None) -> torch.Tensor:
         """Action for the newest step from a window of cached frame tokens (B, T, n_tok, C) -> (B, A);
-        equals `select_action` on the frames those tokens came from."""
-        means, stds, logits = self._head(tokens, self.dynamics(tokens), True, all_tokens)
+        equals `select_action` on the frames those tokens came from (and their instructions lang
+        (B, D), which only layers that route on the instruction need)."""
+        means, stds, logits = self._head(tokens, self.dynamics(tokens), True, all_tokens, lang)
         return GMMHead.mode_action(means[:, -1], stds[:, -1], logits[:, -1])
 
     def rdr_loss(self) -> torch.Tensor:

@@ -222,6 +222,7 @@ class PolicyServer:
         """One batched forward per task id group (one group unless the policy needs task ids). A
         request whose action is not finite gets an error, and its history does not advance."""
         from limode.moe import select_task
+        from limode.policy.rollout import RolloutPolicy
 
         results: list[np.ndarray | None] = [None] * len(batch)
         groups: dict = {}
@@ -231,13 +232,17 @@ class PolicyServer:
             policy = select_task(self.policy, task_id) if task_id is not None else self.policy
             obs = {k: torch.stack([batch[i].obs[k] for i in idx]) for k in self.policy.obs_shapes}
             lang = torch.stack([batch[i].conn.lang for i in idx])  # (n, D)
-            tok = policy.encode_frames(obs, lang)  # (n, n_tok, C)
-            windows = []
-            for j, i in enumerate(idx):
-                w = batch[i].conn.window
-                windows.append(tok[j].unsqueeze(0).repeat(self.T, 1, 1) if w is None
-                               else torch.cat([w[1:], tok[j:j + 1]]))  # slide by one frame
-            actions = policy.act_from_tokens(torch.stack(windows)).numpy()  # (n, A)
+            kept = [batch[i].conn.window for i in idx]  # (T, n_tok, C) each, None at an episode's start
+            fresh = torch.tensor([w is None for w in kept])
+            if all(w is None for w in kept):
+                rp = RolloutPolicy(policy, lang)
+                rp.observe(obs)
+            else:
+                blank = next(w for w in kept if w is not None)
+                rp = RolloutPolicy(policy, lang, torch.stack([blank if w is None else w for w in kept]))
+                rp.observe(obs, fresh=fresh)  # fresh rows start a window, the others slide by one frame
+            windows = rp.window  # (n, T, n_tok, C)
+            actions = rp.act().numpy()  # (n, A)
             finite = np.isfinite(actions).all(-1)  # (n,)
             for j, i in enumerate(idx):  # histories advance only once their (finite) actions exist
                 if not finite[j]:
