@@ -59,10 +59,10 @@ class _Recorder:
 @torch.no_grad()
 def record_episode(policy, bench, task: str, seed: int, lang: np.ndarray, max_steps: int) -> dict:
     """One episode; per step the newest timestep's routing (lists over steps)."""
-    from limode.eval.rollout import _envs
+    from limode.eval.rollout import cached_envs
 
     policy.eval()
-    env = _envs(bench, task, 1, policy.cfg.obs_mode, policy.cfg.image_size, keep_other_tasks=bench.light_envs)[0]
+    env = cached_envs(bench, task, 1, policy.cfg.obs_mode, policy.cfg.image_size, keep_other_tasks=bench.light_envs)[0]
     from limode.policy.rollout import RolloutPolicy
 
     keys = list(policy.obs_shapes)
@@ -260,4 +260,19 @@ def format_summary(summary: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["analyze", "summarize", "phases", "format_summary", "record_episode"]
+def analyze_missing(run_dirs, episodes: int) -> None:
+    """`analyze` (episodes per task) on every final checkpoint of `run_dirs` with DyMoES or
+    LiMoEAM layers that has no analysis yet (what `limode report --analyze N` shows)."""
+    from limode.checkpoint import read_spec
+
+    for d in run_dirs:
+        for ck in sorted(Path(d).glob("*/seed*")):
+            if not (ck / "model.safetensors").exists() or (ck / "analysis" / "routing.json").exists():
+                continue
+            spec = read_spec(ck)
+            routes = (spec.get("adapters") or {}).get("kind") == "limoeam" or spec["policy"].get("moe")
+            if routes:
+                analyze(ck, None, episodes, ck / "analysis")
+
+
+__all__ = ["analyze", "analyze_missing", "summarize", "phases", "format_summary", "record_episode"]

@@ -393,7 +393,7 @@ def serve_bench(clients=(1, 8, 32), steps: int = 40, progress=lambda name: None)
     from pathlib import Path
 
     from limode.checkpoint import save_checkpoint
-    from limode.moe import adapter_spec
+    from limode.policy.adapters import adapter_spec
     from limode.serve import Client, PolicyServer, ServeConfig
 
     s = setup("small")

@@ -48,16 +48,19 @@ def build_policy(spec: dict, source: str = "config") -> Policy:
     policy = Policy(cfg, {k: tuple(v) for k, v in spec["obs_shapes"].items()}, spec["action_dim"], spec["lang_dim"])
     ad = spec.get("adapters")
     if ad:
-        import limode.learners  # noqa: F401  (learners register their checkpoint structures)
-        from limode.moe import rebuild_adapters
-
-        limode.learners._load_all()
-
         try:
-            rebuild_adapters(policy, ad)
+            checkpoint_learner(spec).rebuild(policy, ad)
         except (ValueError, TypeError) as err:
             raise ValueError(f"{source}: {err}") from None
     return policy
+
+
+def checkpoint_learner(spec: dict):
+    """The learner class that rebuilds and runs the checkpoint of `spec` (its `select_task`,
+    `needs_task_id()`, `per_instruction`)."""
+    from limode.learners import for_checkpoint
+
+    return for_checkpoint(spec.get("adapters"))
 
 
 def load_checkpoint(directory: Path, expect: dict | None = None) -> tuple[Policy, dict]:

@@ -117,7 +117,7 @@ def cmd_demos(args) -> None:
     import time
 
     from limode.benchmarks import get_benchmark
-    from limode.data.demos import ensure_demos
+    from limode.recording import ensure_demos
 
     cfg = build_config(args)
     bench = get_benchmark(args.benchmark)
@@ -163,7 +163,7 @@ def cmd_demos(args) -> None:
         print(f"expert success over the episodes run: {rate:.2f}")
     where = Path(next(iter(paths.values()))).parent if paths else "-"
     if lerobot and paths:
-        from limode.data.demos import load_task_demos
+        from limode.recording import load_task_demos
         from limode.data.lerobot import write_lerobot
 
         demos = load_task_demos(bench, paths, cfg.policy.obs_mode, image_size, args.n)
@@ -256,9 +256,8 @@ def cmd_lifelong(args) -> None:
 def cmd_eval(args) -> None:
     import torch
 
-    from limode.checkpoint import load_checkpoint
+    from limode.checkpoint import checkpoint_learner, load_checkpoint
     from limode.eval.rollout import Evaluator
-    from limode.moe import needs_task_id, select_task
     from limode.policy.language import task_embeddings
 
     cfg = build_config(args)
@@ -271,7 +270,8 @@ def cmd_eval(args) -> None:
     bench, tasks = _eval_tasks(args, cfg, spec, "the checkpoint's config.json")
     lang = task_embeddings(bench, tasks, policy.cfg.language)
     ev = Evaluator.from_config(bench, cfg, policy.cfg.obs_mode, policy.cfg.image_size, args.max_steps)
-    by_id = needs_task_id(policy)  # TAIL: the oracle task id, the task's position in the checkpoint's sequence
+    learner = checkpoint_learner(spec)
+    by_id = learner.needs_task_id()  # TAIL: the oracle task id, the task's position in the checkpoint's sequence
     ckpt_tasks = list(spec.get("tasks", ()))
     for t in tasks if by_id else ():
         if t not in ckpt_tasks:
@@ -280,7 +280,7 @@ def cmd_eval(args) -> None:
     rows = {}
     try:
         for t, l in zip(tasks, lang):
-            rows[t] = ev.evaluate(select_task(policy, ckpt_tasks.index(t)) if by_id else policy, t, l)
+            rows[t] = ev.evaluate(learner.select_task(policy, ckpt_tasks.index(t)) if by_id else policy, t, l)
             print(f"{t:<28} success {rows[t]:.2f}")
     finally:
         ev.close()
@@ -420,7 +420,11 @@ def cmd_report(args) -> None:
         out = dirs[0] / "report"
     else:
         raise ValueError("several run directories: say where the report goes with --out DIR")
-    path = write_report(dirs, out, args.analyze)
+    if args.analyze > 0:
+        from limode.analyze import analyze_missing
+
+        analyze_missing(dirs, args.analyze)
+    path = write_report(dirs, out)
     print(f"written {path} (and its figures as PNG in {out})")
 
 

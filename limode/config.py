@@ -1,6 +1,7 @@
 """Typed configuration for every stage, and the named presets.
 
-One dataclass per concern; `RunConfig` composes them. Presets are functions returning a
+One dataclass per concern (the leaf configs live in `limode.settings`, re-exported here);
+`RunConfig` composes them with the learners' own sections. Presets are functions returning a
 `RunConfig`, so a preset is ordinary, inspectable Python. The CLI maps its flags onto these
 fields and nothing else (see `limode.cli`).
 """
@@ -12,134 +13,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from limode.moe.dymoes import DyMoESConfig
-from limode.typed import _at_least, _check_choice, _from_dict, _positive, _Typed
-
-
-@dataclass
-class PolicyConfig(_Typed):
-    """TAIL/LIBERO-style transformer policy.
-
-    Fields:
-        obs_mode: "state" (proprio + object state vectors) or "image" (camera images + proprio).
-        embed_dim: token width C.
-        n_layers / n_heads: temporal transformer depth and heads.
-        history: history window T (paper: 10).
-        dropout: dropout inside the transformer.
-        language: "minilm" (all-MiniLM-L6-v2 sentence embeddings, cached) or "onehot" (tests).
-        image_size: side of the square camera images in image mode.
-        vision: image encoder in image mode: "conv" (small CNN trained from scratch, the CPU
-            default) or "clip" (CLIP ViT through transformers: the paper's backbone).
-        clip: CLIP weights for vision="clip": a local folder / cached model id, or "random-B/32",
-            "random-B/16" (same sizes, random weights) or "tiny" (tests). See limode.policy.clip.
-        clip_frozen: keep the CLIP tower frozen in pre-training (TAIL trains FiLM, the temporal
-            decoder and the head on top of CLIP).
-        clip_blocks_adapted: how many of the last CLIP layers get adapters in stage 2 (TAIL's
-            "later layers").
-        gmm_modes / gmm_min_std: GMM head (paper/TAIL: 5 modes, min std 1e-4).
-        moe: DyMoES in every other block; None gives the dense backbone.
-    """
-
-    obs_mode: str = "state"
-    embed_dim: int = 128
-    n_layers: int = 4
-    n_heads: int = 4
-    history: int = 10
-    dropout: float = 0.1
-    language: str = "minilm"
-    image_size: int = 64
-    vision: str = "conv"
-    clip: str = "tiny"
-    clip_frozen: bool = True
-    clip_blocks_adapted: int = 4
-    gmm_modes: int = 5
-    gmm_min_std: float = 1e-4
-    moe: DyMoESConfig | None = None
-
-    def validate(self):
-        for name in ("embed_dim", "n_layers", "n_heads", "history", "image_size", "gmm_modes"):
-            _at_least(self, name, 1)
-        _at_least(self, "clip_blocks_adapted", 0)
-        _positive(self, "gmm_min_std")
-        if not 0 <= self.dropout < 1:
-            raise ValueError(f"PolicyConfig.dropout must be in [0, 1), got {self.dropout}")
-        _check_choice("PolicyConfig.obs_mode", self.obs_mode, ("state", "image"))
-        _check_choice("PolicyConfig.language", self.language, ("minilm", "onehot"))
-        _check_choice("PolicyConfig.vision", self.vision, ("conv", "clip"))
-        if self.embed_dim % self.n_heads:
-            raise ValueError(f"PolicyConfig.embed_dim ({self.embed_dim}) must divide by n_heads ({self.n_heads})")
-
-
-@dataclass
-class TrainConfig(_Typed):
-    """Optimisation of one stage (paper stage 2: AdamW 1e-4, batch 32, 10 epochs, eval every 2)."""
-
-    epochs: int = 10
-    batch_size: int = 32
-    lr: float = 1e-4
-    weight_decay: float = 1e-4
-    grad_clip: float = 100.0
-    eval_every: int = 2
-    max_steps_per_epoch: int | None = None  # cap on batches per epoch (None = full pass)
-
-    def validate(self):
-        for name, low in (("epochs", 0), ("batch_size", 1), ("weight_decay", 0), ("eval_every", 0)):
-            _at_least(self, name, low)
-        _at_least(self, "max_steps_per_epoch", 1, optional=True)
-        _positive(self, "lr")
-        _positive(self, "grad_clip", allow_inf=True)  # inf: no clipping
-
-    def eval_epochs(self) -> list[int]:
-        """The epochs after which a lifelong task's success is measured: 0, eval_every, ..., the last."""
-        return sorted(set(range(0, self.epochs + 1, self.eval_every or self.epochs or 1)) | {self.epochs})
-
-
-@dataclass
-class DataConfig(_Typed):
-    """Demonstrations.
-
-    Fields:
-        demos_per_task: successful scripted-expert episodes kept per task.
-        data_dir: where demo hdf5 files are cached (None: <cache>/demos/<benchmark>).
-        extra_steps: steps recorded after the first success (the policy must learn to hold).
-        action_noise: std of the Gaussian noise added to the executed pose actions while
-            recording (labels stay the expert's clean actions; DART). None: the benchmark's
-            default (LIBERO 0.1, Meta-World 0).
-    """
-
-    demos_per_task: int = 20
-    data_dir: str | None = None
-    extra_steps: int = 5
-    action_noise: float | None = None
-
-    def validate(self):
-        _at_least(self, "demos_per_task", 1)
-        _at_least(self, "extra_steps", 0)
-        _at_least(self, "action_noise", 0, optional=True)
-
-
-@dataclass
-class EvalConfig(_Typed):
-    """Rollout evaluation on held-out seeded layouts.
-
-    Fields:
-        episodes: episodes per task per evaluation.
-        max_steps: step cap per episode (None: the benchmark's own cap, 500 on Meta-World).
-        max_steps_factor: if set, a task's cap is this factor times its mean demo length (at most
-            max_steps), like LIBERO's per-suite caps set from demo lengths.
-        workers: parallel worker processes.
-    """
-
-    episodes: int = 10
-    max_steps: int | None = None
-    max_steps_factor: float | None = None
-    workers: int = 2
-
-    def validate(self):
-        _at_least(self, "episodes", 1)
-        _at_least(self, "workers", 1)
-        _at_least(self, "max_steps", 1, optional=True)
-        _at_least(self, "max_steps_factor", 0, optional=True)  # 0 or None: the benchmark's cap
+from limode.settings import DataConfig, DyMoESConfig, EvalConfig, PolicyConfig, TrainConfig
+from limode.typed import _at_least, _check_choice, _from_dict, _Typed
 
 
 @dataclass

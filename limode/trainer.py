@@ -18,7 +18,8 @@ from tqdm.auto import tqdm
 from limode.benchmarks import get_benchmark
 from limode.checkpoint import load_checkpoint, save_checkpoint
 from limode.config import RunConfig
-from limode.data import WindowDataset, ensure_demos, load_task_demos
+from limode.data import WindowDataset
+from limode.recording import ensure_demos, load_task_demos
 from limode.eval.metrics import lifelong_metrics
 from limode.eval.report import aggregate
 from limode.eval.rollout import Evaluator
@@ -164,7 +165,7 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
 
 def pretrain_settings(cfg: RunConfig, seed: int) -> dict:
     """What a pre-trained checkpoint depends on besides its policy config and tasks."""
-    from limode.data.demos import resolve_noise
+    from limode.recording import resolve_noise
 
     return {"seed": seed, "pretrain": dataclasses.asdict(cfg.pretrain), "demos_per_task": cfg.data.demos_per_task,
             "action_noise": resolve_noise(get_benchmark(cfg.benchmark), cfg.data.action_noise),

@@ -67,7 +67,7 @@ def test_a_users_demo_files_are_never_replaced(tmp_path):
     limode's own files there stay resumable."""
     import os
 
-    from limode.data.demos import ensure_demos
+    from limode.recording import ensure_demos
 
     user = tmp_path / "push-v3.hdf5"
     write_demos(user, _demos(2), "metaworld", {"source": "my robot"})

@@ -9,7 +9,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from limode.checkpoint import load_checkpoint
+from limode.checkpoint import checkpoint_learner, load_checkpoint
 from limode.learners import available
 
 GOLDEN = Path(__file__).parent / "golden"
@@ -28,6 +28,6 @@ def test_golden_checkpoint_loads_and_gives_its_outputs(name):
     assert spec["method"] == name
     want = load_file(str(GOLDEN / name / "expected.safetensors"))
     for j in range(make_golden.TASKS):
-        got = make_golden.outputs(policy, j)
+        got = make_golden.outputs(policy, j, checkpoint_learner(spec).select_task)
         for key, value in got.items():
             torch.testing.assert_close(value, want[key], rtol=1e-5, atol=1e-6, msg=f"{name} {key}")

@@ -5,7 +5,7 @@ import torch
 from limode.benchmarks import get_benchmark
 from limode.config import DyMoESConfig, PolicyConfig
 from limode.data import WindowDataset, read_demos
-from limode.data.demos import record_task
+from limode.recording import record_task
 from limode.policy import Policy
 
 

@@ -144,8 +144,7 @@ def test_packnet_old_tasks_outputs_stay_bit_identical():
 def test_packnet_checkpoint_rebuilds_every_tasks_network(tmp_path):
     """The task masks travel in the checkpoint: `select_task` on the loaded policy gives each
     task's network as the learner evaluated it (what `limode eval` and `limode serve` run)."""
-    from limode.checkpoint import load_checkpoint, save_checkpoint
-    from limode.moe import needs_task_id, select_task
+    from limode.checkpoint import checkpoint_learner, load_checkpoint, save_checkpoint
 
     ds = [demos(i) for i in range(2)]
     lang = np.eye(3, dtype=np.float32)
@@ -154,7 +153,9 @@ def test_packnet_checkpoint_rebuilds_every_tasks_network(tmp_path):
         _train(pn, pn.training_data(k, ds, lang, 3, list(SHAPES)), k, epochs=1, seed=k)
     save_checkpoint(pn.policy, tmp_path, pn.adapter_spec(), tasks=["a", "b"])
     policy, spec = load_checkpoint(tmp_path)
-    assert needs_task_id(policy) and spec["adapters"]["kind"] == "packnet"
+    learner = checkpoint_learner(spec)
+    assert learner.needs_task_id() and spec["adapters"]["kind"] == "packnet"
+    select_task = learner.select_task
     batch = WindowDataset([ds[1]], lang[1:2], 3, list(SHAPES)).batch(np.arange(8))
     with torch.no_grad():
         for j in range(2):
@@ -200,8 +201,7 @@ def test_l2m_selects_its_key_from_the_instruction_alone():
 def test_l2m_checkpoint_rebuilds_with_its_keys(tmp_path):
     """The keys travel in the checkpoint: the loaded policy picks each task's modulator from the
     instruction alone, as the learner does (no task id: `limode eval` / `limode serve` need none)."""
-    from limode.checkpoint import load_checkpoint, save_checkpoint
-    from limode.moe import needs_task_id
+    from limode.checkpoint import checkpoint_learner, load_checkpoint, save_checkpoint
 
     ds = [demos(i) for i in range(2)]
     lang = np.eye(3, dtype=np.float32)
@@ -210,7 +210,8 @@ def test_l2m_checkpoint_rebuilds_with_its_keys(tmp_path):
         _train(l2m, l2m.training_data(k, ds, lang, 3, list(SHAPES)), k, epochs=1, seed=k)
     save_checkpoint(l2m.policy, tmp_path, l2m.adapter_spec(), tasks=["a", "b"])
     policy, spec = load_checkpoint(tmp_path)
-    assert not needs_task_id(policy) and spec["adapters"]["kind"] == "l2m"
+    learner = checkpoint_learner(spec)
+    assert not learner.needs_task_id() and learner.per_instruction and spec["adapters"]["kind"] == "l2m"
     torch.testing.assert_close(policy.l2m_keys.keys, l2m.keys().detach())
     pol = l2m.policy_for_task(0).eval()
     policy.eval()
@@ -362,7 +363,7 @@ def test_limode_top_any_routing_trains_replays_and_rebuilds():
     """LiMoDE with limode.routing=top_any: the transformer's and head's layers route on the
     windows' dynamics (their thresholds train), the replay memory keeps each token's dynamics
     with its router input, and the checkpoint spec rebuilds the same layers."""
-    from limode.moe import adapter_spec, rebuild_adapters
+    from limode.policy.adapters import adapter_spec, rebuild_adapters
 
     c = cfg()
     c.learners["limode"].routing = "top_any"
@@ -544,7 +545,7 @@ def test_limode_plus_instruction_routing_separates_tasks_by_their_instruction(tm
     checkpoint rebuilds the same layers and a cached-window rollout gives select_action's action;
     a batch of two instructions routes each sample by its own."""
     from limode.checkpoint import load_checkpoint, save_checkpoint
-    from limode.moe import adapter_spec
+    from limode.policy.adapters import adapter_spec
     from limode.policy.rollout import RolloutPolicy
 
     learner, c = make("limode_plus")

@@ -9,7 +9,7 @@ import pytest
 
 from limode.benchmarks import get_benchmark
 from limode.cli import main
-from limode.data.demos import load_task_demos
+from limode.recording import load_task_demos
 from limode.data.hdf5 import Demos, Episode
 from limode.data.lerobot import _encode_video, is_lerobot, read_lerobot, write_lerobot
 

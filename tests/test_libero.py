@@ -121,7 +121,7 @@ def test_evaluator_runs_a_policy_on_libero(bench):
 def test_recorded_demos_never_start_from_an_eval_init_state(bench, tmp_path):
     """`limode demos` for LIBERO: the scripted expert's episode is kept in the official layout, and
     its first state is none of the suite's fixed init states (those are kept for evaluation)."""
-    from limode.data.demos import record_task
+    from limode.recording import record_task
 
     path = tmp_path / f"{TASK}_demo.hdf5"
     info = record_task("libero", TASK, 1, str(path), extra_steps=2)

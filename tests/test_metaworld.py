@@ -4,7 +4,7 @@ import pytest
 
 from limode.benchmarks import get_benchmark
 from limode.benchmarks.metaworld import BASE_TASKS, CW10, MT50
-from limode.data.demos import record_task
+from limode.recording import record_task
 from limode.data.hdf5 import read_demos
 
 
@@ -101,7 +101,7 @@ def test_expert_demos_are_successful_fresh_layouts(bench, tmp_path):
 def test_noisy_recording_executes_perturbed_actions_and_keeps_clean_labels(bench, tmp_path):
     import h5py
 
-    from limode.data.demos import ensure_demos
+    from limode.recording import ensure_demos
 
     clean, noisy = (tmp_path / d / bench.demo_filename("reach-v3") for d in ("clean", "noisy"))
     for p, sigma in ((clean, 0.0), (noisy, 0.3)):

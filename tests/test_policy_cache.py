@@ -33,7 +33,7 @@ def test_normaliser_keeps_small_real_variation_and_unit_scales_constant_dims():
 def test_last_block_computes_only_the_outputs_the_head_reads():
     """outputs="actions" / "last" (the training loss / a control step) equal the matching slices of
     the full forward, for the dense, DyMoES and LiMoEAM-adapted policies, in value and gradient."""
-    from limode.moe import attach_adapters
+    from limode.policy.adapters import attach_adapters
 
     torch.manual_seed(0)
     shapes = {"proprio": (4,), "object": (35,)}

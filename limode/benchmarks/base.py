@@ -31,7 +31,7 @@ class Benchmark(Protocol):
     action_dim: int
     default_split: str  # the lifelong split `limode demos` uses when none is given
     default_image_size: int  # camera size in image mode
-    demo_action_noise: float  # data.action_noise's default (limode.data.demos.resolve_noise)
+    demo_action_noise: float  # data.action_noise's default (limode.recording.resolve_noise)
     light_envs: bool  # envs are cheap enough for a rollout worker to keep every task's
     lockstep_envs: int  # at most this many envs a rollout worker steps together
 

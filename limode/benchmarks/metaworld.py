@@ -161,7 +161,7 @@ class MetaWorldBenchmark:
     tasks = MT50
     action_dim = 4
     default_image_size = 64
-    # DART-style recording (limode.data.demos.record_task): demos that show recoveries
+    # DART-style recording (limode.recording.record_task): demos that show recoveries
     demo_action_noise = 0.1
     light_envs = True  # ~100 MB each: rollout workers keep every task's envs
     lockstep_envs = 1 << 30  # so every episode of a worker's chunk runs in lock-step

@@ -54,14 +54,11 @@ def _labels(run_dirs: list[Path], results: list[dict]) -> list[str]:
     return [f"{lab} ({i + 1})" for i, lab in enumerate(labels)]  # the same directory given twice
 
 
-def write_report(run_dirs: list[Path], out: Path, analyze_episodes: int = 0) -> Path:
+def write_report(run_dirs: list[Path], out: Path) -> Path:
     """Write out/report.html and out/*.png for the finished runs in `run_dirs`; returns the HTML path.
     The routing figures of `limode analyze` are included for every final checkpoint that has them
-    (CHECKPOINT/analysis/); analyze_episodes > 0 first runs the analysis on every final checkpoint
-    with DyMoES or LiMoEAM layers that lacks it."""
+    (CHECKPOINT/analysis/; `limode.analyze.analyze_missing` makes them, `limode report --analyze N`)."""
     out = Path(out)
-    if analyze_episodes > 0:
-        _analyze_missing(run_dirs, analyze_episodes)
     runs = [(Path(d), _load(d)) for d in run_dirs]  # every input read before anything is created
     out.mkdir(parents=True, exist_ok=True)
     labels = _labels([d for d, _ in runs], [res for _, res in runs])
@@ -102,20 +99,6 @@ def write_report(run_dirs: list[Path], out: Path, analyze_episodes: int = 0) -> 
     with atomic_write(path) as tmp:
         tmp.write_text(page)
     return path
-
-
-def _analyze_missing(run_dirs, episodes: int) -> None:
-    from limode.analyze import analyze
-    from limode.checkpoint import read_spec
-
-    for d in run_dirs:
-        for ck in sorted(Path(d).glob("*/seed*")):
-            if not (ck / "model.safetensors").exists() or (ck / "analysis" / "routing.json").exists():
-                continue
-            spec = read_spec(ck)
-            routes = (spec.get("adapters") or {}).get("kind") == "limoeam" or spec["policy"].get("moe")
-            if routes:
-                analyze(ck, None, episodes, ck / "analysis")
 
 
 def _img(path: Path) -> str:

@@ -26,7 +26,7 @@ def _init_worker():
     warnings.filterwarnings("ignore")
 
 
-def _envs(bench, task, n, obs_mode, image_size, keep_other_tasks: bool):
+def cached_envs(bench, task, n, obs_mode, image_size, keep_other_tasks: bool):
     key = (bench.name, task, obs_mode, image_size)
     if not keep_other_tasks:  # free the other tasks' envs before building this one's
         for k in [k for k in _ENVS if k != key]:
@@ -57,7 +57,7 @@ def _lockstep(policy, bench, task, seeds, lang, max_steps, obs_mode, image_size,
     from limode.policy.rollout import RolloutPolicy
 
     policy.eval()
-    envs = _envs(bench, task, len(seeds), obs_mode, image_size, keep_other_tasks)
+    envs = cached_envs(bench, task, len(seeds), obs_mode, image_size, keep_other_tasks)
     keys = list(policy.obs_shapes)
     rp = RolloutPolicy(policy, torch.as_tensor(lang, dtype=torch.float32)[None].expand(len(envs), -1))
 

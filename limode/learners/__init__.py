@@ -38,6 +38,23 @@ def make_learner(name: str, policy, cfg):
     return get_learner(name)(policy, cfg.lifelong, cfg.learners.get(name))
 
 
+def for_checkpoint(adapters: dict | None):
+    """The learner class that rebuilds and runs a checkpoint whose spec holds `adapters` (its
+    "adapters" entry): the one listing that kind in `adapter_kinds`, the plain Learner without."""
+    _load_all()
+    from limode.learners.base import Learner
+
+    if not adapters:
+        return Learner
+    kind = adapters.get("kind")
+    for name in sorted(LEARNERS):
+        if kind in LEARNERS[name].adapter_kinds:
+            return LEARNERS[name]
+    known = sorted({k for c in LEARNERS.values() for k in c.adapter_kinds})
+    raise ValueError(f"adapters of kind {kind!r} cannot be rebuilt (known: {', '.join(known)})"
+                     + (f": {adapters['note']}" if "note" in adapters else ""))
+
+
 def available() -> list[str]:
     _load_all()
     return sorted(LEARNERS)

@@ -7,6 +7,10 @@ A learner owns a policy and its optimiser. The shared trainer (`limode.trainer`)
     learner.observe(batch)                                one optimisation step
     learner.end_task(k, data)                             memories, replay
     learner.policy_for_task(j)                            the policy to evaluate on task j
+A checkpoint written by a learner is rebuilt and run by the learner's class, without an instance
+(`limode eval`, `limode serve`): `rebuild(policy, spec)` re-attaches its adapters or structures,
+`select_task(policy, j)` gives the network task j runs, `needs_task_id()` / `per_instruction`
+say what a caller must supply (`for_checkpoint` finds the class from a checkpoint's spec).
 The base class is sequential full fine-tuning; other learners override only what differs.
 
 A learner with settings of its own declares them as a typed dataclass `Config` in its file; the
@@ -20,7 +24,7 @@ import copy
 import numpy as np
 import torch
 
-from limode.config import TrainConfig
+from limode.settings import TrainConfig
 from limode.data.dataset import WindowDataset
 from limode.utils import optimizer_step
 
@@ -36,6 +40,10 @@ class Learner:
     # a job's run time relative to SeqFT's: parallel runs start the longest jobs first, so no core
     # idles at the end waiting for one (a scheduling hint; results do not depend on it)
     cost = 1.0
+    # the checkpoint adapter kinds this learner writes (its `adapter_spec()["kind"]`)
+    adapter_kinds: tuple[str, ...] = ()
+    # whether a batch must hold one instruction (a per-batch choice by instruction, L2M's keys)
+    per_instruction = False
 
     def __init__(self, policy, train: TrainConfig | None = None, config=None):
         self.policy = policy
@@ -110,6 +118,24 @@ class Learner:
 
     def adapter_spec(self) -> dict | None:
         """How to rebuild the adapted policy from a checkpoint (None: plain policy)."""
-        from limode.moe import adapter_spec
+        from limode.policy.adapters import adapter_spec
 
         return adapter_spec(self.policy)
+
+    # ---------------------------------------------------------------- checkpoints (no instance)
+    @classmethod
+    def needs_task_id(cls) -> bool:
+        """Whether the network of task j is picked by the oracle task id."""
+        return cls.told == "task id"
+
+    @classmethod
+    def rebuild(cls, policy, spec: dict) -> None:
+        """Re-attach what `adapter_spec` described to a fresh policy (weights load next)."""
+        from limode.policy.adapters import rebuild_adapters
+
+        rebuild_adapters(policy, spec)
+
+    @classmethod
+    def select_task(cls, policy, j: int):
+        """The network task j runs, of a policy this learner's checkpoint rebuilt."""
+        return policy

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import STRUCTURES, attach_adapters, check_placement, rebuild_adapters
+from limode.policy.adapters import attach_adapters, check_placement, rebuild_adapters
 from limode.typed import _at_least, _Typed
 
 
@@ -53,8 +53,6 @@ class L2MConfig(_Typed):
 
 class L2MKeys(nn.Module):
     """The modulators' keys (n, D) as a buffer of the policy, so a checkpoint carries them."""
-
-    per_instruction = True  # a batch's query is its mean instruction: batches hold one instruction
 
     def __init__(self, lang_dim: int, n: int = 0):
         super().__init__()
@@ -101,6 +99,8 @@ class L2M(Learner):
     name = "l2m"
     told = "instruction lookup"
     Config = L2MConfig
+    adapter_kinds = ("l2m",)
+    per_instruction = True  # a batch's query is its mean instruction: batches hold one instruction
 
     def __init__(self, policy, train=None, config=None):
         super().__init__(policy, train, config)
@@ -178,11 +178,15 @@ class L2M(Learner):
         return {"kind": "l2m", "scopes": list(e.scopes), "targets": list(e.targets), "rank": e.rank,
                 "n_experts": self.banks[0].n_experts}
 
+    @classmethod
+    def rebuild(cls, policy, spec: dict) -> None:
+        """Its modulators (TAIL's task-LoRA banks), keys (loaded with the weights) and the
+        selection by instruction."""
+        _select_by_key(policy, rebuild_adapters(policy, {**spec, "kind": "tasklora"}))
+
 
 def _select_by_key(policy, banks) -> KeySelector:
     """The key table and the hooks on the encoders that pick a modulator by instruction."""
-    for b in banks:
-        b.needs_task_id = False  # the key, not a task id, picks the modulator
     table = L2MKeys(policy.lang_dim)
     policy.add_module("l2m_keys", table)
     selector = KeySelector(banks, table)
@@ -191,12 +195,3 @@ def _select_by_key(policy, banks) -> KeySelector:
     return selector
 
 
-def _rebuild(policy, spec: dict) -> list:
-    """An L2M checkpoint: its modulators (TAIL's task-LoRA banks), keys (loaded with the weights)
-    and selection by instruction."""
-    banks = rebuild_adapters(policy, {**spec, "kind": "tasklora"})
-    _select_by_key(policy, banks)
-    return banks
-
-
-STRUCTURES["l2m"] = _rebuild

@@ -37,7 +37,8 @@ import torch
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import LiMoEAM, attach_adapters, check_placement
+from limode.moe import LiMoEAM
+from limode.policy.adapters import attach_adapters, check_placement
 from limode.moe.limoeam import dynamics_rows, instruction_rows
 from limode.typed import _at_least, _check_choice, _Typed
 from limode.utils import optimizer_step
@@ -136,6 +137,7 @@ class LiMoDE(Learner):
     cost = 2.0
     backbone = "dymoes"
     Config = LiMoDEConfig
+    adapter_kinds = ("limoeam",)
 
     def __init__(self, policy, train=None, config=None):
         super().__init__(policy, train, config)

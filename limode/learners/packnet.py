@@ -20,7 +20,6 @@ import torch.nn as nn
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import STRUCTURES
 from limode.typed import _at_least, _Typed
 
 
@@ -56,9 +55,7 @@ _VIEWS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # policy -> {
 class TaskMasks(nn.Module):
     """Which task owns each packed weight (0 = free, k + 1 = task k), as int16 buffers inside the
     policy, so a checkpoint carries them and `limode eval` / `limode serve` run task j with the
-    weights of tasks 0..j (`select_task`)."""
-
-    needs_task_id = True
+    weights of tasks 0..j (`PackNet.select_task`)."""
 
     def __init__(self, layers: dict[str, nn.Module]):
         super().__init__()
@@ -91,24 +88,12 @@ def masked_copy(policy: nn.Module, owner: dict[str, torch.Tensor], j: int) -> nn
     return pol
 
 
-def _rebuild(policy: nn.Module, spec: dict) -> list:
-    """A PackNet checkpoint: the task masks over the layers it names (weights and masks load next)."""
-    modules = dict(policy.named_modules())
-    missing = [n for n in spec.get("layers", []) if n not in modules]
-    if missing or "layers" not in spec:
-        raise ValueError(f"packnet: the checkpoint's masked layers {missing or '(none listed)'} are not in this policy")
-    policy.add_module("packnet_masks", TaskMasks({n: modules[n] for n in spec["layers"]}))
-    return []
-
-
-STRUCTURES["packnet"] = _rebuild
-
-
 @register("packnet")
 class PackNet(Learner):
     name = "packnet"
     told = "task id"
     Config = PackNetConfig
+    adapter_kinds = ("packnet",)
 
     def __init__(self, policy, train=None, config=None):
         super().__init__(policy, train, config)
@@ -183,3 +168,16 @@ class PackNet(Learner):
 
     def adapter_spec(self):
         return {"kind": "packnet", "layers": list(self.layers), "n_experts": self.task + 1}
+
+    @classmethod
+    def rebuild(cls, policy: nn.Module, spec: dict) -> None:
+        """The task masks over the layers the checkpoint names (weights and masks load next)."""
+        modules = dict(policy.named_modules())
+        missing = [n for n in spec.get("layers", []) if n not in modules]
+        if missing or "layers" not in spec:
+            raise ValueError(f"packnet: the checkpoint's masked layers {missing or '(none listed)'} are not in this policy")
+        policy.add_module("packnet_masks", TaskMasks({n: modules[n] for n in spec["layers"]}))
+
+    @classmethod
+    def select_task(cls, policy: nn.Module, j: int) -> nn.Module:
+        return policy.packnet_masks.task_view(policy, j)

@@ -5,7 +5,8 @@ from dataclasses import dataclass
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.moe import attach_adapters, check_placement, select_task
+from limode.moe import TaskLoRA, banks
+from limode.policy.adapters import attach_adapters, check_placement
 from limode.typed import _at_least, _Typed
 
 
@@ -15,7 +16,7 @@ class TAILConfig(_Typed):
 
     Fields:
         rank: rank of each task's LoRA.
-        scopes / targets: where the LoRAs go (limode.moe.check_placement lists the names).
+        scopes / targets: where the LoRAs go (limode.policy.adapters lists the names).
     """
 
     rank: int = 8
@@ -32,6 +33,7 @@ class TAIL(Learner):
     name = "tail"
     told = "task id"
     Config = TAILConfig
+    adapter_kinds = ("tasklora",)
 
     def __init__(self, policy, train=None, config=None):
         super().__init__(policy, train, config)
@@ -47,7 +49,13 @@ class TAIL(Learner):
         super().start_task(k, data)
 
     def policy_for_task(self, j):
-        return select_task(self.policy, j)  # the oracle task identifier
+        return self.select_task(self.policy, j)  # the oracle task identifier
+
+    @classmethod
+    def select_task(cls, policy, j: int):
+        for b in banks(policy, TaskLoRA):
+            b.active = j
+        return policy
 
     def trainable_params(self):
         """Every task's LoRA."""

@@ -530,8 +530,6 @@ def _f32(t: torch.Tensor | None) -> torch.Tensor | None:
 class TaskLoRA(ExpertBank):
     """TAIL: a task-specific LoRA per task, selected by the oracle task id `active`."""
 
-    needs_task_id = True
-
     def __init__(self, base: nn.Linear, rank: int = 8):
         super().__init__(base, rank)
         self.active = 0

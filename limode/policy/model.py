@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from limode.config import PolicyConfig
+from limode.settings import PolicyConfig
 from limode.moe.limoeam import dynamics_context, instruction_context
 from limode.policy.encoders import ConvEncoder, StateEncoder
 from limode.policy.gmm import GMMHead

@@ -93,8 +93,7 @@ class PolicyServer:
 
     def __init__(self, checkpoint: Path | str, config: ServeConfig | None = None):
         from limode.benchmarks import get_benchmark
-        from limode.checkpoint import load_checkpoint
-        from limode.moe import needs_task_id
+        from limode.checkpoint import checkpoint_learner, load_checkpoint
 
         self.cfg = config or ServeConfig()
         self.checkpoint = Path(checkpoint)
@@ -102,9 +101,10 @@ class PolicyServer:
         self.policy.eval()
         self.bench = get_benchmark(self.spec.get("benchmark", "metaworld"))
         self.tasks = list(self.spec.get("tasks", ()))
-        self.by_id = needs_task_id(self.policy)
+        self.learner = checkpoint_learner(self.spec)  # how this checkpoint picks a task's network
+        self.by_id = self.learner.needs_task_id()
         # a policy that selects by the batch's instruction (L2M's keys) runs one instruction per batch
-        self.per_instruction = any(getattr(m, "per_instruction", False) for m in self.policy.modules())
+        self.per_instruction = self.learner.per_instruction
         self.T = self.policy.cfg.history
         self._lang_cache: OrderedDict[str, torch.Tensor] = OrderedDict()  # bounded: clients choose prompts
         if self.cfg.task is not None:
@@ -221,7 +221,6 @@ class PolicyServer:
     def _infer(self, batch: list[_Request]) -> list[np.ndarray | RequestError]:
         """One batched forward per task id group (one group unless the policy needs task ids). A
         request whose action is not finite gets an error, and its history does not advance."""
-        from limode.moe import select_task
         from limode.policy.rollout import RolloutPolicy
 
         results: list[np.ndarray | None] = [None] * len(batch)
@@ -229,7 +228,7 @@ class PolicyServer:
         for i, r in enumerate(batch):
             groups.setdefault((r.conn.task_id, r.conn.task if self.per_instruction else None), []).append(i)
         for (task_id, _), idx in groups.items():
-            policy = select_task(self.policy, task_id) if task_id is not None else self.policy
+            policy = self.learner.select_task(self.policy, task_id) if task_id is not None else self.policy
             obs = {k: torch.stack([batch[i].obs[k] for i in idx]) for k in self.policy.obs_shapes}
             lang = torch.stack([batch[i].conn.lang for i in idx])  # (n, D)
             kept = [batch[i].conn.window for i in idx]  # (T, n_tok, C) each, None at an episode's start

@@ -38,11 +38,11 @@ def probe_batch(j: int):
     return {k: torch.randn(3, 3, *s, generator=g) for k, s in SHAPES.items()}, torch.eye(TASKS + 1)[[j] * 3]
 
 
-def outputs(policy, j: int) -> dict[str, torch.Tensor]:
-    from limode.moe import select_task
-
+def outputs(policy, j: int, select=None) -> dict[str, torch.Tensor]:
+    """The probe batch's GMM on task j's network: `policy` itself, or `select(policy, j)` (a loaded
+    checkpoint: its learner's `select_task`)."""
     obs, lang = probe_batch(j)
-    pol = select_task(policy, j).eval()
+    pol = (policy if select is None else select(policy, j)).eval()
     with torch.no_grad():
         means, stds, logits = pol.distribution(obs, lang)
     return {f"task{j}.means": means, f"task{j}.stds": stds, f"task{j}.logits": logits}

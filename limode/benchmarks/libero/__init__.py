@@ -199,7 +199,7 @@ class LiberoBenchmark:
     name = "libero"
     action_dim = 7
     default_image_size = 128
-    demo_action_noise = 0.1  # DART-style recording (limode.data.demos.record_task): demos that show recoveries
+    demo_action_noise = 0.1  # DART-style recording (limode.recording.record_task): demos that show recoveries
     light_envs = False  # ~1.9 GB each: rollout workers keep only the current task's envs
     # one env per rollout worker, its episodes one after another: building a LIBERO env costs
     # more than an episode, and lock-stepped envs would step one after another anyway
