@@ -114,111 +114,33 @@ def cmd_run(args) -> None:
 
 
 def cmd_demos(args) -> None:
-    import time
+    from limode.recording import format_recording, record_demos
 
-    from limode.benchmarks import get_benchmark
-    from limode.recording import ensure_demos
-
-    cfg = build_config(args)
-    bench = get_benchmark(args.benchmark)
-    split = args.split or bench.default_split
-    suite = bench.split(split)
-    def pick(t: str) -> str:  # a task name, or its index in the split
-        if not t.isdigit():
-            return t
-        if int(t) >= len(suite):
-            raise ValueError(f"--tasks {t}: split {split!r} has {len(suite)} tasks (indices 0-{len(suite) - 1})")
-        return suite[int(t)]
-
-    tasks = tuple(pick(t) for t in _csv(args.tasks)) if args.tasks else suite
-    for t in tasks:
-        bench.check_task(t)
-    # an image size given by a preset of another benchmark does not apply (LIBERO renders 128x128)
-    image_size = args.image_size or (cfg.policy.image_size if cfg.benchmark == bench.name else bench.default_image_size)
-    t0 = time.time()
-    rows = []
-    lerobot = args.format == "lerobot"
-    if lerobot:
-        from limode.data.lerobot import is_lerobot
-
-        if not args.out:
-            raise ValueError("--format lerobot needs --out DIR (a new folder for the dataset)")
-        if Path(args.out).exists() and any(Path(args.out).iterdir()):
-            raise ValueError(f"--out {args.out} is not empty" + (" (it holds a LeRobot dataset)" if is_lerobot(args.out)
-                                                                 else "") + "; nothing in it is overwritten")
-    paths = ensure_demos(bench.name, tasks, args.n, (None if lerobot else args.out) or cfg.data.data_dir, cfg.policy.obs_mode,
-                         image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append, strict=False,
-                         action_noise=args.action_noise if args.action_noise is not None else
-                         (cfg.data.action_noise if cfg.benchmark == bench.name else None))
-    w = max(len(t) for t in tasks)
-    for r in sorted(rows, key=lambda r: tasks.index(r["task"])):
-        if "error" in r:
-            print(f"{r['task']:<{w}} NOT SOLVED: {r['error']}")
-        else:
-            print(f"{r['task']:<{w}} kept {r['kept']:>3}/{r['attempts']:<3} expert success {r['success_rate']:.2f}  "
-                  f"{r['steps'] / max(1, r['kept']):.0f} steps/demo  {r['seconds'] / max(1, r['attempts']):.1f} s/episode")
-    done = [r for r in rows if "error" not in r]
-    if done:
-        rate = sum(r["kept"] for r in done) / max(1, sum(r["attempts"] for r in rows))
-        print(f"expert success over the episodes run: {rate:.2f}")
-    where = Path(next(iter(paths.values()))).parent if paths else "-"
-    if lerobot and paths:
-        from limode.recording import load_task_demos
-        from limode.data.lerobot import write_lerobot
-
-        demos = load_task_demos(bench, paths, cfg.policy.obs_mode, image_size, args.n)
-        write_lerobot(args.out, demos, bench)
-        where = f"{args.out} (LeRobotDataset v3.0, {sum(len(d.episodes) for d in demos.values())} episodes)"
-    print(f"{len(paths)}/{len(tasks)} demo files ready in {where} ({time.time() - t0:.0f} s)")
-    if len(paths) < len(tasks):
-        raise ValueError(f"{len(tasks) - len(paths)} task(s) have no demonstrations (listed above)")
+    summary = record_demos(build_config(args), args.benchmark, _csv(args.tasks) if args.tasks else None, args.split,
+                           args.n, args.out, args.format, args.image_size, args.action_noise)
+    print(format_recording(summary))
+    missing = len(summary["tasks"]) - len(summary["paths"])
+    if missing:
+        raise ValueError(f"{missing} task(s) have no demonstrations (listed above)")
 
 
 def cmd_pretrain(args) -> None:
-    from limode.benchmarks import get_benchmark
-    from limode.trainer import prepare_demos, pretrain
-
-    from limode import distributed
+    from limode.trainer import run_pretrain
 
     cfg = build_config(args)
     if args.tasks:
         cfg.base_tasks = _csv(args.tasks)
-    import torch
-
-    torch.set_num_threads(cfg.threads)
-    bench = get_benchmark(cfg.benchmark)
-    distributed.init()  # under torchrun: join the process group (limode.distributed)
-    try:
-        with distributed.rank_zero_first():  # rank 0 records missing demos, the others then read them
-            demos = prepare_demos(cfg, bench, cfg.base_tasks)
-        ckpt = pretrain(cfg, bench, args.backbone, args.seed, demos, Path(args.out or f"runs/{cfg.name}"))
-        if distributed.rank() == 0:
-            ranks = f" on {distributed.world()} ranks" if distributed.active() else ""
-            print(f"pre-trained {args.backbone} backbone on {len(demos)} tasks{ranks}: {ckpt}")
-    finally:
-        distributed.shutdown()
+    run_pretrain(cfg, args.backbone, args.seed, Path(args.out or f"runs/{cfg.name}"))
 
 
 def cmd_lifelong(args) -> None:
-    import torch
-
-    from limode.benchmarks import get_benchmark
-    from limode.eval.rollout import Evaluator
-    from limode.eval.report import aggregate, format_table
-    from limode.trainer import lifelong, prepare_demos
-    from limode.utils import write_json_atomic
-
-    from limode import rundir
-    from limode.learners import get_learner
-    from limode.utils import provenance, route_mujoco_log
+    from limode.eval.report import format_table
+    from limode.trainer import run_lifelong
 
     if args.resume:
         cfg, opts = resumed_config(args)
         out = Path(args.resume)
-        rundir.check_resumed(out, "lifelong", cfg.to_dict())
     else:
-        if not args.checkpoint:
-            raise ValueError("--checkpoint is required (a pre-trained checkpoint directory from `limode pretrain`)")
         for a in args.set:  # settings of the stage that made --checkpoint: they would be silently ignored
             if a.split("=", 1)[0].split(".")[0] in ("dymoes", "pretrain", "base_tasks", "baseline_backbone"):
                 raise ValueError(f"--set {a}: pre-training settings do not apply to `limode lifelong`; the backbone "
@@ -226,147 +148,56 @@ def cmd_lifelong(args) -> None:
         cfg = build_config(args)
         if args.tasks:
             cfg.lifelong_tasks = _csv(args.tasks)
-        get_learner(args.method)  # an unknown method fails before the directory is laid out
-        from limode.checkpoint import read_spec
-
-        read_spec(Path(args.checkpoint))  # a wrong path fails before the directory is laid out
-        out = Path(args.out or f"runs/{cfg.name}-lifelong")
-        opts = {"method": args.method, "seed": args.seed, "checkpoint": str(Path(args.checkpoint).resolve())}
-        rundir.start_run(out, "lifelong", cfg.to_dict(), opts)
+        out, opts = Path(args.out or f"runs/{cfg.name}-lifelong"), {"method": args.method, "seed": args.seed}
     args.resume_hint, args.run_dir = f"limode lifelong --resume {out}", out
-    method, seed = opts["method"], opts["seed"]
-    route_mujoco_log(out / "mujoco.log")
-    torch.set_num_threads(cfg.threads)
-    bench = get_benchmark(cfg.benchmark)
-    demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
-    ev = Evaluator.from_config(bench, cfg)
-    try:
-        rec = lifelong(cfg, bench, method, seed, Path(opts["checkpoint"]), demos, ev, out)
-    finally:
-        ev.close()
-    results = {"benchmark": cfg.benchmark, "preset": cfg.name, "seeds": [seed],
-               "methods": {method: aggregate([rec], [seed])}, "config": cfg.to_dict(), "provenance": provenance()}
-    write_json_atomic(out / "results.json", results)
-    rundir.log_event(out, "done")
-    rundir.unlock(out)
+    results = run_lifelong(cfg, out, opts["method"], opts["seed"], Path(args.checkpoint) if args.checkpoint else None,
+                           resume=bool(args.resume))
+    method, seed = next(iter(results["methods"])), results["seeds"][0]
     print(format_table(results))
     print(f"results in {out / 'results.json'}; final checkpoint in {out / method / f'seed{seed}'}")
 
 
 def cmd_eval(args) -> None:
-    import torch
-
-    from limode.checkpoint import checkpoint_learner, load_checkpoint
-    from limode.eval.rollout import Evaluator
-    from limode.policy.language import task_embeddings
-
-    cfg = build_config(args)
-    torch.set_num_threads(cfg.threads)
-    if args.server:
-        return _eval_server(args, cfg)
-    if not args.checkpoint:
-        raise ValueError("--checkpoint is required (or --server URL to evaluate a served policy)")
-    policy, spec = load_checkpoint(Path(args.checkpoint))
-    bench, tasks = _eval_tasks(args, cfg, spec, "the checkpoint's config.json")
-    lang = task_embeddings(bench, tasks, policy.cfg.language)
-    ev = Evaluator.from_config(bench, cfg, policy.cfg.obs_mode, policy.cfg.image_size, args.max_steps)
-    learner = checkpoint_learner(spec)
-    by_id = learner.needs_task_id()  # TAIL: the oracle task id, the task's position in the checkpoint's sequence
-    ckpt_tasks = list(spec.get("tasks", ()))
-    for t in tasks if by_id else ():
-        if t not in ckpt_tasks:
-            raise ValueError(f"{args.checkpoint} picks its adapters by task id and has none for {t!r}; it "
-                             f"learned {ckpt_tasks}")
-    rows = {}
-    try:
-        for t, l in zip(tasks, lang):
-            rows[t] = ev.evaluate(learner.select_task(policy, ckpt_tasks.index(t)) if by_id else policy, t, l)
-            print(f"{t:<28} success {rows[t]:.2f}")
-    finally:
-        ev.close()
-    _eval_summary(args, rows, cfg.eval.episodes, {"checkpoint": str(args.checkpoint)})
-
-
-def _eval_tasks(args, cfg, described: dict, where: str):
-    """The benchmark and tasks `limode eval` runs: --tasks, else those a checkpoint spec or a
-    server's metadata names; every one checked against the benchmark."""
-    from limode.benchmarks import get_benchmark
-
-    bench = get_benchmark(described.get("benchmark", cfg.benchmark))
-    tasks = _csv(args.tasks) if args.tasks else tuple(described.get("tasks", ()))
-    if not tasks:
-        raise ValueError(f"no tasks: pass --tasks ({where} names none)")
-    for t in tasks:
-        bench.check_task(t)
-    return bench, tasks
-
-
-def _eval_summary(args, rows: dict, episodes: int, source: dict) -> None:
     import numpy as np
 
-    print(f"mean success {np.mean(list(rows.values())):.3f} over {len(rows)} tasks, {episodes} episodes each")
+    from limode.evaluate import evaluate_checkpoint, evaluate_server
+
+    cfg = build_config(args)
+    tasks = _csv(args.tasks) if args.tasks else None
+    show = lambda t, r: print(f"{t:<28} success {r:.2f}")  # noqa: E731
+    if args.server:
+        from limode.serve.server import api_key_from_env
+
+        rows, meta = evaluate_server(cfg, args.server, tasks, args.max_steps, api_key_from_env(args.api_key), show)
+        source = {"server": args.server, "checkpoint": meta.get("checkpoint")}
+    elif args.checkpoint:
+        rows, source = evaluate_checkpoint(cfg, Path(args.checkpoint), tasks, args.max_steps, show), {"checkpoint": str(args.checkpoint)}
+    else:
+        raise ValueError("--checkpoint is required (or --server URL to evaluate a served policy)")
+    print(f"mean success {np.mean(list(rows.values())):.3f} over {len(rows)} tasks, {cfg.eval.episodes} episodes each")
     if args.json:
         from limode.utils import write_json_atomic
 
         write_json_atomic(Path(args.json), {**source, "success": rows})
 
 
-def _eval_server(args, cfg) -> None:
-    """The same episodes as `limode eval` (held-out layouts, step cap), each action from the server."""
-    import numpy as np
-
-    from limode.eval.rollout import Evaluator
-    from limode.serve import Client, remote_episodes
-    from limode.serve.server import api_key_from_env
-
-    from limode.serve import ServerError
-
-    key = api_key_from_env(args.api_key)
-    try:
-        with Client(args.server, key) as c:
-            meta = c.metadata
-    except (OSError, ServerError) as e:
-        raise ValueError(f"--server {args.server}: cannot connect ({e})") from None
-    bench, tasks = _eval_tasks(args, cfg, meta, "the server's metadata")
-    obs_mode = "image" if any(len(v["shape"]) == 3 for v in meta["obs"].values()) else "state"
-    image = [v["shape"][0] for v in meta["obs"].values() if len(v["shape"]) == 3]
-    ev = Evaluator.from_config(bench, cfg, obs_mode, image[0] if image else None, args.max_steps)
-    rows = {}
-    for t in tasks:
-        seeds, max_steps = ev.plan(t)
-        rows[t] = float(np.mean(remote_episodes(args.server, bench.name, t, seeds, max_steps, ev.obs_mode,
-                                                ev.image_size, key)))
-        print(f"{t:<28} success {rows[t]:.2f}")
-    _eval_summary(args, rows, cfg.eval.episodes, {"server": args.server, "checkpoint": meta.get("checkpoint")})
-
-
 def cmd_serve(args) -> None:
-    import asyncio
     import logging
 
-    from limode.serve import PolicyServer, ServeConfig
-    from limode.serve.server import api_key_from_env
+    from limode.serve import ServeConfig
+    from limode.serve.server import api_key_from_env, serve_forever
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = ServeConfig(host=args.host, port=args.port, task=args.task, api_key=api_key_from_env(args.api_key),
                       max_batch=args.max_batch, batch_window_ms=args.batch_window_ms, max_queue=args.max_queue,
                       max_message_bytes=args.max_message_bytes, max_connections=args.max_connections,
                       threads=args.threads)
-    for name in ("max_batch", "max_queue", "max_message_bytes", "max_connections", "threads"):
-        if getattr(cfg, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
-    server = PolicyServer(args.checkpoint, cfg)
 
     def ready(s):
         print(f"limode serve: {s.checkpoint} on ws://{cfg.host}:{s.port} (GET /healthz; "
               f"{'API key required' if cfg.api_key else 'no API key'}); Ctrl-C stops", flush=True)
 
-    try:
-        asyncio.run(server.serve(ready))
-    except OSError as e:
-        raise ValueError(f"cannot listen on {cfg.host}:{cfg.port} ({e})") from None
-    except KeyboardInterrupt:
-        pass
+    serve_forever(args.checkpoint, cfg, ready)
     print("limode serve: stopped", file=sys.stderr)
 
 
@@ -431,24 +262,21 @@ def cmd_report(args) -> None:
 def cmd_bench(args) -> None:
     import torch
 
-    from limode.bench import format_bench, run_bench
-    from limode.utils import write_json_atomic
+    from limode import bench
 
     torch.set_num_threads(args.threads or 2)
+    progress = lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True)  # noqa: E731
     if args.serve:
-        from limode.bench import format_serve, serve_bench
-
-        res = serve_bench(progress=lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True))
-        print(format_serve(res))
-        if args.json:
-            write_json_atomic(Path(args.json), res)
-            print(f"written {args.json}")
-        return
-    res = run_bench(args.preset, repeats=args.repeats, rounds=args.rounds, device=args.device, train_batch=args.train_batch,
-                    compile=args.compile, throughput=False if args.no_throughput else None, clip=args.clip,
-                    progress=lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True))
-    print(format_bench(res))
+        res = bench.serve_bench(progress=progress)
+        print(bench.format_serve(res))
+    else:
+        res = bench.run_bench(args.preset, repeats=args.repeats, rounds=args.rounds, device=args.device,
+                              train_batch=args.train_batch, compile=args.compile,
+                              throughput=False if args.no_throughput else None, clip=args.clip, progress=progress)
+        print(bench.format_bench(res))
     if args.json:
+        from limode.utils import write_json_atomic
+
         write_json_atomic(Path(args.json), res)
         print(f"written {args.json}")
 

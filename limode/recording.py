@@ -178,3 +178,77 @@ def load_task_demos(bench, paths: dict[str, Path], obs_mode: str, image_size: in
             d.episodes = d.episodes[:n]
         out[task] = d
     return out
+
+
+def record_demos(cfg, benchmark: str, tasks=None, split: str | None = None, n: int = 50, out=None,
+                 fmt: str = "hdf5", image_size: int | None = None, action_noise: float | None = None) -> dict:
+    """`limode demos`: record `n` demonstrations per task of `benchmark` with its scripted expert.
+    `tasks`: names or indices into `split` (default: the whole split, the benchmark's default
+    one); `out`: a folder for the hdf5 files (default: the run config's data dir or limode's
+    cache) or, with fmt "lerobot", a new folder for one LeRobotDataset. Returns the per-task rows
+    (kept / attempts / expert success, or the expert's error), the files and where they went;
+    a task without demonstrations is an error after the others are done."""
+    from limode.benchmarks import get_benchmark
+
+    bench = get_benchmark(benchmark)
+    split = split or bench.default_split
+    suite = bench.split(split)
+
+    def pick(t: str) -> str:  # a task name, or its index in the split
+        if not t.isdigit():
+            return t
+        if int(t) >= len(suite):
+            raise ValueError(f"--tasks {t}: split {split!r} has {len(suite)} tasks (indices 0-{len(suite) - 1})")
+        return suite[int(t)]
+
+    tasks = tuple(pick(t) for t in tasks) if tasks else tuple(suite)
+    for t in tasks:
+        bench.check_task(t)
+    same = cfg.benchmark == bench.name  # a preset of another benchmark: its image size and noise do not apply
+    image_size = image_size or (cfg.policy.image_size if same else bench.default_image_size)
+    if action_noise is None and same:
+        action_noise = cfg.data.action_noise
+    lerobot = fmt == "lerobot"
+    if lerobot:
+        from limode.data.lerobot import is_lerobot
+
+        if not out:
+            raise ValueError("--format lerobot needs --out DIR (a new folder for the dataset)")
+        if Path(out).exists() and any(Path(out).iterdir()):
+            raise ValueError(f"--out {out} is not empty" + (" (it holds a LeRobot dataset)" if is_lerobot(out)
+                                                            else "") + "; nothing in it is overwritten")
+    t0, rows = time.time(), []
+    paths = ensure_demos(bench.name, tasks, n, (None if lerobot else out) or cfg.data.data_dir, cfg.policy.obs_mode,
+                         image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append, strict=False,
+                         action_noise=action_noise)
+    where = str(Path(next(iter(paths.values()))).parent) if paths else "-"
+    if lerobot and paths:
+        from limode.data.lerobot import write_lerobot
+
+        demos = load_task_demos(bench, paths, cfg.policy.obs_mode, image_size, n)
+        write_lerobot(out, demos, bench)
+        where = f"{out} (LeRobotDataset v3.0, {sum(len(d.episodes) for d in demos.values())} episodes)"
+    rows.sort(key=lambda r: tasks.index(r["task"]))
+    return {"tasks": list(tasks), "rows": rows, "paths": {t: str(p) for t, p in paths.items()}, "where": where,
+            "seconds": time.time() - t0}
+
+
+def format_recording(summary: dict) -> str:
+    """The table `limode demos` prints: one line per task, the expert's success, where the files are."""
+    rows, tasks = summary["rows"], summary["tasks"]
+    w = max(len(t) for t in tasks)
+    lines = []
+    for r in rows:
+        if "error" in r:
+            lines.append(f"{r['task']:<{w}} NOT SOLVED: {r['error']}")
+        else:
+            lines.append(f"{r['task']:<{w}} kept {r['kept']:>3}/{r['attempts']:<3} expert success {r['success_rate']:.2f}  "
+                         f"{r['steps'] / max(1, r['kept']):.0f} steps/demo  "
+                         f"{r['seconds'] / max(1, r['attempts']):.1f} s/episode")
+    done = [r for r in rows if "error" not in r]
+    if done:
+        rate = sum(r["kept"] for r in done) / max(1, sum(r["attempts"] for r in rows))
+        lines.append(f"expert success over the episodes run: {rate:.2f}")
+    lines.append(f"{len(summary['paths'])}/{len(tasks)} demo files ready in {summary['where']} "
+                 f"({summary['seconds']:.0f} s)")
+    return "\n".join(lines)

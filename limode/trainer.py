@@ -391,6 +391,52 @@ def _lifelong_job(cfg_dict: dict, method: str, seed: int, ckpt: str, out: str) -
         evaluator.close()
 
 
+class _Done:
+    """A job run in this process, as a finished future."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
+class _Jobs:
+    """The schedule of `run`'s jobs: with cfg.jobs > 1 a pool of that many processes (one torch
+    thread and in-process rollouts each), else this process with the run's evaluator (its
+    rollout workers); `pretrain` / `lifelong` return futures either way."""
+
+    def __init__(self, cfg: RunConfig, bench, out: Path, base: dict, life: dict):
+        self.cfg, self.bench, self.out, self.base, self.life = cfg, bench, out, base, life
+        self.pool = self.evaluator = None
+
+    def __enter__(self):
+        if self.cfg.jobs > 1:
+            self.pool = spawn_pool(self.cfg.jobs, _job_init)
+        else:
+            self.evaluator = Evaluator.from_config(self.bench, self.cfg)
+        return self
+
+    def __exit__(self, kind, err, tb):
+        if self.evaluator is not None:
+            self.evaluator.close()
+        if self.pool is not None:
+            if kind is None:
+                self.pool.shutdown()
+            else:  # a failed job or Ctrl-C: drop the queued jobs and stop the running ones
+                stop_pool(self.pool)
+
+    def pretrain(self, backbone: str, seed: int):
+        if self.pool is not None:
+            return self.pool.submit(_pretrain_job, self.cfg.to_dict(), backbone, seed, str(self.out), list(self.base))
+        return _Done(str(pretrain(self.cfg, self.bench, backbone, seed, self.base, self.out)))
+
+    def lifelong(self, method: str, seed: int, ckpt: str):
+        if self.pool is not None:
+            return self.pool.submit(_lifelong_job, self.cfg.to_dict(), method, seed, ckpt, str(self.out))
+        return _Done(lifelong(self.cfg, self.bench, method, seed, Path(ckpt), self.life, self.evaluator, self.out))
+
+
 def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool = False) -> dict:
     """The whole experiment. With cfg.jobs > 1 the (seed, backbone) pre-trainings and the
     (seed, method) lifelong runs are independent jobs on a pool of that many processes, each with
@@ -447,40 +493,18 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
         done = {(s, m): rec for s in cfg.seeds for m in cfg.methods if (rec := finished(s, m)) is not None}
         if done:
             log(f"resumed: {len(done)} of {len(cfg.seeds) * len(cfg.methods)} (seed, method) jobs already finished")
-        if cfg.jobs > 1:
-            d = cfg.to_dict()
-            pool = spawn_pool(cfg.jobs, _job_init)
-            try:
-                pre = {(s, b): pool.submit(_pretrain_job, d, b, s, str(out), list(base)) for s in cfg.seeds
-                       for b in backbones if (s, b) not in reused
-                       and any((s, m) not in done and backbone_of(m, cfg) == b for m in cfg.methods)}
-                futs = {}
-                for s in cfg.seeds:  # per seed, the longest jobs first: the pool runs them in this order
-                    for m in sorted(cfg.methods, key=lambda m: -get_learner(m).cost):
-                        if (s, m) in done:
-                            continue
+        with _Jobs(cfg, bench, out, base, life) as jobs:
+            pre = {(s, b): jobs.pretrain(b, s) for s in cfg.seeds for b in backbones if (s, b) not in reused
+                   and any((s, m) not in done and backbone_of(m, cfg) == b for m in cfg.methods)}
+            futs = {}
+            for s in cfg.seeds:  # per seed, the longest jobs first: a pool runs them in this order
+                for m in sorted(cfg.methods, key=lambda m: -get_learner(m).cost):
+                    if (s, m) not in done:
                         key = (s, backbone_of(m, cfg))
-                        ckpt = str(reused[key]) if key in reused else pre[key].result()
-                        futs[(s, m)] = pool.submit(_lifelong_job, d, m, s, ckpt, str(out))
-                for s in cfg.seeds:
-                    for m in cfg.methods:
-                        per_method[m].append(done[(s, m)] if (s, m) in done else futs[(s, m)].result())
-            except BaseException:  # a failed job or Ctrl-C: drop the queued jobs and stop the running ones
-                stop_pool(pool)
-                raise
-            pool.shutdown()
-        else:
-            evaluator = Evaluator.from_config(bench, cfg)
-            try:
-                for seed in cfg.seeds:
-                    todo = [m for m in cfg.methods if (seed, m) not in done]
-                    ckpts = {b: reused.get((seed, b)) or pretrain(cfg, bench, b, seed, base, out) for b in backbones
-                             if any(backbone_of(m, cfg) == b for m in todo)}
-                    for m in cfg.methods:
-                        per_method[m].append(done.get((seed, m)) or
-                                             lifelong(cfg, bench, m, seed, ckpts[backbone_of(m, cfg)], life, evaluator, out))
-            finally:
-                evaluator.close()
+                        futs[(s, m)] = jobs.lifelong(m, s, str(reused[key]) if key in reused else pre[key].result())
+            for s in cfg.seeds:
+                for m in cfg.methods:
+                    per_method[m].append(done[(s, m)] if (s, m) in done else futs[(s, m)].result())
         results = {
             "benchmark": cfg.benchmark,
             "preset": cfg.name,
@@ -504,3 +528,58 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
     finally:
         rundir.unlock(out)
     return results
+
+
+def run_lifelong(cfg: RunConfig, out: Path, method: str | None = None, seed: int = 0, checkpoint: Path | None = None,
+                 resume: bool = False) -> dict:
+    """`limode lifelong`: one method and seed over the lifelong sequence from a pre-trained
+    checkpoint, in its own run directory `out` (resume=True continues the run stopped there, with
+    the method, seed and checkpoint it started with); writes and returns results.json."""
+    out = Path(out)
+    if resume:
+        _, opts = rundir.read_run(out, "lifelong")
+        rundir.check_resumed(out, "lifelong", cfg.to_dict())
+    else:
+        if checkpoint is None:
+            raise ValueError("--checkpoint is required (a pre-trained checkpoint directory from `limode pretrain`)")
+        get_learner(method)  # an unknown method fails before the directory is laid out
+        from limode.checkpoint import read_spec
+
+        read_spec(Path(checkpoint))  # a wrong path fails before the directory is laid out
+        opts = {"method": method, "seed": seed, "checkpoint": str(Path(checkpoint).resolve())}
+        rundir.start_run(out, "lifelong", cfg.to_dict(), opts)
+    method, seed = opts["method"], opts["seed"]
+    route_mujoco_log(out / "mujoco.log")
+    torch.set_num_threads(cfg.threads)
+    bench = get_benchmark(cfg.benchmark)
+    demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+    ev = Evaluator.from_config(bench, cfg)
+    try:
+        rec = lifelong(cfg, bench, method, seed, Path(opts["checkpoint"]), demos, ev, out)
+    finally:
+        ev.close()
+    results = {"benchmark": cfg.benchmark, "preset": cfg.name, "seeds": [seed],
+               "methods": {method: aggregate([rec], [seed])}, "config": cfg.to_dict(), "provenance": provenance()}
+    write_json_atomic(out / "results.json", results)
+    rundir.log_event(out, "done")
+    rundir.unlock(out)
+    return results
+
+
+def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=print) -> Path:
+    """`limode pretrain`: the backbone pre-trained on cfg.base_tasks into out/pretrain/; returns
+    the checkpoint. Under torchrun every rank joins (limode.distributed): rank 0 records missing
+    demos first, the others then read them; rank 0 alone reports."""
+    torch.set_num_threads(cfg.threads)
+    bench = get_benchmark(cfg.benchmark)
+    dist.init()
+    try:
+        with dist.rank_zero_first():
+            demos = prepare_demos(cfg, bench, cfg.base_tasks)
+        ckpt = pretrain(cfg, bench, backbone, seed, demos, Path(out))
+        if dist.rank() == 0:
+            ranks = f" on {dist.world()} ranks" if dist.active() else ""
+            progress(f"pre-trained {backbone} backbone on {len(demos)} tasks{ranks}: {ckpt}")
+        return ckpt
+    finally:
+        dist.shutdown()

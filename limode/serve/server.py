@@ -67,6 +67,11 @@ class ServeConfig:
     max_connections: int = 256
     threads: int = 1
 
+    def __post_init__(self):
+        for name in ("max_batch", "max_queue", "max_message_bytes", "max_connections", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+
 
 @dataclass
 class _Conn:
@@ -443,6 +448,17 @@ def _peer(ws) -> str:
         return f"{host}:{port}"
     except (TypeError, ValueError, AttributeError):
         return "?"
+
+
+def serve_forever(checkpoint: Path | str, cfg: ServeConfig, on_ready=None) -> None:
+    """`limode serve`: serve `checkpoint` until Ctrl-C or SIGTERM (both stop it cleanly)."""
+    server = PolicyServer(checkpoint, cfg)
+    try:
+        asyncio.run(server.serve(on_ready))
+    except OSError as e:
+        raise ValueError(f"cannot listen on {cfg.host}:{cfg.port} ({e})") from None
+    except KeyboardInterrupt:
+        pass
 
 
 def api_key_from_env(given: str | None) -> str | None:

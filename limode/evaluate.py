@@ -1,0 +1,83 @@
+"""`limode eval`: a checkpoint, or a served policy, on held-out layouts of its tasks.
+
+Both run the same episodes (the benchmark's held-out layouts, its step cap per task) and return
+{task: success rate}; `progress(task, rate)` is called as each task finishes.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def eval_tasks(cfg, described: dict, tasks, where: str):
+    """The benchmark and tasks to evaluate: `tasks`, else those a checkpoint spec or a server's
+    metadata (`described`) names; every one checked against the benchmark."""
+    from limode.benchmarks import get_benchmark
+
+    bench = get_benchmark(described.get("benchmark", cfg.benchmark))
+    tasks = tuple(tasks) if tasks else tuple(described.get("tasks", ()))
+    if not tasks:
+        raise ValueError(f"no tasks: pass --tasks ({where} names none)")
+    for t in tasks:
+        bench.check_task(t)
+    return bench, tasks
+
+
+def evaluate_checkpoint(cfg, checkpoint: Path, tasks=None, max_steps: int | None = None, progress=None) -> dict:
+    """Roll out `checkpoint` on `tasks` (default: the tasks it learned); a checkpoint that picks
+    its weights by task id (TAIL, PackNet) runs each task with that task's weights."""
+    import torch
+
+    from limode.checkpoint import checkpoint_learner, load_checkpoint
+    from limode.eval.rollout import Evaluator
+    from limode.policy.language import task_embeddings
+
+    torch.set_num_threads(cfg.threads)
+    policy, spec = load_checkpoint(Path(checkpoint))
+    bench, tasks = eval_tasks(cfg, spec, tasks, "the checkpoint's config.json")
+    lang = task_embeddings(bench, tasks, policy.cfg.language)
+    learner = checkpoint_learner(spec)
+    by_id = learner.needs_task_id()  # the oracle task id: the task's position in the checkpoint's sequence
+    learned = list(spec.get("tasks", ()))
+    for t in tasks if by_id else ():
+        if t not in learned:
+            raise ValueError(f"{checkpoint} picks its adapters by task id and has none for {t!r}; it learned {learned}")
+    ev = Evaluator.from_config(bench, cfg, policy.cfg.obs_mode, policy.cfg.image_size, max_steps)
+    rows = {}
+    try:
+        for t, l in zip(tasks, lang):
+            rows[t] = ev.evaluate(learner.select_task(policy, learned.index(t)) if by_id else policy, t, l)
+            if progress:
+                progress(t, rows[t])
+    finally:
+        ev.close()
+    return rows
+
+
+def evaluate_server(cfg, url: str, tasks=None, max_steps: int | None = None, api_key: str | None = None,
+                    progress=None) -> tuple[dict, dict]:
+    """The same episodes as `evaluate_checkpoint`, each action from the server at `url` ->
+    (rows, the server's metadata)."""
+    from limode.eval.rollout import Evaluator
+    from limode.serve import Client, ServerError, remote_episodes
+
+    try:
+        with Client(url, api_key) as c:
+            meta = c.metadata
+    except (OSError, ServerError) as e:
+        raise ValueError(f"--server {url}: cannot connect ({e})") from None
+    bench, tasks = eval_tasks(cfg, meta, tasks, "the server's metadata")
+    obs_mode = "image" if any(len(v["shape"]) == 3 for v in meta["obs"].values()) else "state"
+    image = [v["shape"][0] for v in meta["obs"].values() if len(v["shape"]) == 3]
+    ev = Evaluator.from_config(bench, cfg, obs_mode, image[0] if image else None, max_steps)
+    rows = {}
+    for t in tasks:
+        seeds, steps = ev.plan(t)
+        rows[t] = float(np.mean(remote_episodes(url, bench.name, t, seeds, steps, ev.obs_mode, ev.image_size, api_key)))
+        if progress:
+            progress(t, rows[t])
+    return rows, meta
+
+
+__all__ = ["eval_tasks", "evaluate_checkpoint", "evaluate_server"]
