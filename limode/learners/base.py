@@ -139,3 +139,29 @@ class Learner:
     def select_task(cls, policy, j: int):
         """The network task j runs, of a policy this learner's checkpoint rebuilt."""
         return policy
+
+
+class AdapterLearner(Learner):
+    """A learner that freezes the whole pre-trained policy and trains stage-2 adapters of
+    `adapter_kind` (a key of limode.moe.ADAPTERS) at its config's placement: `scopes`, `targets`,
+    `rank`, plus `adapter_options(policy)` (TAIL, L2M, LiMoDE)."""
+
+    adapter_kind = "tasklora"
+
+    def __init__(self, policy, train=None, config=None):
+        super().__init__(policy, train, config)
+        from limode.policy.adapters import attach_adapters
+
+        for p in policy.parameters():
+            p.requires_grad_(False)  # every pre-trained weight stays as stage 1 left it
+        e = self.config
+        self.banks = attach_adapters(policy, self.adapter_kind, e.scopes, e.targets, rank=e.rank,
+                                     **self.adapter_options(policy))
+
+    def adapter_options(self, policy) -> dict:
+        """Options of the adapter layers beyond their rank."""
+        return {}
+
+    def trainable_params(self):
+        """Every task's adapter (one expert per task and adapted layer)."""
+        return sum(b.A_new.numel() + b.B_new.numel() for b in self.banks) * self.banks[0].n_experts

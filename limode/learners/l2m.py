@@ -25,8 +25,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from limode.learners import register
-from limode.learners.base import Learner
-from limode.policy.adapters import attach_adapters, check_placement, rebuild_adapters
+from limode.learners.base import AdapterLearner
+from limode.policy.adapters import check_placement, rebuild_adapters
 from limode.typed import _at_least, _Typed
 
 
@@ -95,7 +95,7 @@ class KeySelector:
 
 
 @register("l2m")
-class L2M(Learner):
+class L2M(AdapterLearner):
     name = "l2m"
     told = "instruction lookup"
     Config = L2MConfig
@@ -104,10 +104,6 @@ class L2M(Learner):
 
     def __init__(self, policy, train=None, config=None):
         super().__init__(policy, train, config)
-        e = self.config
-        for p in policy.parameters():
-            p.requires_grad_(False)
-        self.banks = attach_adapters(policy, "tasklora", e.scopes, e.targets, rank=e.rank)
         self.selector = _select_by_key(policy, self.banks)
         self.old_keys = torch.zeros(0, policy.lang_dim)
         self.key: torch.nn.Parameter | None = None
@@ -170,8 +166,7 @@ class L2M(Learner):
 
     def trainable_params(self):
         """Every task's modulator and key."""
-        n = self.banks[0].n_experts
-        return (sum(b.A_new.numel() + b.B_new.numel() for b in self.banks) + self.policy.lang_dim) * n
+        return super().trainable_params() + self.policy.lang_dim * self.banks[0].n_experts
 
     def adapter_spec(self):
         e = self.config

@@ -36,9 +36,9 @@ import numpy as np
 import torch
 
 from limode.learners import register
-from limode.learners.base import Learner
+from limode.learners.base import AdapterLearner
 from limode.moe import LiMoEAM
-from limode.policy.adapters import attach_adapters, check_placement
+from limode.policy.adapters import check_placement
 from limode.moe.limoeam import dynamics_rows, instruction_rows
 from limode.typed import _at_least, _check_choice, _Typed
 from limode.utils import optimizer_step
@@ -132,22 +132,17 @@ def layer_group(name: str) -> str:
 
 
 @register("limode")
-class LiMoDE(Learner):
+class LiMoDE(AdapterLearner):
     name = "limode"
     cost = 2.0
     backbone = "dymoes"
     Config = LiMoDEConfig
     adapter_kinds = ("limoeam",)
+    adapter_kind = "limoeam"
 
     def __init__(self, policy, train=None, config=None):
-        super().__init__(policy, train, config)
-        e = self.config
-        for p in policy.parameters():
-            p.requires_grad_(False)  # all stage-1 weights, DyMoES included, stay frozen
-        self.banks: list[LiMoEAM] = attach_adapters(policy, "limoeam", e.scopes, e.targets, rank=e.rank,
-                                                    top_k=e.top_k, frozen_router=e.frozen_router,
-                                                    shared_expert=e.shared_expert, routing=e.routing,
-                                                    dyn_dim=policy.cfg.embed_dim, **self.adapter_options(policy))
+        super().__init__(policy, train, config)  # all stage-1 weights, DyMoES included, frozen
+        self.banks: list[LiMoEAM]
         self.epoch = 0
         self.rng = np.random.default_rng(torch.initial_seed() + 2)  # the run's seed (seed_everything)
         self.post_replay_losses: list[list[float]] = []  # per task: L_RS on the memory after each replay epoch
@@ -156,8 +151,9 @@ class LiMoDE(Learner):
         self.router_states: list[list[list[torch.Tensor]]] = []  # probe_forgetting: per task, per bank
 
     def adapter_options(self, policy) -> dict:
-        """LiMoEAM options beyond the paper's (LiMoDE+: the instruction in the router input)."""
-        return {}
+        e = self.config
+        return {"top_k": e.top_k, "frozen_router": e.frozen_router, "shared_expert": e.shared_expert,
+                "routing": e.routing, "dyn_dim": policy.cfg.embed_dim}
 
     def start_task(self, k, data=None):
         self.task, self.epoch = k, 0
@@ -377,10 +373,9 @@ class LiMoDE(Learner):
 
     def trainable_params(self):
         """All lifelong experts (every task's) and the router queries."""
-        per_expert = sum(b.A_new.numel() + b.B_new.numel() for b in self.banks)
         routers = sum(p.numel() for b in self.banks for p in (b.router, b.context_router) if p is not None)
         thresholds = sum(p.numel() for b in self.banks if b.threshold is not None for p in b.threshold.parameters())
-        return per_expert * self.banks[0].n_experts + routers + thresholds
+        return super().trainable_params() + routers + thresholds
 
     def replay_bytes_per_task(self):
         per_layer = [b.memory_bytes() for b in self.banks]

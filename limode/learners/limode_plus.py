@@ -86,7 +86,8 @@ class LiMoDEPlus(LiMoDE):
         self._fixed: list[list[tuple[str, torch.Tensor]]] = []
 
     def adapter_options(self, policy) -> dict:
-        return {"context_dim": policy.lang_dim} if self.config.router_context == "instruction" else {}
+        extra = {"context_dim": policy.lang_dim} if self.config.router_context == "instruction" else {}
+        return {**super().adapter_options(policy), **extra}
 
     @property
     def replay_kind(self) -> str:

@@ -4,9 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from limode.learners import register
-from limode.learners.base import Learner
+from limode.learners.base import AdapterLearner
 from limode.moe import TaskLoRA, banks
-from limode.policy.adapters import attach_adapters, check_placement
+from limode.policy.adapters import check_placement
 from limode.typed import _at_least, _Typed
 
 
@@ -29,18 +29,11 @@ class TAILConfig(_Typed):
 
 
 @register("tail")
-class TAIL(Learner):
+class TAIL(AdapterLearner):
     name = "tail"
     told = "task id"
     Config = TAILConfig
     adapter_kinds = ("tasklora",)
-
-    def __init__(self, policy, train=None, config=None):
-        super().__init__(policy, train, config)
-        for p in policy.parameters():
-            p.requires_grad_(False)
-        e = self.config
-        self.banks = attach_adapters(policy, "tasklora", e.scopes, e.targets, rank=e.rank)
 
     def start_task(self, k, data=None):
         for b in self.banks:
@@ -57,6 +50,3 @@ class TAIL(Learner):
             b.active = j
         return policy
 
-    def trainable_params(self):
-        """Every task's LoRA."""
-        return sum(b.A_new.numel() + b.B_new.numel() for b in self.banks) * self.banks[0].n_experts
