@@ -12,7 +12,7 @@ from pathlib import Path
 
 from safetensors.torch import load_file, save_file
 
-from limode.config import PolicyConfig, _from_dict
+from limode.config import PolicyConfig, from_dict
 from limode.policy.model import Policy
 from limode.utils import atomic_write, read_json, write_json_atomic
 
@@ -42,7 +42,7 @@ def read_spec(directory: Path) -> dict:
 
 def build_policy(spec: dict, source: str = "config") -> Policy:
     try:
-        cfg = _from_dict(PolicyConfig, spec["policy"])
+        cfg = from_dict(PolicyConfig, spec["policy"])
     except (TypeError, ValueError) as e:
         raise ValueError(f"{source}: bad 'policy' section ({e})") from None
     policy = Policy(cfg, {k: tuple(v) for k, v in spec["obs_shapes"].items()}, spec["action_dim"], spec["lang_dim"])

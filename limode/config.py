@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from limode.settings import DataConfig, DyMoESConfig, EvalConfig, PolicyConfig, TrainConfig
-from limode.typed import _at_least, _check_choice, _from_dict, _Typed
+from limode.typed import at_least, check_choice, from_dict, Typed
 
 
 @dataclass
-class RunConfig(_Typed):
+class RunConfig(Typed):
     """A whole experiment: pre-training, then the lifelong sequence for each method and seed."""
 
     name: str = "custom"
@@ -51,7 +51,7 @@ class RunConfig(_Typed):
 
     def validate(self):
         for name, low in (("jobs", 1), ("threads", 1)):
-            _at_least(self, name, low)
+            at_least(self, name, low)
         if not self.seeds:
             raise ValueError("RunConfig.seeds must name at least one seed")
         if any(not isinstance(s, int) or isinstance(s, bool) or s < 0 for s in self.seeds):
@@ -63,12 +63,12 @@ class RunConfig(_Typed):
             if len(set(values)) != len(values):
                 dup = sorted({str(v) for v in values if values.count(v) > 1})
                 raise ValueError(f"RunConfig.{name} names {', '.join(dup)} more than once")
-        _check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes", "scratch"))
+        check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes", "scratch"))
 
     def backbone_policy(self, backbone: str) -> PolicyConfig:
         """The policy config of a backbone: "dymoes" puts this run's DyMoES section into it (the
         one home of those settings; a checkpoint then carries them), "dense" and "scratch" have no MoE."""
-        _check_choice("backbone", backbone, ("dense", "dymoes", "scratch"))
+        check_choice("backbone", backbone, ("dense", "dymoes", "scratch"))
         return dataclasses.replace(self.policy, moe=self.dymoes if backbone == "dymoes" else None)
 
     def to_dict(self) -> dict[str, Any]:
@@ -76,7 +76,7 @@ class RunConfig(_Typed):
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "RunConfig":
-        return _from_dict(cls, _migrate(d))
+        return from_dict(cls, _migrate(d))
 
 
 def learner_sections(given: dict) -> dict:
@@ -100,7 +100,7 @@ def learner_sections(given: dict) -> dict:
             v.__post_init__()
             out[name] = v
         elif isinstance(v, dict):
-            out[name] = _from_dict(cls, v)
+            out[name] = from_dict(cls, v)
         else:
             raise ValueError(f"RunConfig.learners.{name}: expected a {cls.__name__} mapping, got {v!r}")
     return out

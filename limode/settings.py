@@ -10,11 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from limode.moe.dymoes import DyMoESConfig
-from limode.typed import _at_least, _check_choice, _positive, _Typed
+from limode.typed import at_least, check_choice, positive, Typed
 
 
 @dataclass
-class PolicyConfig(_Typed):
+class PolicyConfig(Typed):
     """TAIL/LIBERO-style transformer policy.
 
     Fields:
@@ -55,20 +55,20 @@ class PolicyConfig(_Typed):
 
     def validate(self):
         for name in ("embed_dim", "n_layers", "n_heads", "history", "image_size", "gmm_modes"):
-            _at_least(self, name, 1)
-        _at_least(self, "clip_blocks_adapted", 0)
-        _positive(self, "gmm_min_std")
+            at_least(self, name, 1)
+        at_least(self, "clip_blocks_adapted", 0)
+        positive(self, "gmm_min_std")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"PolicyConfig.dropout must be in [0, 1), got {self.dropout}")
-        _check_choice("PolicyConfig.obs_mode", self.obs_mode, ("state", "image"))
-        _check_choice("PolicyConfig.language", self.language, ("minilm", "onehot"))
-        _check_choice("PolicyConfig.vision", self.vision, ("conv", "clip"))
+        check_choice("PolicyConfig.obs_mode", self.obs_mode, ("state", "image"))
+        check_choice("PolicyConfig.language", self.language, ("minilm", "onehot"))
+        check_choice("PolicyConfig.vision", self.vision, ("conv", "clip"))
         if self.embed_dim % self.n_heads:
             raise ValueError(f"PolicyConfig.embed_dim ({self.embed_dim}) must divide by n_heads ({self.n_heads})")
 
 
 @dataclass
-class TrainConfig(_Typed):
+class TrainConfig(Typed):
     """Optimisation of one stage (paper stage 2: AdamW 1e-4, batch 32, 10 epochs, eval every 2)."""
 
     epochs: int = 10
@@ -81,10 +81,10 @@ class TrainConfig(_Typed):
 
     def validate(self):
         for name, low in (("epochs", 0), ("batch_size", 1), ("weight_decay", 0), ("eval_every", 0)):
-            _at_least(self, name, low)
-        _at_least(self, "max_steps_per_epoch", 1, optional=True)
-        _positive(self, "lr")
-        _positive(self, "grad_clip", allow_inf=True)  # inf: no clipping
+            at_least(self, name, low)
+        at_least(self, "max_steps_per_epoch", 1, optional=True)
+        positive(self, "lr")
+        positive(self, "grad_clip", allow_inf=True)  # inf: no clipping
 
     def eval_epochs(self) -> list[int]:
         """The epochs after which a lifelong task's success is measured: 0, eval_every, ..., the last."""
@@ -92,7 +92,7 @@ class TrainConfig(_Typed):
 
 
 @dataclass
-class DataConfig(_Typed):
+class DataConfig(Typed):
     """Demonstrations.
 
     Fields:
@@ -110,13 +110,13 @@ class DataConfig(_Typed):
     action_noise: float | None = None
 
     def validate(self):
-        _at_least(self, "demos_per_task", 1)
-        _at_least(self, "extra_steps", 0)
-        _at_least(self, "action_noise", 0, optional=True)
+        at_least(self, "demos_per_task", 1)
+        at_least(self, "extra_steps", 0)
+        at_least(self, "action_noise", 0, optional=True)
 
 
 @dataclass
-class EvalConfig(_Typed):
+class EvalConfig(Typed):
     """Rollout evaluation on held-out seeded layouts.
 
     Fields:
@@ -133,10 +133,10 @@ class EvalConfig(_Typed):
     workers: int = 2
 
     def validate(self):
-        _at_least(self, "episodes", 1)
-        _at_least(self, "workers", 1)
-        _at_least(self, "max_steps", 1, optional=True)
-        _at_least(self, "max_steps_factor", 0, optional=True)  # 0 or None: the benchmark's cap
+        at_least(self, "episodes", 1)
+        at_least(self, "workers", 1)
+        at_least(self, "max_steps", 1, optional=True)
+        at_least(self, "max_steps_factor", 0, optional=True)  # 0 or None: the benchmark's cap
 
 
 __all__ = ["PolicyConfig", "TrainConfig", "DataConfig", "EvalConfig", "DyMoESConfig"]

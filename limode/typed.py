@@ -43,7 +43,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             value.__post_init__()  # a section edited in place is checked again with its parent
             return value
         if isinstance(value, dict):
-            return _from_dict(hint, value)
+            return from_dict(hint, value)
         raise bad(f"a {hint.__name__} mapping")
     if hint is bool:
         if isinstance(value, bool):
@@ -78,7 +78,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     return value
 
 
-class _Typed:
+class Typed:
     """Config dataclasses check and convert every field to its annotated type on construction
     (and when `apply_set` changes one), then run their own `validate`."""
 
@@ -92,7 +92,7 @@ class _Typed:
         pass
 
 
-def _at_least(obj, name: str, low, optional: bool = False) -> None:
+def at_least(obj, name: str, low, optional: bool = False) -> None:
     v = getattr(obj, name)
     if optional and v is None:
         return
@@ -100,18 +100,18 @@ def _at_least(obj, name: str, low, optional: bool = False) -> None:
         raise ValueError(f"{type(obj).__name__}.{name} must be >= {low}{' (or None)' if optional else ''}, got {v!r}")
 
 
-def _positive(obj, name: str, allow_inf: bool = False) -> None:
+def positive(obj, name: str, allow_inf: bool = False) -> None:
     v = getattr(obj, name)
     if not (v > 0 and (allow_inf or math.isfinite(v))):
         raise ValueError(f"{type(obj).__name__}.{name} must be a {'' if allow_inf else 'finite '}number > 0, got {v!r}")
 
 
-def _check_choice(name: str, value: str, choices: tuple[str, ...]):
+def check_choice(name: str, value: str, choices: tuple[str, ...]):
     if value not in choices:
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
-def _from_dict(cls, d: dict[str, Any]):
+def from_dict(cls, d: dict[str, Any]):
     """Rebuild a (nested) config dataclass from `asdict` output, rejecting unknown keys."""
     if not isinstance(d, dict):
         raise ValueError(f"expected a mapping for {cls.__name__}, got {type(d).__name__}")
@@ -120,3 +120,6 @@ def _from_dict(cls, d: dict[str, Any]):
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
     return cls(**d)  # nested sections (dicts) are converted and checked by the typed classes
+
+
+__all__ = ["Typed", "at_least", "positive", "check_choice", "from_dict"]

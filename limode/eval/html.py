@@ -31,10 +31,10 @@ def _load(run_dir: Path) -> dict:
 
 def _eval_epochs(res: dict) -> list[int] | None:
     """The epochs a task's curve was measured at (0, eval_every, ..., epochs), from the run's config."""
-    from limode.config import TrainConfig, _from_dict
+    from limode.config import TrainConfig, from_dict
 
     life = (res.get("config") or {}).get("lifelong")
-    return _from_dict(TrainConfig, life).eval_epochs() if life else None
+    return from_dict(TrainConfig, life).eval_epochs() if life else None
 
 
 def _fmt(m: dict, sd: dict | None, key: str) -> str:

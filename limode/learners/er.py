@@ -8,11 +8,11 @@ import torch
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.typed import _at_least, _check_choice, _Typed
+from limode.typed import at_least, check_choice, Typed
 
 
 @dataclass
-class ERConfig(_Typed):
+class ERConfig(Typed):
     """ER's settings (run config section `er`).
 
     Fields:
@@ -27,8 +27,8 @@ class ERConfig(_Typed):
     memory: str = "first"
 
     def validate(self):
-        _at_least(self, "memories_per_task", 1)
-        _check_choice("ERConfig.memory", self.memory, ("first", "random"))
+        at_least(self, "memories_per_task", 1)
+        check_choice("ERConfig.memory", self.memory, ("first", "random"))
 
 
 def _cat(a, b):

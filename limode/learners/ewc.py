@@ -15,11 +15,11 @@ import torch
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.typed import _at_least, _Typed
+from limode.typed import at_least, Typed
 
 
 @dataclass
-class EWCConfig(_Typed):
+class EWCConfig(Typed):
     """EWC's settings (run config section `ewc`).
 
     Fields:
@@ -33,8 +33,8 @@ class EWCConfig(_Typed):
     fisher_batches: int = 50
 
     def validate(self):
-        _at_least(self, "weight", 0)
-        _at_least(self, "fisher_batches", 1)
+        at_least(self, "weight", 0)
+        at_least(self, "fisher_batches", 1)
         if not 0 <= self.gamma <= 1:
             raise ValueError(f"EWCConfig.gamma must be in [0, 1], got {self.gamma}")
 

@@ -27,11 +27,11 @@ import torch.nn.functional as F
 from limode.learners import register
 from limode.learners.base import AdapterLearner
 from limode.policy.adapters import check_placement, rebuild_adapters
-from limode.typed import _at_least, _Typed
+from limode.typed import at_least, Typed
 
 
 @dataclass
-class L2MConfig(_Typed):
+class L2MConfig(Typed):
     """L2M's settings (run config section `l2m`).
 
     Fields:
@@ -46,8 +46,8 @@ class L2MConfig(_Typed):
     targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
 
     def validate(self):
-        _at_least(self, "rank", 1)
-        _at_least(self, "key_weight", 0)
+        at_least(self, "rank", 1)
+        at_least(self, "key_weight", 0)
         check_placement(type(self).__name__, self.scopes, self.targets)
 
 

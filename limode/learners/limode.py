@@ -40,12 +40,12 @@ from limode.learners.base import AdapterLearner
 from limode.moe import LiMoEAM
 from limode.policy.adapters import check_placement
 from limode.moe.limoeam import dynamics_rows, instruction_rows
-from limode.typed import _at_least, _check_choice, _Typed
+from limode.typed import at_least, check_choice, Typed
 from limode.utils import optimizer_step
 
 
 @dataclass
-class LiMoDEConfig(_Typed):
+class LiMoDEConfig(Typed):
     """LiMoDE's stage 2, LiMoEAM (paper Sec. III-B); run config section `limode`.
 
     Fields:
@@ -108,13 +108,13 @@ class LiMoDEConfig(_Typed):
 
     def validate(self):
         for name in ("rank", "top_k", "replay_tokens_per_window", "replay_batch"):
-            _at_least(self, name, 1)
+            at_least(self, name, 1)
         for name in ("replay_weight", "replay_epochs", "post_replay_epochs", "replay_tokens"):
-            _at_least(self, name, 0)
+            at_least(self, name, 0)
         if not 0 < self.replay_windows <= 1:
             raise ValueError(f"LiMoDEConfig.replay_windows must be in (0, 1], got {self.replay_windows}")
-        _check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "centred", "random"))
-        _check_choice("LiMoDEConfig.routing", self.routing, ("top_k", "top_any"))
+        check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "centred", "random"))
+        check_choice("LiMoDEConfig.routing", self.routing, ("top_k", "top_any"))
         check_placement(type(self).__name__, self.scopes, self.targets)
 
 

@@ -41,7 +41,7 @@ import torch
 
 from limode.learners import register
 from limode.learners.limode import LiMoDE, LiMoDEConfig
-from limode.typed import _check_choice
+from limode.typed import check_choice
 
 
 @dataclass
@@ -68,10 +68,10 @@ class LiMoDEPlusConfig(LiMoDEConfig):
 
     def validate(self):
         super().validate()
-        _check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
-        _check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
-        _check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task"))
-        _check_choice("LiMoDEPlusConfig.router_context", self.router_context, ("none", "instruction"))
+        check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
+        check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
+        check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task"))
+        check_choice("LiMoDEPlusConfig.router_context", self.router_context, ("none", "instruction"))
 
 
 @register("limode_plus")

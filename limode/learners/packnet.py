@@ -20,11 +20,11 @@ import torch.nn as nn
 
 from limode.learners import register
 from limode.learners.base import Learner
-from limode.typed import _at_least, _Typed
+from limode.typed import at_least, Typed
 
 
 @dataclass
-class PackNetConfig(_Typed):
+class PackNetConfig(Typed):
     """PackNet's settings (run config section `packnet`).
 
     Fields:
@@ -40,7 +40,7 @@ class PackNetConfig(_Typed):
     def validate(self):
         if not 0 <= self.prune < 1:
             raise ValueError(f"PackNetConfig.prune must be in [0, 1), got {self.prune}")
-        _at_least(self, "post_prune_epochs", 0)
+        at_least(self, "post_prune_epochs", 0)
 
 
 def _masked_layers(policy: nn.Module) -> dict[str, nn.Module]:

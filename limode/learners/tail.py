@@ -7,11 +7,11 @@ from limode.learners import register
 from limode.learners.base import AdapterLearner
 from limode.moe import TaskLoRA, banks
 from limode.policy.adapters import check_placement
-from limode.typed import _at_least, _Typed
+from limode.typed import at_least, Typed
 
 
 @dataclass
-class TAILConfig(_Typed):
+class TAILConfig(Typed):
     """TAIL's settings (run config section `tail`).
 
     Fields:
@@ -24,7 +24,7 @@ class TAILConfig(_Typed):
     targets: tuple[str, ...] = ("qkv", "proj", "fc1", "fc2", "out")
 
     def validate(self):
-        _at_least(self, "rank", 1)
+        at_least(self, "rank", 1)
         check_placement(type(self).__name__, self.scopes, self.targets)
 
 

@@ -34,11 +34,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from limode.typed import _at_least, _check_choice, _positive, _Typed
+from limode.typed import at_least, check_choice, positive, Typed
 
 
 @dataclass
-class DyMoESConfig(_Typed):
+class DyMoESConfig(Typed):
     """Dynamic Mixture of Experts Structure (paper Sec. III-A).
 
     Fields:
@@ -65,12 +65,12 @@ class DyMoESConfig(_Typed):
     def validate(self):
         if not self.ranks or min(self.ranks) < 1:
             raise ValueError(f"DyMoESConfig.ranks must be positive ints, got {self.ranks}")
-        _check_choice("DyMoESConfig.routing", self.routing, ("top_any", "top_k", "gumbel"))
-        _check_choice("DyMoESConfig.threshold", self.threshold, ("dynamics", "shared"))
+        check_choice("DyMoESConfig.routing", self.routing, ("top_any", "top_k", "gumbel"))
+        check_choice("DyMoESConfig.threshold", self.threshold, ("dynamics", "shared"))
         if not 1 <= self.top_k <= len(self.ranks):
             raise ValueError(f"DyMoESConfig.top_k must be in [1, {len(self.ranks)}], got {self.top_k}")
-        _at_least(self, "rdr_weight", 0)
-        _positive(self, "gumbel_tau")
+        at_least(self, "rdr_weight", 0)
+        positive(self, "gumbel_tau")
 
 
 def lowrank_mix(x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, weights: torch.Tensor,
