@@ -59,9 +59,12 @@ def evaluate_server(cfg, url: str, tasks=None, max_steps: int | None = None, api
                     progress=None) -> tuple[dict, dict]:
     """The same episodes as `evaluate_checkpoint`, each action from the server at `url` ->
     (rows, the server's metadata)."""
+    import torch
+
     from limode.eval.rollout import Evaluator
     from limode.serve import Client, ServerError, remote_episodes
 
+    torch.set_num_threads(cfg.threads)
     try:
         with Client(url, api_key) as c:
             meta = c.metadata

@@ -391,20 +391,24 @@ def _lifelong_job(cfg_dict: dict, method: str, seed: int, ckpt: str, out: str) -
         evaluator.close()
 
 
-class _Done:
-    """A job run in this process, as a finished future."""
+class _Inline:
+    """A job of this process as a future: it runs when its result is first asked for, so an
+    in-process run goes seed by seed in the methods' order, as the results are collected."""
 
-    def __init__(self, value):
-        self.value = value
+    def __init__(self, fn, *args):
+        self.fn, self.args, self.done, self.value = fn, args, False, None
 
     def result(self):
+        if not self.done:
+            self.value, self.done = self.fn(*(a.result() if isinstance(a, _Inline) else a for a in self.args)), True
         return self.value
 
 
 class _Jobs:
     """The schedule of `run`'s jobs: with cfg.jobs > 1 a pool of that many processes (one torch
     thread and in-process rollouts each), else this process with the run's evaluator (its
-    rollout workers); `pretrain` / `lifelong` return futures either way."""
+    rollout workers, each job when its result is first needed); `pretrain` / `lifelong` return
+    futures either way, `lifelong` taking its checkpoint as a future too."""
 
     def __init__(self, cfg: RunConfig, bench, out: Path, base: dict, life: dict):
         self.cfg, self.bench, self.out, self.base, self.life = cfg, bench, out, base, life
@@ -429,12 +433,15 @@ class _Jobs:
     def pretrain(self, backbone: str, seed: int):
         if self.pool is not None:
             return self.pool.submit(_pretrain_job, self.cfg.to_dict(), backbone, seed, str(self.out), list(self.base))
-        return _Done(str(pretrain(self.cfg, self.bench, backbone, seed, self.base, self.out)))
+        return _Inline(lambda: str(pretrain(self.cfg, self.bench, backbone, seed, self.base, self.out)))
 
-    def lifelong(self, method: str, seed: int, ckpt: str):
+    def lifelong(self, method: str, seed: int, ckpt):
+        """`ckpt`: the backbone's path, or the future of its pre-training."""
         if self.pool is not None:
+            ckpt = ckpt.result() if hasattr(ckpt, "result") else ckpt
             return self.pool.submit(_lifelong_job, self.cfg.to_dict(), method, seed, ckpt, str(self.out))
-        return _Done(lifelong(self.cfg, self.bench, method, seed, Path(ckpt), self.life, self.evaluator, self.out))
+        return _Inline(lambda c: lifelong(self.cfg, self.bench, method, seed, Path(c), self.life, self.evaluator,
+                                          self.out), ckpt)
 
 
 def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool = False) -> dict:
@@ -501,7 +508,7 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
                 for m in sorted(cfg.methods, key=lambda m: -get_learner(m).cost):
                     if (s, m) not in done:
                         key = (s, backbone_of(m, cfg))
-                        futs[(s, m)] = jobs.lifelong(m, s, str(reused[key]) if key in reused else pre[key].result())
+                        futs[(s, m)] = jobs.lifelong(m, s, str(reused[key]) if key in reused else pre[key])
             for s in cfg.seeds:
                 for m in cfg.methods:
                     per_method[m].append(done[(s, m)] if (s, m) in done else futs[(s, m)].result())
@@ -549,20 +556,22 @@ def run_lifelong(cfg: RunConfig, out: Path, method: str | None = None, seed: int
         opts = {"method": method, "seed": seed, "checkpoint": str(Path(checkpoint).resolve())}
         rundir.start_run(out, "lifelong", cfg.to_dict(), opts)
     method, seed = opts["method"], opts["seed"]
-    route_mujoco_log(out / "mujoco.log")
-    torch.set_num_threads(cfg.threads)
-    bench = get_benchmark(cfg.benchmark)
-    demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
-    ev = Evaluator.from_config(bench, cfg)
-    try:
-        rec = lifelong(cfg, bench, method, seed, Path(opts["checkpoint"]), demos, ev, out)
+    try:  # the run directory's lock is held from here (start_run / check_resumed) to the end
+        route_mujoco_log(out / "mujoco.log")
+        torch.set_num_threads(cfg.threads)
+        bench = get_benchmark(cfg.benchmark)
+        demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+        ev = Evaluator.from_config(bench, cfg)
+        try:
+            rec = lifelong(cfg, bench, method, seed, Path(opts["checkpoint"]), demos, ev, out)
+        finally:
+            ev.close()
+        results = {"benchmark": cfg.benchmark, "preset": cfg.name, "seeds": [seed],
+                   "methods": {method: aggregate([rec], [seed])}, "config": cfg.to_dict(), "provenance": provenance()}
+        write_json_atomic(out / "results.json", results)
+        rundir.log_event(out, "done")
     finally:
-        ev.close()
-    results = {"benchmark": cfg.benchmark, "preset": cfg.name, "seeds": [seed],
-               "methods": {method: aggregate([rec], [seed])}, "config": cfg.to_dict(), "provenance": provenance()}
-    write_json_atomic(out / "results.json", results)
-    rundir.log_event(out, "done")
-    rundir.unlock(out)
+        rundir.unlock(out)
     return results
 
 

@@ -43,6 +43,11 @@ def compare(a: Path, b: Path) -> list[str]:
         print(f"{ck}/model.safetensors: {'same' if not bad else f'DIFFERENT ({len(bad)} tensors, first {bad[0]})'} "
               f"({len(wa)} tensors)")
         diffs += [f"{ck}: {k}" for k in bad[:1]]
+    for kind in ("records/*.json", "**/model.safetensors"):  # what only B has
+        only_b = sorted({p.relative_to(b) for p in b.glob(kind)} - {p.relative_to(a) for p in a.glob(kind)})
+        diffs += [f"{rel}: only in {b}" for rel in only_b]
+        for rel in only_b:
+            print(f"{rel}: only in {b}")
     return diffs
 
 

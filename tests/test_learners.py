@@ -536,6 +536,7 @@ def test_limode_plus_worst_task_keep_rule_never_ends_worse_than_the_task_left_it
             assert -learner.replay_epoch_score(0.0) >= start - 1e-9
             for b in learner.banks:
                 b.memory.pop()  # end_task stores it again
+                b.memory_instruction.pop()
         learner.end_task(k, data)
 
 

@@ -1,7 +1,7 @@
 """Mixture-of-experts layers, usable as drop-in layers in other backbones.
 
 * `DyMoES(dim, hidden, cfg)`: replaces a transformer FFN; forward(x, dyn); cfg a `DyMoESConfig`
-  (defined here; `limode.config` re-uses it).
+  (defined here; `limode.settings` re-uses it).
 * `LiMoEAM(linear, rank, top_k)`: wraps a frozen nn.Linear with lifelong experts and a router.
 * `TaskLoRA(linear, rank)`: TAIL's per-task LoRA on the same bank.
 * `attach(module, factory, targets)`: swap the named linears under a module for banks.

@@ -18,6 +18,8 @@ Batch contract (what `limode.data` yields and what rollouts build):
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn as nn
 
@@ -97,11 +99,16 @@ class Policy(nn.Module):
                 x = (x.float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}")
             return self.encoders[k](x, lang)  # (N, C)
 
-        with instruction_context(lang):  # for LiMoEAM layers that route on the instruction too
+        # published only where a layer routes on it: setting a context variable breaks a compiled graph
+        with instruction_context(lang) if self.routes_on_instruction() else contextlib.nullcontext():
             visual = torch.stack([run(k) for k in self.visual_keys], dim=1)  # (N, V, C)
             proprio = run(PROPRIO).unsqueeze(1)  # (N, 1, C)
         N, _, C = visual.shape
         return torch.cat([self.action_query.expand(N, 1, C), visual, proprio], dim=1)
+
+    def routes_on_instruction(self) -> bool:
+        """Whether adapters attached to this policy read the instruction (LiMoEAM's context_dim)."""
+        return bool((getattr(self, "_adapter_spec", None) or {}).get("context_dim"))
 
     @staticmethod
     def dynamics(tokens: torch.Tensor) -> torch.Tensor:
@@ -126,6 +133,8 @@ class Policy(nn.Module):
         computes only the action-query outputs the head reads, unless `all_tokens` (every token
         through every block: for hooks and routing statistics that look at all tokens). `lang`
         (B, D) is published to layers that route on the instruction."""
+        if lang is None or not self.routes_on_instruction():
+            return self._transform(tokens, dyn, last_only, all_tokens)
         with instruction_context(lang):
             return self._transform(tokens, dyn, last_only, all_tokens)
 

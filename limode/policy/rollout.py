@@ -53,7 +53,7 @@ class RolloutPolicy:
         old = self.window if rows is None else self.window[rows]  # (m, T, n_tok, C)
         new = torch.cat([old[:, 1:], tok], dim=1)
         if fresh is not None:
-            new = torch.where(fresh[:, None, None, None], tok.expand_as(new), new)
+            new = torch.where(fresh.to(new.device)[:, None, None, None], tok.expand_as(new), new)
         if rows is None:
             self.window = new
         else:

@@ -253,7 +253,7 @@ class PolicyServer:
                     results[i] = RequestError("non_finite_action", "the policy's action is NaN or inf for this "
                                               "observation; the history was not advanced")
                     continue
-                batch[i].conn.window = windows[j]
+                batch[i].conn.window = windows[j].clone()  # its own tensor: no view pins the batch's
                 results[i] = actions[j].astype(np.float32)
         return results
 
