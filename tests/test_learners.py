@@ -589,3 +589,38 @@ def test_limode_plus_instruction_routing_separates_tasks_by_their_instruction(tm
         torch.testing.assert_close(rp.act(), want, rtol=1e-5, atol=1e-6)
         with pytest.raises(RuntimeError, match="routes on the instruction"):
             pol.act_from_tokens(rp.window)  # no instruction given: a clear error, not a silent default
+
+
+def test_limode_plus_context_replay_moves_only_the_new_instruction_column():
+    """replay_params=context: the after-task replay trains the new task's column of V alone, so
+    no query moves in it (the new task's routing of its own tokens changes by one constant per
+    instruction); the setting needs the instruction in the router."""
+    from limode.learners.limode_plus import LiMoDEPlusConfig
+
+    with pytest.raises(ValueError, match="needs router_context='instruction'"):
+        LiMoDEPlusConfig(replay_params="context")
+    learner, c = make("limode_plus")
+    pcfg = PolicyConfig(**{**c.policy.__dict__, "moe": DyMoESConfig()})
+    c.learners["limode_plus"].router_context = "instruction"
+    c.learners["limode_plus"].replay_params = "context"
+    c.learners["limode_plus"].post_replay_epochs = 3
+    torch.manual_seed(0)
+    learner = make_learner("limode_plus", Policy(pcfg, SHAPES, 4, 3), c)
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    for k in range(3):
+        data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+        learner.start_task(k, data)
+        rng = np.random.default_rng(k)
+        for epoch in (1, 2):
+            learner.start_epoch(epoch)
+            for batch in data.epoch(8, rng):
+                learner.observe(batch)
+        queries = [b.router.detach().clone() for b in learner.banks]
+        V = [b.context_router.detach().clone() for b in learner.banks]
+        learner.end_task(k, data)
+        assert all(torch.equal(b.router, q) for b, q in zip(learner.banks, queries)), "a query moved in the replay"
+        assert all(torch.equal(b.context_router[:, :k], v[:, :k]) for b, v in zip(learner.banks, V))
+        if k:  # the replay ran and moved the new column
+            assert len(learner.post_replay_losses) == k
+            assert any(not torch.equal(b.context_router[:, k], v[:, k]) for b, v in zip(learner.banks, V))

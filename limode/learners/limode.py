@@ -321,7 +321,7 @@ class LiMoDE(AdapterLearner):
         stored task's memory; keeps the epoch with the lowest L_RS on the whole memory and returns
         that loss after each epoch."""
         e = self.config
-        params = [p for b in self.banks for p in b.router_parameters() if p.requires_grad]
+        params = self.post_replay_parameters()
         single = e.routing == "top_k" and self.banks[0].n_experts < 2  # one expert: its coefficient is 1
         if not e.post_replay_epochs or not params or single:
             return []
@@ -352,6 +352,10 @@ class LiMoDE(AdapterLearner):
         return losses
 
     keep_replay_start = False  # the paper's (DMPEL's) recipe keeps one of the replay epochs
+
+    def post_replay_parameters(self) -> list[torch.Tensor]:
+        """What the after-task replay trains: every trainable router parameter (the paper's)."""
+        return [p for b in self.banks for p in b.router_parameters() if p.requires_grad]
 
     def replay_epoch_score(self, loss: float) -> float:
         """What the after-task replay keeps the lowest of: L_RS on the whole memory (DMPEL)."""

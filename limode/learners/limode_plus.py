@@ -28,6 +28,16 @@ switch, so rows can be compared one at a time (`limode ablate` rows or `--set li
   instruction is what every method's policy is conditioned on (FiLM), not a task id: nothing is
   looked up, the router learns how much to follow it.
 
+* `replay_params="context"` (with the instruction in the router): the after-task replay trains
+  the new task's instruction column of V alone, not its query. That column adds to the new
+  expert's logit one number per instruction, v_n . l, the same for every token of a task: the
+  replay can then lower the new expert on the old tasks (their stored instructions) without
+  changing how the new task routes its own tokens. Measured cause (README, LiMoDE+ mechanisms):
+  with the query trainable, the after-task replay was the one step that moved the task just
+  learned (push-back's own expert left the top-k on 60 % of its stored inputs), because its
+  inputs share directions with the old tasks' in the layers where tasks look alike, and the
+  old tasks outnumber it in the replay.
+
 Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
 With `limode_plus.routing=top_any` the dynamics threshold, shared by every expert of a layer,
 keeps training: "nothing of task j trains after task j" then holds for the queries only.
@@ -59,12 +69,16 @@ class LiMoDEPlusConfig(LiMoDEConfig):
             largest share of its stored inputs routed to their stored set of experts).
         router_context: what the routers read besides their layer's input: "none" (LiMoDE's) or
             "instruction" (the sample's instruction embedding too).
+        replay_params: what the after-task replay trains: "router" (LiMoDE's: the new query, its
+            instruction column and a top-any threshold) or "context" (the new instruction column
+            of V alone; needs router_context="instruction").
     """
 
     old_queries: str = "frozen"
     replay_loss: str = "ce"
     replay_keep: str = "loss"
     router_context: str = "none"
+    replay_params: str = "router"
 
     def validate(self):
         super().validate()
@@ -72,6 +86,10 @@ class LiMoDEPlusConfig(LiMoDEConfig):
         check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
         check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task"))
         check_choice("LiMoDEPlusConfig.router_context", self.router_context, ("none", "instruction"))
+        check_choice("LiMoDEPlusConfig.replay_params", self.replay_params, ("router", "context"))
+        if self.replay_params == "context" and self.router_context != "instruction":
+            raise ValueError("LiMoDEPlusConfig.replay_params='context' trains the routers' instruction part: "
+                             "it needs router_context='instruction'")
 
 
 @register("limode_plus")
@@ -96,6 +114,11 @@ class LiMoDEPlus(LiMoDE):
     @property
     def keep_replay_start(self) -> bool:
         return self.config.replay_keep == "worst_task"
+
+    def post_replay_parameters(self) -> list[torch.Tensor]:
+        if self.config.replay_params == "context":
+            return [b.context_router for b in self.banks if b.context_router is not None]
+        return super().post_replay_parameters()
 
     def replay_epoch_score(self, loss: float) -> float:
         if self.config.replay_keep == "loss":
