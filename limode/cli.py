@@ -202,7 +202,7 @@ def cmd_serve(args) -> None:
 
 
 def cmd_ablate(args) -> None:
-    from limode.ablations import ablate, format_ablations
+    from limode.tools.ablations import ablate, format_ablations
 
     out = ablate(Path(args.run_dir), _csv(args.rows) if args.rows else None, args.tasks, args.jobs,
                  preset=args.preset)
@@ -213,7 +213,7 @@ def cmd_ablate(args) -> None:
 def cmd_analyze(args) -> None:
     import torch
 
-    from limode.analyze import analyze, format_summary
+    from limode.tools.analyze import analyze, format_summary
 
     torch.set_num_threads(args.threads or 1)
     out = Path(args.out or Path(args.checkpoint) / "analysis")
@@ -224,7 +224,7 @@ def cmd_analyze(args) -> None:
 
 
 def cmd_sweep(args) -> None:
-    from limode.sweep import GRIDS, format_sweep, sweep
+    from limode.tools.sweep import GRIDS, format_sweep, sweep
 
     axes = list(args.grid)
     for name in _csv(args.table) if args.table else ():
@@ -252,7 +252,7 @@ def cmd_report(args) -> None:
     else:
         raise ValueError("several run directories: say where the report goes with --out DIR")
     if args.analyze > 0:
-        from limode.analyze import analyze_missing
+        from limode.tools.analyze import analyze_missing
 
         analyze_missing(dirs, args.analyze)
     path = write_report(dirs, out)
@@ -262,7 +262,7 @@ def cmd_report(args) -> None:
 def cmd_bench(args) -> None:
     import torch
 
-    from limode import bench
+    from limode.tools import bench
 
     torch.set_num_threads(args.threads or 2)
     progress = lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True)  # noqa: E731

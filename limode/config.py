@@ -191,20 +191,21 @@ def get_preset(name: str) -> RunConfig:
 
 @preset
 def smoke() -> RunConfig:
-    """Tiny end-to-end check (tests, CI): 2 base tasks, 2 lifelong tasks, all methods."""
-    from limode.benchmarks.metaworld import CW10
-
+    """Tiny end-to-end check (tests, CI): 2 base tasks, 2 lifelong tasks, all methods. The
+    lifelong tasks are two of Meta-World's shortest (scripted demos of ~40 steps) and the budget
+    (8 epochs of 5 batches) is the smallest at which methods learn them from 0 success, so tests
+    on this preset compare success rates that are not all zero."""
     return RunConfig(
         name="smoke",
         base_tasks=("reach-v3", "drawer-close-v3"),
-        lifelong_tasks=CW10[:2],
+        lifelong_tasks=("handle-press-v3", "coffee-button-v3"),
         methods=("limode", "seqft", "er", "tail", "multitask"),
         policy=PolicyConfig(embed_dim=32, n_layers=2, n_heads=2, history=4, language="onehot"),
         learners={"limode": {"rank": 4, "replay_tokens": 32, "replay_epochs": 2}, "tail": {"rank": 4},
                   "er": {"memories_per_task": 64}},
-        data=DataConfig(demos_per_task=3),
+        data=DataConfig(demos_per_task=10),
         pretrain=TrainConfig(epochs=2, lr=1e-3, eval_every=0, max_steps_per_epoch=10),
-        lifelong=TrainConfig(epochs=2, lr=1e-3, eval_every=1, max_steps_per_epoch=5),
+        lifelong=TrainConfig(epochs=8, lr=1e-3, eval_every=4, max_steps_per_epoch=5),
         eval=EvalConfig(episodes=2, max_steps=40, workers=2),
     )
 

@@ -13,7 +13,7 @@ def test_ablate_reruns_limode_with_one_switch_per_row(tmp_path, capsys):
     table = capsys.readouterr().out
     assert "dense" in table and "top1" in table
     out = json.loads((run / "ablations.json").read_text())
-    assert out["tasks"] == ["hammer-v3"] and list(out["rows"]) == ["default", "dense", "top1"]
+    assert out["tasks"] == ["handle-press-v3"] and list(out["rows"]) == ["default", "dense", "top1"]
     assert out["pending"] == []
     assert out["rows"]["top1"]["sets"] == ["limode.top_k=1"] and out["rows"]["dense"]["backbone"] == "dense"
     # each row's final checkpoint: the dense row's LiMoEAM sits on the dense FFNs, top1 keeps its k

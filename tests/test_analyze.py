@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from limode.analyze import phases
+from limode.tools.analyze import phases
 from limode.cli import main
 
 
@@ -28,7 +28,7 @@ def test_analyze_a_limode_checkpoint(run, tmp_path, capsys):
     assert main(["analyze", str(ck), "--episodes", "2", "--max-steps", "12", "--out", str(out)]) == 0
     assert "Pearson r" in capsys.readouterr().out
     rec = json.loads((out / "routing.json").read_text())
-    assert rec["tasks"] == ["hammer-v3", "push-wall-v3"]
+    assert rec["tasks"] == ["handle-press-v3", "coffee-button-v3"]
     n_exp = 4  # the smoke preset's DyMoES ranks (4, 8, 16, 32)
     for task, eps in rec["episodes_per_task"].items():
         assert len(eps) == 2

@@ -8,7 +8,7 @@ from limode.config import PolicyConfig, RunConfig
 
 
 def test_bench_small_policy_writes_ratios(tmp_path):
-    from limode.bench import run_bench
+    from limode.tools.bench import run_bench
 
     cfg = RunConfig(policy=PolicyConfig(embed_dim=32, n_layers=2, n_heads=2, history=4),
                     learners={"limode": {"rank": 4, "replay_tokens": 16}, "tail": {"rank": 4}})
@@ -52,7 +52,7 @@ def test_bench_cli(tmp_path, capsys):
 def test_paper_preset_runs_on_a_tiny_random_clip():
     """The paper preset's code path (CLIP tower, adapters in its last layers, image frames) on a
     tiny CLIP; the output names the CLIP it used."""
-    from limode.bench import format_bench, run_bench
+    from limode.tools.bench import format_bench, run_bench
 
     res = run_bench("paper", repeats=2, warmup=1, clip="tiny", train_batch=2)
     assert res["clip"] == "tiny" and res["clip_pretrained"] is False
@@ -69,7 +69,7 @@ def test_interleaved_rounds_give_the_ratio_of_the_models_times():
     whatever the round, and the spread is small."""
     import time
 
-    from limode.bench import measure_interleaved
+    from limode.tools.bench import measure_interleaved
 
     def model(ms):
         return {"control": lambda: time.sleep(ms / 1e3), "train": lambda: time.sleep(ms / 1e3), "sync": lambda: None}

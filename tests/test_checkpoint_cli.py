@@ -106,7 +106,7 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
     for name, rec in res["methods"].items():
         S = rec["success_matrix"]
         assert len(S) == 2 and S[0][1] is None and S[1][0] is not None
-        assert len(rec["curves"]) == 2 and len(rec["curves"][0]) == 3  # epoch 0, 1, 2
+        assert len(rec["curves"]) == 2 and len(rec["curves"][0]) == 3  # epoch 0, 4, 8
         held = [np.array(c, float) for c in rec["curves"]]  # LIBERO: held at its best from the best evaluation on
         for h in held:
             h[h.argmax():] = h.max()
@@ -117,7 +117,7 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
         # LIBERO's checkpoint rule: the first evaluation of a curve's maximum is kept
         assert rec["selected"] == [max(c) for c in rec["curves"]]
         assert rec["selected_epoch"] == [[c.index(max(c)) for c in rec["curves"]]]
-        assert rec["eval_epochs"] == [0, 1, 2]
+        assert rec["eval_epochs"] == [0, 4, 8]
         # the diagonal is the selected checkpoint's success where end_task left the weights as
         # they are (memories; tests/test_learners.py checks it tensor by tensor), so S[k][k] is
         # not measured twice (rollouts are seeded); LiMoDE's after-task replay moves its routers
@@ -125,6 +125,9 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
             assert [S[k][k] for k in range(2)] == rec["selected"]
         assert (out / f"heatmap_{name}.png").read_bytes()[:4] == b"\x89PNG"
         assert rec["trainable_params"] <= rec["total_params"]
+    # the preset's budget learns: some method reaches success on a task it started at 0 on, so the
+    # checks above compare success rates, not zeros
+    assert any(c[0] == 0 and max(c) > 0 for rec in res["methods"].values() for c in rec["curves"])
     assert len(res["methods"]["limode"]["replay_bytes_per_task"]) == 2
     assert res["config"]["learners"]["limode"]["post_replay_epochs"] == 10  # the paper's after-task replay
     assert res["config"]["learners"]["er"]["memory"] == "first"  # LIBERO's ER memory

@@ -141,7 +141,7 @@ def test_lifelong_command_resumes_from_its_saved_state(reference, tmp_path):
     assert main(common + ["--out", str(full)]) == 0
     assert main(common + ["--out", str(full)]) == 2  # not overwritten
     # a copy of the run as it stood after task 1: state saved, no record, no results
-    assert main(common + ["--out", str(cut), "--tasks", "hammer-v3"]) == 0
+    assert main(common + ["--out", str(cut), "--tasks", "handle-press-v3"]) == 0
     assert main(["lifelong", "--resume", str(cut)]) == 0  # a finished one: redone from its record
     shutil.rmtree(cut)
     import limode.rundir as rd

@@ -256,7 +256,7 @@ def test_eval_through_the_server_runs_the_same_episodes(server, checkpoint, tmp_
 
 
 def test_bench_serve_reports_latency_and_throughput_per_client_count():
-    from limode.bench import format_serve, serve_bench
+    from limode.tools.bench import format_serve, serve_bench
 
     res = serve_bench(clients=(1, 3), steps=4)
     assert set(res["clients"]) == {1, 3} and res["in_process_ms"] > 0

@@ -6,7 +6,7 @@ import json
 import pytest
 
 from limode.cli import main
-from limode.sweep import cell_name, parse_grid
+from limode.tools.sweep import cell_name, parse_grid
 
 
 def test_grid_cells_are_the_product_of_the_axes():

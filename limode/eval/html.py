@@ -57,7 +57,7 @@ def _labels(run_dirs: list[Path], results: list[dict]) -> list[str]:
 def write_report(run_dirs: list[Path], out: Path) -> Path:
     """Write out/report.html and out/*.png for the finished runs in `run_dirs`; returns the HTML path.
     The routing figures of `limode analyze` are included for every final checkpoint that has them
-    (CHECKPOINT/analysis/; `limode.analyze.analyze_missing` makes them, `limode report --analyze N`)."""
+    (CHECKPOINT/analysis/; `limode.tools.analyze.analyze_missing` makes them, `limode report --analyze N`)."""
     out = Path(out)
     runs = [(Path(d), _load(d)) for d in run_dirs]  # every input read before anything is created
     out.mkdir(parents=True, exist_ok=True)

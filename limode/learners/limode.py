@@ -18,7 +18,7 @@ Coefficient replay, as the paper states it, has two parts, and both are built:
   the weights after selection, so the trainer measures S[n][n] again by rollout.
 Our reading of Tab. 5's "Replay Epochs" column (0 % / 10 % / 100 %): the share of those after-task
 epochs run (0, 1 or 10 of 10, `post_replay_epochs`), with L_RS in training on throughout; the
-paper does not say, and the ablation rows run both mechanisms apart (`limode.ablations`).
+paper does not say, and the ablation rows run both mechanisms apart (`limode.tools.ablations`).
 
 The memory (Sec. III-B: "router input context and its output activation for each task"): by
 default every training window (`replay_windows` = 1.0, DMPEL's sample ratio 1.0) contributes
