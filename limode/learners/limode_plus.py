@@ -32,11 +32,10 @@ switch, so rows can be compared one at a time (`limode ablate` rows or `--set li
   the new task's instruction column of V alone, not its query. That column adds to the new
   expert's logit one number per instruction, v_n . l, the same for every token of a task: the
   replay can then lower the new expert on the old tasks (their stored instructions) without
-  changing how the new task routes its own tokens. Measured cause (README, LiMoDE+ mechanisms):
+  changing how the new task routes its own tokens. Aimed at what the instruction routing left:
   with the query trainable, the after-task replay was the one step that moved the task just
-  learned (push-back's own expert left the top-k on 60 % of its stored inputs), because its
-  inputs share directions with the old tasks' in the layers where tasks look alike, and the
-  old tasks outnumber it in the replay.
+  learned. It keeps that task, but the later tasks learn less after it, so it is off by default
+  (docs/results.md, LiMoDE+ mechanisms).
 
 Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
 With `limode_plus.routing=top_any` the dynamics threshold, shared by every expert of a layer,
