@@ -75,13 +75,18 @@ def test_learner_contract(name):
         assert len(rb) == 2 and all(b > 0 for b in rb)
 
 
-def _train(learner, data, k, epochs=3, seed=0):
+def _fit(learner, data, k, epochs=3, seed=0):
+    """Task k's training epochs, without end_task."""
     learner.start_task(k, data)
     rng = np.random.default_rng(seed)
     for epoch in range(1, epochs + 1):
         learner.start_epoch(epoch)
         for batch in data.epoch(8, rng):
             learner.observe(batch)
+
+
+def _train(learner, data, k, epochs=3, seed=0):
+    _fit(learner, data, k, epochs, seed)
     learner.end_task(k, data)
 
 
@@ -521,12 +526,7 @@ def test_limode_plus_worst_task_keep_rule_never_ends_worse_than_the_task_left_it
     lang = np.eye(3, dtype=np.float32)
     for k in range(3):
         data = learner.training_data(k, ds, lang, 3, list(SHAPES))
-        learner.start_task(k, data)
-        rng = np.random.default_rng(k)
-        for epoch in (1, 2):
-            learner.start_epoch(epoch)
-            for batch in data.epoch(8, rng):
-                learner.observe(batch)
+        _fit(learner, data, k, epochs=2, seed=k)
         if k:
             # what the replay starts from: the memory stored, the routers as training left them
             for b, (inputs, dyn, _) in zip(learner.banks, learner.router_inputs(data)):
@@ -610,12 +610,7 @@ def test_limode_plus_context_replay_moves_only_the_new_instruction_column():
     lang = np.eye(3, dtype=np.float32)
     for k in range(3):
         data = learner.training_data(k, ds, lang, 3, list(SHAPES))
-        learner.start_task(k, data)
-        rng = np.random.default_rng(k)
-        for epoch in (1, 2):
-            learner.start_epoch(epoch)
-            for batch in data.epoch(8, rng):
-                learner.observe(batch)
+        _fit(learner, data, k, epochs=2, seed=k)
         queries = [b.router.detach().clone() for b in learner.banks]
         V = [b.context_router.detach().clone() for b in learner.banks]
         learner.end_task(k, data)
