@@ -193,8 +193,8 @@ def get_preset(name: str) -> RunConfig:
 def smoke() -> RunConfig:
     """Tiny end-to-end check (tests, CI): 2 base tasks, 2 lifelong tasks, all methods. The
     lifelong tasks are two of Meta-World's shortest (scripted demos of ~40 steps) and the budget
-    (8 epochs of 5 batches) is the smallest at which methods learn them from 0 success, so tests
-    on this preset compare success rates that are not all zero."""
+    (8 epochs of 5 batches) one at which methods learn them from 0 success (the smaller ones
+    tried did not), so tests on this preset compare success rates that are not all zero."""
     return RunConfig(
         name="smoke",
         base_tasks=("reach-v3", "drawer-close-v3"),

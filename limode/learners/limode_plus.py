@@ -116,7 +116,8 @@ class LiMoDEPlus(LiMoDE):
 
     def post_replay_parameters(self) -> list[torch.Tensor]:
         if self.config.replay_params == "context":
-            return [b.context_router for b in self.banks if b.context_router is not None]
+            return [b.context_router for b in self.banks
+                    if b.context_router is not None and b.context_router.requires_grad]
         return super().post_replay_parameters()
 
     def replay_epoch_score(self, loss: float) -> float:
