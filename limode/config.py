@@ -168,6 +168,18 @@ def apply_set(cfg: "RunConfig", assignment: str) -> None:
         raise ValueError(f"--set {assignment}: {e}") from None
 
 
+STAGE1_SECTIONS = ("dymoes", "pretrain", "base_tasks", "baseline_backbone")
+
+
+def reject_stage1_settings(assignments) -> None:
+    """`limode lifelong` takes its backbone from a checkpoint: a pre-training setting given there
+    would be silently ignored, so it is an error."""
+    for a in assignments:
+        if a.split("=", 1)[0].split(".")[0] in STAGE1_SECTIONS:
+            raise ValueError(f"--set {a}: pre-training settings do not apply to `limode lifelong`; the backbone "
+                             f"comes from --checkpoint (its config.json); set them on `limode pretrain` / `run`")
+
+
 # --------------------------------------------------------------------------- presets
 
 # GMM std floor for scripted demonstrations (LIBERO and Meta-World presets). The scripted demos

@@ -83,4 +83,16 @@ def evaluate_server(cfg, url: str, tasks=None, max_steps: int | None = None, api
     return rows, meta
 
 
-__all__ = ["eval_tasks", "evaluate_checkpoint", "evaluate_server"]
+def evaluate(cfg, checkpoint: Path | None = None, server: str | None = None, tasks=None,
+             max_steps: int | None = None, api_key: str | None = None, progress=None) -> dict:
+    """`limode eval`: a checkpoint's or a server's success per task -> {source..., "success": rows}."""
+    if server:
+        rows, meta = evaluate_server(cfg, server, tasks, max_steps, api_key, progress)
+        return {"server": server, "checkpoint": meta.get("checkpoint"), "success": rows}
+    if checkpoint:
+        return {"checkpoint": str(checkpoint), "success": evaluate_checkpoint(cfg, Path(checkpoint), tasks, max_steps,
+                                                                              progress)}
+    raise ValueError("--checkpoint is required (or --server URL to evaluate a served policy)")
+
+
+__all__ = ["eval_tasks", "evaluate", "evaluate_checkpoint", "evaluate_server"]

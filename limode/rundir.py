@@ -118,6 +118,17 @@ def read_run(out: Path, command: str) -> tuple[dict, dict]:
     return cfg, opts
 
 
+def resumed_config(out: Path, command: str):
+    """(RunConfig, options) of the run in `out` that `limode COMMAND --resume` continues."""
+    from limode.config import RunConfig
+
+    d, options = read_run(out, command)
+    try:
+        return RunConfig.from_dict(d), options
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{Path(out) / RUN_FILE}: bad config ({e})") from None
+
+
 def check_resumed(out: Path, command: str, config: dict) -> None:
     """A resumed run must have the configuration it started with, and no live process on it."""
     stored, _ = read_run(out, command)

@@ -1,4 +1,4 @@
-"""The leaf configs: the policy, a training stage, the demonstrations, the evaluation.
+"""The leaf configs: the policy, a training stage, the demonstrations, the evaluation, serving.
 
 Typed dataclasses that every layer may read (the policy reads PolicyConfig, a learner its
 TrainConfig); `limode.config` composes them with the learners' own sections into `RunConfig` and
@@ -7,7 +7,8 @@ names, so `from limode.config import PolicyConfig` works as well.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, field, fields
 
 from limode.moe.dymoes import DyMoESConfig
 from limode.typed import at_least, check_choice, positive, Typed
@@ -139,4 +140,40 @@ class EvalConfig(Typed):
         at_least(self, "max_steps_factor", 0, optional=True)  # 0 or None: the benchmark's cap
 
 
-__all__ = ["PolicyConfig", "TrainConfig", "DataConfig", "EvalConfig", "DyMoESConfig"]
+API_KEY_ENV = "LIMODE_API_KEY"
+
+
+def api_key_from_env(given: str | None) -> str | None:
+    return given if given is not None else (os.environ.get(API_KEY_ENV) or None)
+
+
+def _opt(default, help: str, low: int | None = None, high: int | None = None):
+    """A serving setting: its default, its `limode serve --flag` help, its allowed integer range."""
+    return field(default=default, metadata={"help": help, "range": (low, high)})
+
+
+@dataclass
+class ServeConfig:
+    """`limode serve`'s settings (its flags are made from these fields)."""
+    host: str = _opt("127.0.0.1", "address to listen on")
+    port: int = _opt(8000, "port (0 picks a free one)", 0, 65535)
+    task: str | None = _opt(None, "task of connections that name none")
+    api_key: str | None = _opt(None, "require this key (header 'Authorization: Api-Key KEY'); "
+                               f"default: ${API_KEY_ENV}, none if unset")
+    max_batch: int = _opt(32, "observations per batched forward", 1)
+    batch_window_ms: float = _opt(2.0, "how long a batch waits for more clients' observations (ms)")
+    max_queue: int = _opt(256, "pending observations before clients wait", 1)
+    max_message_bytes: int = _opt(4 << 20, "larger frames close their connection", 1)
+    max_connections: int = _opt(256, "more are refused with 503", 1)
+    threads: int = _opt(1, "torch threads of the inference thread", 1)
+
+    def __post_init__(self):
+        for f in fields(self):
+            low, high = f.metadata["range"]
+            v = getattr(self, f.name)
+            if (low is not None and v < low) or (high is not None and v > high):
+                raise ValueError(f"--{f.name.replace('_', '-')} must be {'>= ' + str(low) if high is None else f'in [{low}, {high}]'}, got {v}")
+
+
+__all__ = ["PolicyConfig", "TrainConfig", "DataConfig", "EvalConfig", "DyMoESConfig", "ServeConfig", "API_KEY_ENV",
+           "api_key_from_env"]

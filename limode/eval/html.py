@@ -54,11 +54,19 @@ def _labels(run_dirs: list[Path], results: list[dict]) -> list[str]:
     return [f"{lab} ({i + 1})" for i, lab in enumerate(labels)]  # the same directory given twice
 
 
-def write_report(run_dirs: list[Path], out: Path) -> Path:
-    """Write out/report.html and out/*.png for the finished runs in `run_dirs`; returns the HTML path.
+def report_dir(run_dirs: list[Path], out: Path | None = None) -> Path:
+    """Where the report of `run_dirs` goes: `out`, or the one run's RUN_DIR/report."""
+    if out is None and len(run_dirs) != 1:
+        raise ValueError("several run directories: say where the report goes with --out DIR")
+    return Path(out) if out is not None else Path(run_dirs[0]) / "report"
+
+
+def write_report(run_dirs: list[Path], out: Path | None = None) -> Path:
+    """Write out/report.html and out/*.png for the finished runs in `run_dirs` (default out: the
+    one run's RUN_DIR/report); returns the HTML path.
     The routing figures of `limode analyze` are included for every final checkpoint that has them
     (CHECKPOINT/analysis/; `limode.tools.analyze.analyze_missing` makes them, `limode report --analyze N`)."""
-    out = Path(out)
+    out = report_dir(run_dirs, out)
     runs = [(Path(d), _load(d)) for d in run_dirs]  # every input read before anything is created
     out.mkdir(parents=True, exist_ok=True)
     labels = _labels([d for d, _ in runs], [res for _, res in runs])

@@ -24,7 +24,6 @@ from __future__ import annotations
 import asyncio
 import hmac
 import logging
-import os
 import signal
 import threading
 import time
@@ -40,9 +39,9 @@ import torch
 from websockets.exceptions import ConnectionClosed
 
 from limode.serve.wire import WireError, packb, unpackb
+from limode.settings import ServeConfig
 
 log = logging.getLogger("limode.serve")
-API_KEY_ENV = "LIMODE_API_KEY"
 LANG_CACHE = 1024  # instruction embeddings kept (task names and free-text prompts)
 
 
@@ -52,25 +51,6 @@ class RequestError(ValueError):
     def __init__(self, code: str, message: str, **detail):
         super().__init__(message)
         self.payload = {"code": code, "message": message, **detail}
-
-
-@dataclass
-class ServeConfig:
-    host: str = "127.0.0.1"
-    port: int = 8000
-    task: str | None = None  # default task for connections that name none
-    api_key: str | None = None
-    max_batch: int = 32
-    batch_window_ms: float = 2.0
-    max_queue: int = 256
-    max_message_bytes: int = 4 << 20
-    max_connections: int = 256
-    threads: int = 1
-
-    def __post_init__(self):
-        for name in ("max_batch", "max_queue", "max_message_bytes", "max_connections", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclass
@@ -461,5 +441,3 @@ def serve_forever(checkpoint: Path | str, cfg: ServeConfig, on_ready=None) -> No
         pass
 
 
-def api_key_from_env(given: str | None) -> str | None:
-    return given if given is not None else (os.environ.get(API_KEY_ENV) or None)

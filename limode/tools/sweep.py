@@ -45,6 +45,18 @@ def _split_values(raw: str) -> list[str]:
     return [v.strip() for v in out if v.strip()]
 
 
+def resolve_axes(grid: list[str], tables: tuple[str, ...] = ()) -> list[str]:
+    """The axes of a sweep: `grid` (SECTION.FIELD=V1,V2 each) and the axes of the named `tables`."""
+    axes = list(grid)
+    for name in tables:
+        if name not in GRIDS:
+            raise ValueError(f"--table {name}: unknown; available: {', '.join(GRIDS)}")
+        axes += GRIDS[name]
+    if not axes:
+        raise ValueError("nothing to sweep: give --grid section.field=v1,v2 or --table NAME")
+    return axes
+
+
 def parse_grid(axes: list[str]) -> list[list[str]]:
     """Axes `section.field=v1,v2` -> the cells: lists of `section.field=v` assignments."""
     parsed = []
@@ -101,9 +113,8 @@ def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, add
 
     from limode.eval.html import write_report
     from limode.rundir import read_results
-    from limode.utils import write_json_atomic
-
     from limode.rundir import read_run
+    from limode.utils import write_json_atomic
 
     out = Path(out).resolve()  # Ray workers (on other nodes too) get an absolute path
     cells = parse_grid(axes)

@@ -1,0 +1,5 @@
+import sys
+
+from limode.cli import main
+
+sys.exit(main())

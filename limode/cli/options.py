@@ -1,0 +1,100 @@
+"""What the commands share: value parsers, the options every command that builds a RunConfig
+takes, and how those options (and `--resume`) become the RunConfig."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from limode.config import PRESETS, RunConfig, apply_set, get_preset
+
+
+def csv(s: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in s.split(",") if x.strip())
+
+
+def ints(s: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in csv(s))
+    except ValueError:
+        raise ValueError(f"--seeds: expected comma-separated integers, got {s!r}") from None
+
+
+def int_in(low: int, high: int | None = None):
+    """An argparse type: an integer in [low, high]; anything else is a usage error naming the flag."""
+    def parse(raw: str) -> int:
+        try:
+            v = int(raw)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {raw!r}") from None
+        if v < low or (high is not None and v > high):
+            raise argparse.ArgumentTypeError(f"must be {'>= ' + str(low) if high is None else f'in [{low}, {high}]'}, "
+                                             f"got {v}")
+        return v
+    return parse
+
+
+def add_config_flags(p: argparse.ArgumentParser, cls) -> None:
+    """One flag per field of the dataclass `cls`, whose fields carry their help and integer range
+    in `metadata` (e.g. `limode.serve.ServeConfig`): the config stays the one home of each default."""
+    for f in dataclasses.fields(cls):
+        low, high = f.metadata.get("range", (None, None))
+        kind = {"int": int_in(low if low is not None else -2**63, high), "float": float}.get(str(f.type), str)
+        default = f" (default {f.default})" if f.default is not None and "default" not in f.metadata["help"] else ""
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default, help=f.metadata["help"] + default)
+
+
+def config_from_flags(args, cls, **given):
+    """The dataclass `cls` from the flags `add_config_flags` made (values in `given` win)."""
+    return cls(**{f.name: given.get(f.name, getattr(args, f.name)) for f in dataclasses.fields(cls)})
+
+
+def add_common(p: argparse.ArgumentParser, eval_episodes: bool = True) -> None:
+    p.add_argument("--preset", choices=sorted(PRESETS), help="named configuration to start from (default: quick)")
+    p.add_argument("--data-dir", help="folder of demo hdf5 files (default: $LIMODE_CACHE/demos/<benchmark>)")
+    p.add_argument("--obs-mode", choices=("state", "image"), help="observations: state vectors or camera images")
+    if eval_episodes:
+        p.add_argument("--episodes", type=int, help="evaluation episodes per task")
+    p.add_argument("--workers", type=int, help="parallel rollout / demo worker processes")
+    p.add_argument("--threads", type=int, help="torch threads in the main process")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override any config field, e.g. dymoes.routing=top_k, lifelong.epochs=4")
+
+
+def build_config(args) -> RunConfig:
+    cfg = get_preset(args.preset or "quick")
+    if getattr(args, "data_dir", None):
+        cfg.data.data_dir = args.data_dir
+    if getattr(args, "obs_mode", None):
+        cfg.policy.obs_mode = args.obs_mode
+    if getattr(args, "episodes", None) is not None and args.cmd != "demos":
+        cfg.eval.episodes = args.episodes
+    if getattr(args, "workers", None) is not None:
+        cfg.eval.workers = args.workers
+    if getattr(args, "threads", None) is not None:
+        cfg.threads = args.threads
+    if getattr(args, "jobs", None) is not None:
+        cfg.jobs = args.jobs
+    if getattr(args, "methods", None):
+        cfg.methods = csv(args.methods)
+    if getattr(args, "seeds", None):
+        cfg.seeds = ints(args.seeds)
+    for s in getattr(args, "set", []):
+        apply_set(cfg, s)
+    cfg.__post_init__()
+    return cfg
+
+
+_SETTINGS = ("preset", "data_dir", "obs_mode", "episodes", "workers", "threads", "jobs", "methods", "seeds", "set",
+             "pretrained", "tasks", "checkpoint", "method", "seed", "out")
+
+
+def resumed(args) -> tuple[RunConfig, dict]:
+    """--resume DIR: the config and options the run in DIR started with; no other setting may be given."""
+    from limode.rundir import resumed_config
+
+    given = [f"--{k.replace('_', '-')}" for k in _SETTINGS
+             if getattr(args, k, None) not in (None, [], args.defaults.get(k))]
+    if given:
+        raise ValueError(f"--resume takes every setting from {Path(args.resume) / 'run.json'}; drop {', '.join(given)}")
+    return resumed_config(Path(args.resume), args.cmd)
