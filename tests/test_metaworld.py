@@ -62,6 +62,36 @@ def test_envs_built_from_the_cached_benchmark_replay_the_gym_make_episodes(bench
         ref_gym.close()
 
 
+def test_contact_check_from_arrays_gives_meta_worlds_steps_exactly(bench):
+    """Our envs replace Meta-World's `touching_object` (a Python loop over contact structs) by one
+    over MuJoCo's contact arrays. Step by step along expert episodes with noise, which grasp and
+    push the object, the patched env returns what the plain env returns: observation, reward and
+    every info entry, bit for bit; and the pads do touch the object on some of those steps."""
+    from metaworld.sawyer_xyz_env import SawyerXYZEnv
+
+    rng = np.random.default_rng(0)
+    touched = 0
+    for task in ("push-wall-v3", "stick-pull-v3", "shelf-place-v3", "pick-place-v3"):
+        fast, plain = bench.make_env(task), bench.make_env(task)
+        del plain.env.touching_object  # back to the class's own method
+        expert = bench.expert(task)
+        for i in range(2):
+            seed = bench.eval_seed(task, i)
+            fast.reset(seed), plain.reset(seed)
+            for _ in range(150):
+                a = np.clip(expert(plain) + rng.normal(0, 0.1, 4), -1, 1)
+                obj = plain.env._get_id_main_object()
+                touched += SawyerXYZEnv.touching_object(plain.env, obj)
+                assert fast.env.touching_object(obj) == SawyerXYZEnv.touching_object(plain.env, obj)
+                raw_f, r_f, _, _, info_f = fast.env.step(a)
+                raw_p, r_p, _, _, info_p = plain.env.step(a)
+                np.testing.assert_array_equal(raw_f, raw_p)
+                assert r_f == r_p and info_f == info_p
+                fast.raw = plain.raw = raw_p
+        fast.close(), plain.close()
+    assert touched > 20, touched
+
+
 def test_envs_of_a_new_task_can_be_built_from_several_threads(bench):
     """`limode eval --server` builds one env per episode thread; Meta-World's MT1 object (built
     once per task) draws from NumPy's global RNG, so it must not be built twice at once."""

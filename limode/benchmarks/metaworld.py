@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import threading
+import types
 import warnings
 
 import numpy as np
@@ -106,6 +107,23 @@ def _mt1(task: str):
         return _MT1[task]
 
 
+def _touching_object(self, object_geom_id: int) -> bool:
+    """Meta-World's `SawyerXYZEnv.touching_object` (each finger pad in contact with the object,
+    with a positive summed contact force on each), read from MuJoCo's contact arrays instead of
+    a Python loop that builds one struct per contact, twice per step: the same contacts, their
+    forces summed in the same order, so the same result (tested step by step). Its reward
+    functions (push, push-wall, push-back, stick-pull, shelf-place, ...) call it every step."""
+    c, efc = self.data.contact, self.data.efc_force  # arrays over the data.ncon contacts
+    g1, g2 = c.geom1, c.geom2
+    on_object = (g1 == object_geom_id) | (g2 == object_geom_id)
+
+    def force(pad: int):
+        return sum(efc[a] for a in c.efc_address[on_object & ((g1 == pad) | (g2 == pad))])
+
+    left, right = force(self.data.geom("leftpad_geom").id), force(self.data.geom("rightpad_geom").id)
+    return 0 < left and 0 < right
+
+
 class MetaWorldEnv:
     """One Meta-World task behind a small, simulator-agnostic interface.
 
@@ -128,6 +146,7 @@ class MetaWorldEnv:
         u.set_task(bench.train_tasks[0])  # Meta-World requires a task before stepping
         u._freeze_rand_vec = False  # a fresh layout per reset ...
         u.seeded_rand_vec = True  # ... drawn from the env's own seeded RNG
+        u.touching_object = types.MethodType(_touching_object, u)
         if obs_mode == "image":  # fast render: no shadow-map, reflection or MSAA passes (llvmpipe)
             m = u.model
             m.light_castshadow[:] = 0
