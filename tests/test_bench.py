@@ -47,6 +47,7 @@ def test_bench_cli(tmp_path, capsys):
     # quick stores every window (no cap): the memory of a 1,000-window task is reported, not zero
     assert res["replay_rows_per_task"] == 1000 and res["replay_mb_per_task"] > 1
     assert all(v > 0 for v in res["eval_episodes_per_s"].values())
+    assert res["env_step"]["limode_ms"] > 0 and res["env_step"]["metaworld_ms"] > 0 and "env step" in text
 
 
 def test_paper_preset_runs_on_a_tiny_random_clip():

@@ -266,6 +266,33 @@ def eval_throughput(pol: Policy, workers=(1, 2, 4), episodes: int = 8, max_steps
     return out
 
 
+def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5) -> dict:
+    """A Meta-World env step (ms) with Meta-World's own finger-pad contact check (a Python loop
+    over contact structs) and with limode's (`limode.benchmarks.metaworld._touching_object`), on
+    the same expert actions, in interleaved rounds; their results are equal (tested)."""
+    from limode.benchmarks import get_benchmark
+
+    bench = get_benchmark("metaworld")
+    ours, plain = bench.make_env(task), bench.make_env(task)
+    del plain.env.touching_object  # the class's own method again
+    expert, seed, actions = bench.expert(task), bench.eval_seed(task, 0), []
+    plain.reset(seed)
+    for _ in range(steps):
+        actions.append(expert(plain))
+        plain.step(actions[-1])
+    times: dict[str, list[float]] = {"metaworld_ms": [], "limode_ms": []}
+    for _ in range(rounds):
+        for key, env in (("metaworld_ms", plain), ("limode_ms", ours)):
+            env.reset(seed)
+            t0 = time.perf_counter()
+            for a in actions:
+                env.env.step(a)
+            times[key].append((time.perf_counter() - t0) / steps * 1e3)
+    ours.close(), plain.close()
+    out = {k: statistics.median(v) for k, v in times.items()}
+    return {"task": task, **out, "ratio": out["metaworld_ms"] / out["limode_ms"]}
+
+
 def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: RunConfig | None = None,
               device: str | None = None, train_batch: int | None = None, compile: bool = False,
               throughput: bool | None = None, progress=None, clip: str | None = None, rounds: int = 5) -> dict:
@@ -327,6 +354,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
     if throughput if throughput is not None else preset == "small":
         res["data_loader"] = data_loader_throughput(s, rows["limode_stage2_10"]["train_step_ms"] / 1e3, 32)
         res["eval_episodes_per_s"] = eval_throughput(models["limode_stage2_10"][0]) if preset == "small" else None
+        res["env_step"] = env_step_cost() if preset == "small" else None
     return res
 
 
@@ -379,6 +407,10 @@ def format_bench(res: dict) -> str:
     if res.get("eval_episodes_per_s"):
         lines.append("evaluation (Meta-World reach, 100 steps): " + ", ".join(
             f"{w} worker{'s' if w != '1' else ''} {v:.2f} episodes/s" for w, v in res["eval_episodes_per_s"].items()))
+    if res.get("env_step"):
+        e = res["env_step"]
+        lines.append(f"Meta-World env step ({e['task']}, expert actions): {e['metaworld_ms']:.3f} ms with its own contact "
+                     f"check, {e['limode_ms']:.3f} ms with limode's ({e['ratio']:.2f}x)")
     return "\n".join(lines)
 
 
