@@ -84,6 +84,44 @@ def test_replay_loss_zero_when_router_unchanged_and_positive_after_drift():
     assert b.memory_bytes() == [32 * 16 * 2 + 32 * 3 * 2]
 
 
+@pytest.mark.parametrize("kind", ["mse", "ce"])
+def test_replay_loss_over_picked_rows_equals_each_tasks_loss_averaged(kind):
+    """L_RS gathers every stored task's picked rows in one call (the memory kept concatenated);
+    oracle: each task's loss on its own rows alone (widths 1..j, its own row count), tasks
+    averaged; also after more tasks are stored (the concatenation rebuilt) and through a pickle."""
+    import pickle
+
+    b = bank(top_k=2)
+    sizes = [7, 12, 5]
+    for m in sizes:
+        b.add_expert()
+        b.remember(torch.randn(m, 16))
+    b.add_expert()
+    with torch.no_grad():
+        b.router.add_(torch.randn_like(b.router))
+
+    def oracle(picks):
+        per_task = []
+        for t, (e, _, c_old) in enumerate(b.memory):
+            p = picks[t] if picks[t] is not None else torch.arange(e.shape[0])
+            x, target, j = e[p].float(), c_old[p].float(), c_old.shape[1]
+            if kind == "mse":
+                per_task.append((0.5 * ((b.coefficients(x)[:, :j] - target) ** 2).sum(-1)).mean())
+            else:
+                per_task.append(-(target * torch.log_softmax(b.router_logits(x), -1)[:, :j]).sum(-1).mean())
+        return torch.stack(per_task).mean()
+
+    for picks in ([None, None, None], [torch.tensor([0, 3, 3, 6]), None, torch.tensor([4, 0])]):
+        torch.testing.assert_close(b.replay_loss(picks, kind), oracle(picks), rtol=1e-6, atol=1e-7)
+        g = torch.autograd.grad(b.replay_loss(picks, kind), b.router)[0]
+        torch.testing.assert_close(g, torch.autograd.grad(oracle(picks), b.router)[0], rtol=1e-5, atol=1e-7)
+    b.remember(torch.randn(9, 16))  # a fourth task: the concatenated memory follows
+    torch.testing.assert_close(b.replay_loss(None, kind), oracle([None] * 4), rtol=1e-6, atol=1e-7)
+    c = pickle.loads(pickle.dumps(b))  # the concatenation is not pickled; the copy rebuilds its own
+    assert "_cat" not in c.__dict__
+    torch.testing.assert_close(c.replay_loss(None, kind), b.replay_loss(None, kind), rtol=0, atol=0)
+
+
 def test_frozen_router_and_shared_expert_ablations():
     b = bank(frozen_router=True)
     b.add_expert()
