@@ -21,7 +21,12 @@ def test_bench_small_policy_writes_ratios(tmp_path):
     for e in sc:
         row = res["models"][f"limode_stage2_{e['experts']}"]
         assert e["control_step_ms"] == row["latency_ms"] and e["train_step_ms"] == row["train_step_ms"] > 0
-    assert all(set(e["vs_10"]) == {"control_step", "train_step"} and min(e["vs_10"].values()) > 0 for e in sc)
+    assert all(set(e["vs_10"]) == {"control_step", "train_step", "train_step_replay"} and min(e["vs_10"].values()) > 0
+               for e in sc)
+    # L_RS replays replay_batch rows of every earlier task: the replay step costs more than the plain one
+    # and more with more tasks stored (a difference far beyond timing noise at 9 / 29 / 99 tasks)
+    assert all(e["train_step_replay_ms"] > e["train_step_ms"] for e in sc)
+    assert sc[0]["train_step_replay_ms"] < sc[2]["train_step_replay_ms"]
     assert sc[0]["model_mb"] < sc[1]["model_mb"] < sc[2]["model_mb"]
     m = res["models"]
     assert m["tail"]["trainable_params"] < m["dense"]["trainable_params"] == m["dense"]["total_params"]
@@ -65,17 +70,23 @@ def test_paper_preset_runs_on_a_tiny_random_clip():
     assert "tiny (random init" in format_bench(res)
 
 
-def test_interleaved_rounds_give_the_ratio_of_the_models_times():
-    """Two stand-in models that sleep 2 ms and 4 ms per control step: the per-round ratio is ~2
-    whatever the round, and the spread is small."""
-    import time
+def test_interleaved_rounds_give_the_ratio_of_the_models_times(monkeypatch):
+    """Two stand-in models that take 2 ms and 4 ms per control step and per training step, on a
+    clock that only they advance: every round's ratio is 2, the medians are the models' times."""
+    from types import SimpleNamespace
 
-    from limode.tools.bench import measure_interleaved
+    from limode.tools import bench
+
+    clock = [0.0]
+    monkeypatch.setattr(bench, "time", SimpleNamespace(perf_counter=lambda: clock[0]))
 
     def model(ms):
-        return {"control": lambda: time.sleep(ms / 1e3), "train": lambda: time.sleep(ms / 1e3), "sync": lambda: None}
+        def run():
+            clock[0] += ms / 1e3
+        return {"control": run, "train": run, "sync": lambda: None}
 
-    timed = measure_interleaved({"a": model(2), "b": model(4)}, repeats=10, warmup=1, rounds=3)
+    timed = bench.measure_interleaved({"a": model(2), "b": model(4)}, repeats=10, warmup=1, rounds=3)
     per = [b / a for a, b in zip(timed["a"]["latency_rounds_ms"], timed["b"]["latency_rounds_ms"])]
-    assert len(per) == 3 and all(1.4 < r < 2.8 for r in per)  # loose: the machine may be busy
-    assert all(t >= 4 for t in timed["b"]["train_rounds_ms"])
+    assert per == pytest.approx([2.0] * 3)
+    assert timed["b"]["train_rounds_ms"] == pytest.approx([4.0] * 3)
+    assert timed["a"]["latency_rounds_ms"] == pytest.approx([2.0] * 3)

@@ -293,6 +293,47 @@ def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5)
     return {"task": task, **out, "ratio": out["metaworld_ms"] / out["limode_ms"]}
 
 
+def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int, rounds: int) -> dict[int, list[float]]:
+    """Per lifelong-expert count n (SCALING): the training step (ms, one per round, rounds
+    interleaved over n) of LiMoDE-n in a replay epoch, L_RS on: every layer replays `replay_batch`
+    rows of each of the n - 1 earlier tasks' memory (random router inputs, twice that many stored
+    per task), as the learner's training step does, so its cost grows with the tasks learned."""
+    lc = s.cfg.learners["limode"]
+    T, per_task = s.cfg.policy.history, 2 * lc.replay_batch
+    batch = {"obs": _obs(s.shapes, (train_batch, T), device), "lang": torch.randn(train_batch, MINILM_DIM, device=device),
+             "actions": torch.rand(train_batch, T, s.action_dim, device=device) * 2 - 1,
+             "valid": torch.ones(train_batch, T, dtype=torch.bool, device=device)}
+    steps = {}
+    for n in SCALING:
+        pol, banks = models[f"limode_stage2_{n}"]
+        pol.to(device).train()
+        for b in banks:
+            b.memory, b.memory_instruction = [], []
+            for _ in range(n - 1):
+                b.remember(torch.randn(per_task, b.base.in_features, device=device))
+        opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=1e-4)
+        g = torch.Generator().manual_seed(0)
+
+        def step(pol=pol, banks=banks, opt=opt, g=g, n=n):
+            picks = [torch.randint(0, per_task, (lc.replay_batch,), generator=g) for _ in range(n - 1)]
+            loss = pol(batch)[0] + lc.replay_weight * torch.stack([b.replay_loss(picks) for b in banks]).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        steps[n] = step
+    times: dict[int, list[float]] = {n: [] for n in SCALING}
+    for r in range(rounds + 1):  # round 0 warms up
+        for n in SCALING[r % len(SCALING):] + SCALING[:r % len(SCALING)]:
+            t = _median_time(steps[n], 1, 0)
+            if r:
+                times[n].append(1e3 * t)
+    for n in SCALING:
+        models[f"limode_stage2_{n}"][0].to("cpu")
+        for b in models[f"limode_stage2_{n}"][1]:
+            b.memory, b.memory_instruction = [], []
+    return times
+
+
 def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: RunConfig | None = None,
               device: str | None = None, train_batch: int | None = None, compile: bool = False,
               throughput: bool | None = None, progress=None, clip: str | None = None, rounds: int = 5) -> dict:
@@ -338,13 +379,18 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
         spreads[name] = {"inference_latency": lat_s, "train_step": tr_s}
     noisy = sorted({n for n, sp in spreads.items() for v in sp.values() if v > SPREAD_WARN})
     # cost against the number of tasks learned: per round against LiMoDE-10 in the same round
+    if progress:
+        progress("LiMoDE training steps with coefficient replay")
+    replay_ms = replay_step_times(models, s, device, train_batch, rounds)
     scaling = []
     for n in SCALING:
         name, pol = f"limode_stage2_{n}", models[f"limode_stage2_{n}"][0]
         scaling.append({"experts": n, "control_step_ms": rows[name]["latency_ms"], "train_step_ms": rows[name]["train_step_ms"],
                         "model_mb": _model_mb(pol), "replay_mb_all_tasks": (n - 1) * replay / 2**20,
-                        "vs_10": {k: statistics.median(a / b for a, b in zip(timed[name][key], timed[f"limode_stage2_{SCALING[0]}"][key]))
-                                  for k, key in (("control_step", "latency_rounds_ms"), ("train_step", "train_rounds_ms"))}})
+                        "train_step_replay_ms": statistics.median(replay_ms[n]),
+                        "vs_10": {**{k: statistics.median(a / b for a, b in zip(timed[name][key], timed[f"limode_stage2_{SCALING[0]}"][key]))
+                                     for k, key in (("control_step", "latency_rounds_ms"), ("train_step", "train_rounds_ms"))},
+                                  "train_step_replay": statistics.median(a / b for a, b in zip(replay_ms[n], replay_ms[SCALING[0]]))}})
     res = {"preset": preset, "device": _device_name(device), "threads": torch.get_num_threads(),
            "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
            "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
@@ -393,7 +439,8 @@ def format_bench(res: dict) -> str:
         for e in res["scaling"]:
             lines.append(f"  {e['experts']:>4} experts: control step {e['control_step_ms']:.2f} ms "
                          f"({e['vs_10']['control_step']:.2f}x), training step {e['train_step_ms']:.1f} ms "
-                         f"({e['vs_10']['train_step']:.2f}x), weights {e['model_mb']:.1f} MB, "
+                         f"({e['vs_10']['train_step']:.2f}x), with L_RS over the {e['experts'] - 1} earlier tasks "
+                         f"{e['train_step_replay_ms']:.1f} ms ({e['vs_10']['train_step_replay']:.2f}x), weights {e['model_mb']:.1f} MB, "
                          f"replay memory of the earlier tasks {e['replay_mb_all_tasks']:.0f} MB")
     if res["noisy"]:
         lines.append(f"WARNING: ratios of {', '.join(res['noisy'])} vary by more than {SPREAD_WARN:.0%} between "
