@@ -86,9 +86,9 @@ def test_replay_loss_zero_when_router_unchanged_and_positive_after_drift():
 
 @pytest.mark.parametrize("kind", ["mse", "ce"])
 def test_replay_loss_over_picked_rows_equals_each_tasks_loss_averaged(kind):
-    """L_RS gathers every stored task's picked rows in one call (the memory kept concatenated);
+    """L_RS routes every stored task's picked rows in one call, targets padded and masked;
     oracle: each task's loss on its own rows alone (widths 1..j, its own row count), tasks
-    averaged; also after more tasks are stored (the concatenation rebuilt) and through a pickle."""
+    averaged; also after one more task is stored and for a pickled copy."""
     import pickle
 
     b = bank(top_k=2)
@@ -115,10 +115,9 @@ def test_replay_loss_over_picked_rows_equals_each_tasks_loss_averaged(kind):
         torch.testing.assert_close(b.replay_loss(picks, kind), oracle(picks), rtol=1e-6, atol=1e-7)
         g = torch.autograd.grad(b.replay_loss(picks, kind), b.router)[0]
         torch.testing.assert_close(g, torch.autograd.grad(oracle(picks), b.router)[0], rtol=1e-5, atol=1e-7)
-    b.remember(torch.randn(9, 16))  # a fourth task: the concatenated memory follows
+    b.remember(torch.randn(9, 16))  # a fourth task
     torch.testing.assert_close(b.replay_loss(None, kind), oracle([None] * 4), rtol=1e-6, atol=1e-7)
-    c = pickle.loads(pickle.dumps(b))  # the concatenation is not pickled; the copy rebuilds its own
-    assert "_cat" not in c.__dict__
+    c = pickle.loads(pickle.dumps(b))
     torch.testing.assert_close(c.replay_loss(None, kind), b.replay_loss(None, kind), rtol=0, atol=0)
 
 

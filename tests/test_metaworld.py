@@ -90,6 +90,10 @@ def test_contact_check_from_arrays_gives_meta_worlds_steps_exactly(bench):
                 fast.raw = plain.raw = raw_p
         fast.close(), plain.close()
     assert touched > 20, touched
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(fast.env))  # Meta-World's envs pickle; ours still do, check included
+    assert copy.touching_object.args[0] is copy
 
 
 def test_envs_of_a_new_task_can_be_built_from_several_threads(bench):

@@ -11,9 +11,9 @@ from the corner camera, rendered with shadows/reflections/MSAA off and flipped u
 """
 from __future__ import annotations
 
+import functools
 import os
 import threading
-import types
 import warnings
 
 import numpy as np
@@ -146,7 +146,7 @@ class MetaWorldEnv:
         u.set_task(bench.train_tasks[0])  # Meta-World requires a task before stepping
         u._freeze_rand_vec = False  # a fresh layout per reset ...
         u.seeded_rand_vec = True  # ... drawn from the env's own seeded RNG
-        u.touching_object = types.MethodType(_touching_object, u)
+        u.touching_object = functools.partial(_touching_object, u)  # a partial pickles with the env
         if obs_mode == "image":  # fast render: no shadow-map, reflection or MSAA passes (llvmpipe)
             m = u.model
             m.light_castshadow[:] = 0

@@ -137,7 +137,7 @@ def register(sub, methods: list[str]) -> None:
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     p.add_argument("--train-batch", type=int_in(1), help="training-step batch (default 32; paper preset on a CPU: 2)")
     p.add_argument("--compile", action="store_true", help="torch.compile the control step")
-    p.add_argument("--no-throughput", action="store_true", help="skip the data-loader and evaluation rows")
+    p.add_argument("--no-throughput", action="store_true", help="skip the data-loader, evaluation and env-step rows")
     p.add_argument("--serve", action="store_true", help="instead: `limode serve` on loopback, latency percentiles "
                    "and throughput at 1 / 8 / 32 clients")
     p.add_argument("--clip", help="paper preset: CLIP weights folder, or random-B/32 / random-B/16 / tiny "

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-import itertools
 import math
 
 import torch
@@ -446,22 +445,25 @@ class LiMoEAM(ExpertBank):
         logit, whose gradient (p - C_j) neither saturates nor skips experts outside the top-k."""
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
-        E, D, Tg, offsets = self._memory_cat()
-        off = offsets.tolist()
-        sizes = [b - a for a, b in zip(off, off[1:])]
-        if picks is None:
-            picks = [None] * len(sizes)
-        rows = torch.cat([torch.arange(off[t], off[t + 1]) if p is None else p.to(torch.int64) + off[t]
-                          for t, p in enumerate(picks)]).to(E.device)  # the picked rows of every stored task, in order
-        counts = [m if p is None else len(p) for m, p in zip(sizes, picks)]
-        x = E.index_select(0, rows).float()  # (M, C_in)
-        dyn = None if D is None else D.index_select(0, rows).float()
-        cs = [self._memory_ctx(t, n) for t, n in enumerate(counts)]
+        es, ds, cs, targets, counts = [], [], [], [], []
+        for t, (e, d, c_old) in enumerate(self.memory):
+            p = None if picks is None else picks[t]
+            if p is not None:  # index_select: several times faster than advanced indexing here
+                p = p.to(e.device)
+                e, c_old = e.index_select(0, p), c_old.index_select(0, p)
+                d = None if d is None else d.index_select(0, p)
+            es.append(e)
+            ds.append(d)
+            cs.append(self._memory_ctx(t, e.shape[0]))
+            targets.append(c_old)
+            counts.append(e.shape[0])
+        J = max(c.shape[1] for c in targets)
+        x = torch.cat(es).float()  # (M, C_in)
+        dyn = None if ds[0] is None else torch.cat(ds).float()
         ctx = None if cs[0] is None else torch.cat(cs)  # (M, D)
-        target = Tg.index_select(0, rows).float()  # (M, J)
-        J = target.shape[1]
+        target = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in targets]).float()  # (M, J)
         dev, reps = x.device, torch.tensor(counts, device=x.device)
-        width = torch.tensor([c.shape[1] for _, _, c in self.memory], device=dev).repeat_interleave(reps)  # (M,)
+        width = torch.tensor([c.shape[1] for c in targets], device=dev).repeat_interleave(reps)  # (M,)
         mask = torch.arange(J, device=dev)[None, :] < width[:, None]  # (M, J): columns 1..j of a task-j row
         w = torch.tensor([1.0 / (n * len(counts)) for n in counts], device=dev).repeat_interleave(reps)  # (M,)
         zero = torch.zeros((), dtype=x.dtype, device=dev)
@@ -473,25 +475,6 @@ class LiMoEAM(ExpertBank):
         c_now = self.coefficients(x, dyn, ctx)[:, :J]  # (M, J)
         err = torch.where(mask, c_now - target, zero)
         return (0.5 * (err ** 2).sum(-1) * w).sum()
-
-    def _memory_cat(self):
-        """The memory as one tensor per part, rebuilt when it changes: inputs (M_all, C_in) and
-        dynamics in fp16, coefficients zero-padded to the widest task (M_all, J), and each task's
-        first row (n_tasks + 1,). One L_RS mini-batch is then one gather per part instead of one
-        per stored task and part (the same rows in the same order, so the same loss)."""
-        src = getattr(self, "_cat_src", ())  # the entries it was built from, held so none is reused
-        if len(src) != len(self.memory) or any(a is not b for a, b in zip(src, self.memory)):
-            es, ds, cs = zip(*self.memory)
-            J = max(c.shape[1] for c in cs)
-            offsets = torch.tensor([0, *itertools.accumulate(e.shape[0] for e in es)])
-            self._cat = (torch.cat(es), None if ds[0] is None else torch.cat(ds),
-                         torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in cs]), offsets)
-            self._cat_src = tuple(self.memory)
-        return self._cat
-
-    def __getstate__(self):  # a pickled layer (rollout workers, checkpoints) carries the memory once
-        state = super().__getstate__() if hasattr(super(), "__getstate__") else self.__dict__
-        return {k: v for k, v in state.items() if k not in ("_cat", "_cat_src")}
 
     def memory_mean(self) -> torch.Tensor | None:
         """The mean of the stored tasks' mean router inputs (C_in,), tasks weighted equally; or None."""

@@ -133,6 +133,14 @@ def _obs(shapes, lead: tuple[int, ...], device):
             for k, v in shapes.items()}
 
 
+def _train_batch(s: BenchSetup, n: int, device) -> dict:
+    """A random training batch of n windows (obs, lang, actions, valid), as the data loader gives."""
+    T = s.cfg.policy.history
+    return {"obs": _obs(s.shapes, (n, T), device), "lang": torch.randn(n, MINILM_DIM, device=device),
+            "actions": torch.rand(n, T, s.action_dim, device=device) * 2 - 1,
+            "valid": torch.ones(n, T, dtype=torch.bool, device=device)}
+
+
 def _median_time(fn, repeats: int, warmup: int, sync=lambda: None) -> float:
     for _ in range(warmup):
         fn()
@@ -179,9 +187,7 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
     with autocast():
         full = _median_time(lambda: pol.select_action(window_obs, lang1), 5, 1, sync)
 
-    batch = {"obs": _obs(s.shapes, (train_batch, T), device), "lang": torch.randn(train_batch, MINILM_DIM, device=device),
-             "actions": torch.rand(train_batch, T, s.action_dim, device=device) * 2 - 1,
-             "valid": torch.ones(train_batch, T, dtype=torch.bool, device=device)}
+    batch = _train_batch(s, train_batch, device)
     params = [p for p in pol.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4)
 
@@ -281,8 +287,8 @@ def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5)
         actions.append(expert(plain))
         plain.step(actions[-1])
     times: dict[str, list[float]] = {"metaworld_ms": [], "limode_ms": []}
-    for _ in range(rounds):
-        for key, env in (("metaworld_ms", plain), ("limode_ms", ours)):
+    for r in range(rounds):
+        for key, env in ((("metaworld_ms", plain), ("limode_ms", ours)))[::1 if r % 2 else -1]:
             env.reset(seed)
             t0 = time.perf_counter()
             for a in actions:
@@ -293,40 +299,44 @@ def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5)
     return {"task": task, **out, "ratio": out["metaworld_ms"] / out["limode_ms"]}
 
 
-def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int, rounds: int) -> dict[int, list[float]]:
-    """Per lifelong-expert count n (SCALING): the training step (ms, one per round, rounds
-    interleaved over n) of LiMoDE-n in a replay epoch, L_RS on: every layer replays `replay_batch`
-    rows of each of the n - 1 earlier tasks' memory (random router inputs, twice that many stored
-    per task), as the learner's training step does, so its cost grows with the tasks learned."""
+def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int, rounds: int,
+                      amp: bool = False) -> dict[int, dict[str, list[float]]]:
+    """Per lifelong-expert count n (SCALING): LiMoDE-n's training step (ms, one per round) without
+    L_RS and in a replay epoch, L_RS on: every layer replays `replay_batch` rows of each of the
+    n - 1 earlier tasks' memory (random router inputs), as the learner's training step does; both
+    steps of every n timed in the same interleaved rounds. The memory is emptied afterwards."""
     lc = s.cfg.learners["limode"]
-    T, per_task = s.cfg.policy.history, 2 * lc.replay_batch
-    batch = {"obs": _obs(s.shapes, (train_batch, T), device), "lang": torch.randn(train_batch, MINILM_DIM, device=device),
-             "actions": torch.rand(train_batch, T, s.action_dim, device=device) * 2 - 1,
-             "valid": torch.ones(train_batch, T, dtype=torch.bool, device=device)}
+    batch = _train_batch(s, train_batch, device)
+    cuda = device.startswith("cuda")
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if amp else nullcontext
     steps = {}
     for n in SCALING:
         pol, banks = models[f"limode_stage2_{n}"]
         pol.to(device).train()
         for b in banks:
-            b.memory, b.memory_instruction = [], []
             for _ in range(n - 1):
-                b.remember(torch.randn(per_task, b.base.in_features, device=device))
+                b.remember(torch.randn(lc.replay_batch, b.base.in_features, device=device))
         opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=1e-4)
         g = torch.Generator().manual_seed(0)
 
-        def step(pol=pol, banks=banks, opt=opt, g=g, n=n):
-            picks = [torch.randint(0, per_task, (lc.replay_batch,), generator=g) for _ in range(n - 1)]
-            loss = pol(batch)[0] + lc.replay_weight * torch.stack([b.replay_loss(picks) for b in banks]).sum()
+        def step(replay: bool, pol=pol, banks=banks, opt=opt, g=g, n=n):
+            with autocast():
+                loss = pol(batch)[0]
+                if replay:
+                    picks = [torch.randint(0, lc.replay_batch, (lc.replay_batch,), generator=g) for _ in range(n - 1)]
+                    loss = loss + lc.replay_weight * torch.stack([b.replay_loss(picks) for b in banks]).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
         steps[n] = step
-    times: dict[int, list[float]] = {n: [] for n in SCALING}
+    times = {n: {"plain": [], "replay": []} for n in SCALING}
     for r in range(rounds + 1):  # round 0 warms up
         for n in SCALING[r % len(SCALING):] + SCALING[:r % len(SCALING)]:
-            t = _median_time(steps[n], 1, 0)
-            if r:
-                times[n].append(1e3 * t)
+            for kind in (("plain", "replay") if r % 2 else ("replay", "plain")):
+                t = _median_time(lambda: steps[n](kind == "replay"), 1, 0, sync)
+                if r:
+                    times[n][kind].append(1e3 * t)
     for n in SCALING:
         models[f"limode_stage2_{n}"][0].to("cpu")
         for b in models[f"limode_stage2_{n}"][1]:
@@ -356,6 +366,9 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
         rows[name]["train_step_ms"] = statistics.median(t["train_rounds_ms"])
         rows[name]["latency_spread"] = _spread(t["latency_rounds_ms"])
         rows[name]["train_spread"] = _spread(t["train_rounds_ms"])
+    if progress:
+        progress("LiMoDE training steps with coefficient replay")
+    replay_ms = replay_step_times(models, s, device, train_batch, rounds, amp)
     for pol, _ in models.values():
         pol.to("cpu")
     # coefficient replay memory of one task, fp16: the learner stores replay_tokens_per_window
@@ -379,18 +392,17 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
         spreads[name] = {"inference_latency": lat_s, "train_step": tr_s}
     noisy = sorted({n for n, sp in spreads.items() for v in sp.values() if v > SPREAD_WARN})
     # cost against the number of tasks learned: per round against LiMoDE-10 in the same round
-    if progress:
-        progress("LiMoDE training steps with coefficient replay")
-    replay_ms = replay_step_times(models, s, device, train_batch, rounds)
     scaling = []
     for n in SCALING:
         name, pol = f"limode_stage2_{n}", models[f"limode_stage2_{n}"][0]
         scaling.append({"experts": n, "control_step_ms": rows[name]["latency_ms"], "train_step_ms": rows[name]["train_step_ms"],
                         "model_mb": _model_mb(pol), "replay_mb_all_tasks": (n - 1) * replay / 2**20,
-                        "train_step_replay_ms": statistics.median(replay_ms[n]),
+                        "train_step_replay_ms": statistics.median(replay_ms[n]["replay"]),
+                        "replay_vs_plain": statistics.median(a / b for a, b in zip(replay_ms[n]["replay"], replay_ms[n]["plain"])),
                         "vs_10": {**{k: statistics.median(a / b for a, b in zip(timed[name][key], timed[f"limode_stage2_{SCALING[0]}"][key]))
                                      for k, key in (("control_step", "latency_rounds_ms"), ("train_step", "train_rounds_ms"))},
-                                  "train_step_replay": statistics.median(a / b for a, b in zip(replay_ms[n], replay_ms[SCALING[0]]))}})
+                                  "train_step_replay": statistics.median(a / b for a, b in zip(replay_ms[n]["replay"],
+                                                                                               replay_ms[SCALING[0]]["replay"]))}})
     res = {"preset": preset, "device": _device_name(device), "threads": torch.get_num_threads(),
            "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
            "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
@@ -440,7 +452,8 @@ def format_bench(res: dict) -> str:
             lines.append(f"  {e['experts']:>4} experts: control step {e['control_step_ms']:.2f} ms "
                          f"({e['vs_10']['control_step']:.2f}x), training step {e['train_step_ms']:.1f} ms "
                          f"({e['vs_10']['train_step']:.2f}x), with L_RS over the {e['experts'] - 1} earlier tasks "
-                         f"{e['train_step_replay_ms']:.1f} ms ({e['vs_10']['train_step_replay']:.2f}x), weights {e['model_mb']:.1f} MB, "
+                         f"{e['train_step_replay_ms']:.1f} ms ({e['vs_10']['train_step_replay']:.2f}x; "
+                         f"{e['replay_vs_plain']:.2f}x its step without), weights {e['model_mb']:.1f} MB, "
                          f"replay memory of the earlier tasks {e['replay_mb_all_tasks']:.0f} MB")
     if res["noisy"]:
         lines.append(f"WARNING: ratios of {', '.join(res['noisy'])} vary by more than {SPREAD_WARN:.0%} between "
