@@ -25,7 +25,7 @@ def test_bench_small_policy_writes_ratios(tmp_path):
                for e in sc)
     # L_RS replays replay_batch rows of every earlier task: the replay step costs more than the plain one
     # and more with more tasks stored (a difference far beyond timing noise at 9 / 29 / 99 tasks)
-    assert all(e["train_step_replay_ms"] > e["train_step_ms"] for e in sc)
+    assert all(e["replay_vs_plain"] > 1 for e in sc)
     assert sc[0]["train_step_replay_ms"] < sc[2]["train_step_replay_ms"]
     assert sc[0]["model_mb"] < sc[1]["model_mb"] < sc[2]["model_mb"]
     m = res["models"]
