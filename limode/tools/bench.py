@@ -141,6 +141,11 @@ def _train_batch(s: BenchSetup, n: int, device) -> dict:
             "valid": torch.ones(n, T, dtype=torch.bool, device=device)}
 
 
+def _round_ratio(xs: list[float], ys: list[float]) -> float:
+    """The median over rounds of each round's xs / ys (times measured in the same rounds)."""
+    return statistics.median(a / b for a, b in zip(xs, ys))
+
+
 def _median_time(fn, repeats: int, warmup: int, sync=lambda: None) -> float:
     for _ in range(warmup):
         fn()
@@ -287,8 +292,9 @@ def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5)
         actions.append(expert(plain))
         plain.step(actions[-1])
     times: dict[str, list[float]] = {"metaworld_ms": [], "limode_ms": []}
+    pairs = [("metaworld_ms", plain), ("limode_ms", ours)]
     for r in range(rounds):
-        for key, env in ((("metaworld_ms", plain), ("limode_ms", ours)))[::1 if r % 2 else -1]:
+        for key, env in pairs if r % 2 else pairs[::-1]:
             env.reset(seed)
             t0 = time.perf_counter()
             for a in actions:
@@ -393,16 +399,16 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
     noisy = sorted({n for n, sp in spreads.items() for v in sp.values() if v > SPREAD_WARN})
     # cost against the number of tasks learned: per round against LiMoDE-10 in the same round
     scaling = []
+    base = f"limode_stage2_{SCALING[0]}"
     for n in SCALING:
         name, pol = f"limode_stage2_{n}", models[f"limode_stage2_{n}"][0]
         scaling.append({"experts": n, "control_step_ms": rows[name]["latency_ms"], "train_step_ms": rows[name]["train_step_ms"],
                         "model_mb": _model_mb(pol), "replay_mb_all_tasks": (n - 1) * replay / 2**20,
                         "train_step_replay_ms": statistics.median(replay_ms[n]["replay"]),
-                        "replay_vs_plain": statistics.median(a / b for a, b in zip(replay_ms[n]["replay"], replay_ms[n]["plain"])),
-                        "vs_10": {**{k: statistics.median(a / b for a, b in zip(timed[name][key], timed[f"limode_stage2_{SCALING[0]}"][key]))
-                                     for k, key in (("control_step", "latency_rounds_ms"), ("train_step", "train_rounds_ms"))},
-                                  "train_step_replay": statistics.median(a / b for a, b in zip(replay_ms[n]["replay"],
-                                                                                               replay_ms[SCALING[0]]["replay"]))}})
+                        "replay_vs_plain": _round_ratio(replay_ms[n]["replay"], replay_ms[n]["plain"]),
+                        "vs_10": {"control_step": _round_ratio(timed[name]["latency_rounds_ms"], timed[base]["latency_rounds_ms"]),
+                                  "train_step": _round_ratio(timed[name]["train_rounds_ms"], timed[base]["train_rounds_ms"]),
+                                  "train_step_replay": _round_ratio(replay_ms[n]["replay"], replay_ms[SCALING[0]]["replay"])}})
     res = {"preset": preset, "device": _device_name(device), "threads": torch.get_num_threads(),
            "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
            "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
