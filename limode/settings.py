@@ -11,7 +11,7 @@ import os
 from dataclasses import dataclass, field, fields
 
 from limode.moe.dymoes import DyMoESConfig
-from limode.typed import at_least, check_choice, positive, Typed
+from limode.typed import at_least, check_choice, positive, range_text, Typed
 
 
 @dataclass
@@ -172,7 +172,7 @@ class ServeConfig:
             low, high = f.metadata["range"]
             v = getattr(self, f.name)
             if (low is not None and v < low) or (high is not None and v > high):
-                raise ValueError(f"--{f.name.replace('_', '-')} must be {'>= ' + str(low) if high is None else f'in [{low}, {high}]'}, got {v}")
+                raise ValueError(f"--{f.name.replace('_', '-')} must be {range_text(low, high)}, got {v}")
 
 
 __all__ = ["PolicyConfig", "TrainConfig", "DataConfig", "EvalConfig", "DyMoESConfig", "ServeConfig", "API_KEY_ENV",

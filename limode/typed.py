@@ -106,6 +106,11 @@ def positive(obj, name: str, allow_inf: bool = False) -> None:
         raise ValueError(f"{type(obj).__name__}.{name} must be a {'' if allow_inf else 'finite '}number > 0, got {v!r}")
 
 
+def range_text(low, high=None) -> str:
+    """How an allowed range reads in an error: '>= low' or 'in [low, high]'."""
+    return f">= {low}" if high is None else f"in [{low}, {high}]"
+
+
 def check_choice(name: str, value: str, choices: tuple[str, ...]):
     if value not in choices:
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
@@ -122,4 +127,4 @@ def from_dict(cls, d: dict[str, Any]):
     return cls(**d)  # nested sections (dicts) are converted and checked by the typed classes
 
 
-__all__ = ["Typed", "at_least", "positive", "check_choice", "from_dict"]
+__all__ = ["Typed", "at_least", "positive", "check_choice", "from_dict", "range_text"]

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import typing
 from pathlib import Path
 
 from limode.config import PRESETS, RunConfig, apply_set, get_preset
+from limode.typed import range_text
 
 
 def csv(s: str) -> tuple[str, ...]:
@@ -28,8 +30,7 @@ def int_in(low: int, high: int | None = None):
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {raw!r}") from None
         if v < low or (high is not None and v > high):
-            raise argparse.ArgumentTypeError(f"must be {'>= ' + str(low) if high is None else f'in [{low}, {high}]'}, "
-                                             f"got {v}")
+            raise argparse.ArgumentTypeError(f"must be {range_text(low, high)}, got {v}")
         return v
     return parse
 
@@ -37,10 +38,11 @@ def int_in(low: int, high: int | None = None):
 def add_config_flags(p: argparse.ArgumentParser, cls) -> None:
     """One flag per field of the dataclass `cls`, whose fields carry their help and integer range
     in `metadata` (e.g. `limode.serve.ServeConfig`): the config stays the one home of each default."""
+    hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         low, high = f.metadata.get("range", (None, None))
-        kind = {"int": int_in(low if low is not None else -2**63, high), "float": float}.get(str(f.type), str)
-        default = f" (default {f.default})" if f.default is not None and "default" not in f.metadata["help"] else ""
+        kind = {int: int_in(low if low is not None else -2**63, high), float: float}.get(hints[f.name], str)
+        default = f" (default {f.default})" if f.default is not None else ""
         p.add_argument(f"--{f.name.replace('_', '-')}", type=kind, default=f.default, help=f.metadata["help"] + default)
 
 
