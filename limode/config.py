@@ -252,7 +252,7 @@ def quick() -> RunConfig:
 
 @preset
 def evidence() -> RunConfig:
-    """A Meta-World run that can order the methods (3 seeds, 20 episodes, ~1.5 h on 2 CPU cores):
+    """A Meta-World run that can order the methods (3 seeds, 20 episodes, ~1 h on 2 CPU cores):
     pre-training on the 40 MT50 tasks outside CW10, then the first 5 CW10 tasks in order; the
     paper's comparison: the baselines (SeqFT, ER, TAIL) and the multitask upper bound on the
     dense TAIL-style backbone, LiMoDE on its DyMoES backbone. Every seed re-runs pre-training.

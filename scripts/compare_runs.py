@@ -27,6 +27,7 @@ def compare(a: Path, b: Path) -> list[str]:
         ra, other = json.loads((a / rel).read_text()), b / rel
         if not other.exists():
             diffs.append(f"{rel}: missing in {b}")
+            print(f"{rel}: missing in {b}")
             continue
         rb = json.loads(other.read_text())
         bad = [k for k in KEYS if ra.get(k) != rb.get(k)]
@@ -37,6 +38,7 @@ def compare(a: Path, b: Path) -> list[str]:
         other = b / ck / "model.safetensors"
         if not other.exists():
             diffs.append(f"{ck}: missing in {b}")
+            print(f"{ck}/model.safetensors: missing in {b}")
             continue
         wb = load_file(str(other))
         bad = sorted(set(wa) ^ set(wb)) + [k for k in set(wa) & set(wb) if not wa[k].equal(wb[k])]
