@@ -146,6 +146,14 @@ def _round_ratio(xs: list[float], ys: list[float]) -> float:
     return statistics.median(a / b for a, b in zip(xs, ys))
 
 
+def _device_hooks(device: str, amp: bool):
+    """(sync, autocast) for timing on `device`: a CUDA sync after each timed call (a no-op on the
+    CPU) and bf16 autocast with `amp`."""
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if amp else nullcontext
+    return sync, autocast
+
+
 def _median_time(fn, repeats: int, warmup: int, sync=lambda: None) -> float:
     for _ in range(warmup):
         fn()
@@ -168,9 +176,7 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
     _count_grouped_mm()
     T = s.cfg.policy.history
     pol.to(device)
-    cuda = device.startswith("cuda")
-    sync = torch.cuda.synchronize if cuda else (lambda: None)
-    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if amp else nullcontext
+    sync, autocast = _device_hooks(device, amp)
     lang1 = torch.randn(1, MINILM_DIM, device=device)
     frame = _obs(s.shapes, (1,), device)
     window_obs = _obs(s.shapes, (1, T), device)
@@ -313,9 +319,7 @@ def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int
     steps of every n timed in the same interleaved rounds. The memory is emptied afterwards."""
     lc = s.cfg.learners["limode"]
     batch = _train_batch(s, train_batch, device)
-    cuda = device.startswith("cuda")
-    sync = torch.cuda.synchronize if cuda else (lambda: None)
-    autocast = (lambda: torch.autocast("cuda", dtype=torch.bfloat16)) if amp else nullcontext
+    sync, autocast = _device_hooks(device, amp)
     steps = {}
     for n in SCALING:
         pol, banks = models[f"limode_stage2_{n}"]
