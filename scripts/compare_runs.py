@@ -20,14 +20,18 @@ KEYS = ("success_matrix", "curves", "selected", "selected_epoch", "metrics", "ro
 
 def compare(a: Path, b: Path) -> list[str]:
     diffs = []
+
+    def absent(line: str) -> None:  # something one run has and the other lacks: named, and counted
+        print(line)
+        diffs.append(line)
+
     recs = sorted(p.relative_to(a) for p in (a / "records").glob("*.json"))
     if not recs:
-        diffs.append(f"{a / 'records'}: no job records")
+        absent(f"{a / 'records'}: no job records")
     for rel in recs:
         ra, other = json.loads((a / rel).read_text()), b / rel
         if not other.exists():
-            diffs.append(f"{rel}: missing in {b}")
-            print(f"{rel}: missing in {b}")
+            absent(f"{rel}: missing in {b}")
             continue
         rb = json.loads(other.read_text())
         bad = [k for k in KEYS if ra.get(k) != rb.get(k)]
@@ -37,8 +41,7 @@ def compare(a: Path, b: Path) -> list[str]:
         wa = load_file(str(a / ck / "model.safetensors"))
         other = b / ck / "model.safetensors"
         if not other.exists():
-            diffs.append(f"{ck}: missing in {b}")
-            print(f"{ck}/model.safetensors: missing in {b}")
+            absent(f"{ck}/model.safetensors: missing in {b}")
             continue
         wb = load_file(str(other))
         bad = sorted(set(wa) ^ set(wb)) + [k for k in set(wa) & set(wb) if not wa[k].equal(wb[k])]
@@ -47,9 +50,8 @@ def compare(a: Path, b: Path) -> list[str]:
         diffs += [f"{ck}: {k}" for k in bad[:1]]
     for kind in ("records/*.json", "**/model.safetensors"):  # what only B has
         only_b = sorted({p.relative_to(b) for p in b.glob(kind)} - {p.relative_to(a) for p in a.glob(kind)})
-        diffs += [f"{rel}: only in {b}" for rel in only_b]
         for rel in only_b:
-            print(f"{rel}: only in {b}")
+            absent(f"{rel}: only in {b}")
     return diffs
 
 
