@@ -21,12 +21,14 @@ def test_bench_small_policy_writes_ratios(tmp_path):
     for e in sc:
         row = res["models"][f"limode_stage2_{e['experts']}"]
         assert e["control_step_ms"] == row["latency_ms"] and e["train_step_ms"] == row["train_step_ms"] > 0
-    assert all(set(e["vs_10"]) == {"control_step", "train_step", "train_step_replay"} and min(e["vs_10"].values()) > 0
-               for e in sc)
+    assert all(set(e["vs_10"]) == {"control_step", "train_step", "train_step_replay", "train_step_replay_split"}
+               and min(e["vs_10"].values()) > 0 for e in sc)
     # L_RS replays replay_batch rows of every earlier task: the replay step costs more than the plain one
     # and more with more tasks stored (a difference far beyond timing noise at 9 / 29 / 99 tasks)
     assert all(e["replay_vs_plain"] > 1 for e in sc)
     assert sc[0]["train_step_replay_ms"] < sc[2]["train_step_replay_ms"]
+    # split (replay_split), 99 earlier tasks share 256 rows instead of giving 256 each
+    assert sc[2]["train_step_replay_split_ms"] < sc[2]["train_step_replay_ms"]
     assert sc[0]["model_mb"] < sc[1]["model_mb"] < sc[2]["model_mb"]
     m = res["models"]
     assert m["tail"]["trainable_params"] < m["dense"]["trainable_params"] == m["dense"]["total_params"]

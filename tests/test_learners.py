@@ -237,9 +237,10 @@ def test_multitask_trains_on_the_union():
     assert len(make_learner("seqft", learner.policy, c).training_data(2, ds, lang, 3, list(SHAPES))) == 3 * 12
 
 
-def _limode_two_tasks(replay_epochs, perturb=False, epochs=3, post_replay_epochs=0):
+def _limode_two_tasks(replay_epochs, perturb=False, epochs=3, post_replay_epochs=0, replay_split=False):
     """LiMoDE over two tasks; returns (learner, task-0 drift after task 1, outputs before/after end_task)."""
     learner, c = make("limode")
+    c.learners["limode"].replay_split = replay_split
     c.learners["limode"].replay_epochs = replay_epochs
     c.learners["limode"].post_replay_epochs = post_replay_epochs
     c.learners["limode"].replay_batch = 4  # mini-batches of 4 of the 16 stored rows: 4 replay steps an epoch
@@ -315,6 +316,27 @@ def test_memory_holds_one_router_input_per_training_window_that_reaches_the_loss
     assert all(x.shape[0] == 10 for x, _, _ in learner.router_inputs(data))
 
 
+def test_replay_picks_per_task_or_split_over_the_stored_tasks():
+    from limode.learners.limode import replay_picks
+
+    rng = np.random.default_rng(0)
+    sizes = [500, 3, 700, 900]
+    per_task = replay_picks(sizes, 256, False, rng)  # the default: 256 rows from each task
+    assert per_task[1] is None and [len(p) for i, p in enumerate(per_task) if i != 1] == [256] * 3
+    for batch in (256, 6, 2):  # split: batch rows in all, batch // 4 or one more per task
+        for _ in range(20):
+            picks = replay_picks(sizes, batch, True, rng)
+            counts = [sizes[i] if p is None else len(p) for i, p in enumerate(picks)]
+            assert sum(counts) == batch or (picks[1] is None and sum(counts) <= batch)
+            assert all(batch // 4 <= c <= batch // 4 + 1 for i, c in enumerate(counts) if picks[i] is not None)
+            assert all(int(p.max()) < m for p, m in zip(picks, sizes) if p is not None and len(p))
+    # every task is drawn alike: over many steps each gets its share of the odd rows
+    got = np.zeros(4)
+    for _ in range(400):
+        got += [len(p) for p in replay_picks([10 ** 4] * 4, 2, True, rng)]
+    assert got.sum() == 800 and got.min() > 150
+
+
 def test_replay_epochs_count_from_each_tasks_first_epoch():
     _limode_two_tasks(replay_epochs=1, epochs=3)  # asserts L_RS in epoch 1 of task 2 only
 
@@ -324,6 +346,10 @@ def test_coefficient_replay_keeps_old_tasks_routing_while_the_next_task_trains()
     _, without, _ = _limode_two_tasks(replay_epochs=0, perturb=True, epochs=10)
     assert without["coef_dist"][0] > 0.05  # the perturbation moved task 0's coefficients
     assert with_replay["coef_dist"][0] < 0.5 * without["coef_dist"][0]
+    # split (one stored task: its rows are the whole mini-batch), the same protection
+    learner, split, _ = _limode_two_tasks(replay_epochs=10, perturb=True, epochs=10, replay_split=True)
+    assert split["coef_dist"][0] < 0.5 * without["coef_dist"][0]
+    assert [len(p) for p in learner.replay_picks()] == [2, 2]  # two tasks stored: 4 rows in all
 
 
 def test_task_query_init_reads_the_old_models_router_inputs():

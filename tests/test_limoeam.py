@@ -88,7 +88,8 @@ def test_replay_loss_zero_when_router_unchanged_and_positive_after_drift():
 def test_replay_loss_over_picked_rows_equals_each_tasks_loss_averaged(kind):
     """L_RS routes every stored task's picked rows in one call, targets padded and masked;
     oracle: each task's loss on its own rows alone (widths 1..j, its own row count), tasks
-    averaged; also after one more task is stored and for a pickled copy."""
+    averaged (a task with an empty pick left out); also after one more task is stored and for a
+    pickled copy."""
     import pickle
 
     b = bank(top_k=2)
@@ -104,6 +105,8 @@ def test_replay_loss_over_picked_rows_equals_each_tasks_loss_averaged(kind):
         per_task = []
         for t, (e, _, c_old) in enumerate(b.memory):
             p = picks[t] if picks[t] is not None else torch.arange(e.shape[0])
+            if p.numel() == 0:  # an empty pick leaves the task out
+                continue
             x, target, j = e[p].float(), c_old[p].float(), c_old.shape[1]
             if kind == "mse":
                 per_task.append((0.5 * ((b.coefficients(x)[:, :j] - target) ** 2).sum(-1)).mean())
@@ -111,7 +114,8 @@ def test_replay_loss_over_picked_rows_equals_each_tasks_loss_averaged(kind):
                 per_task.append(-(target * torch.log_softmax(b.router_logits(x), -1)[:, :j]).sum(-1).mean())
         return torch.stack(per_task).mean()
 
-    for picks in ([None, None, None], [torch.tensor([0, 3, 3, 6]), None, torch.tensor([4, 0])]):
+    for picks in ([None, None, None], [torch.tensor([0, 3, 3, 6]), None, torch.tensor([4, 0])],
+                  [torch.tensor([], dtype=torch.long), torch.tensor([11]), None]):
         torch.testing.assert_close(b.replay_loss(picks, kind), oracle(picks), rtol=1e-6, atol=1e-7)
         g = torch.autograd.grad(b.replay_loss(picks, kind), b.router)[0]
         torch.testing.assert_close(g, torch.autograd.grad(oracle(picks), b.router)[0], rtol=1e-5, atol=1e-7)
@@ -371,7 +375,9 @@ def test_grouped_path_equals_the_dense_path_in_value_and_gradient(top_k):
     torch.testing.assert_close(inf_g, inf_d, rtol=1e-4, atol=1e-4)
     for i, (a, c) in enumerate(zip(g_g, g_d)):
         assert c.abs().sum() > 0 or (i == 3 and top_k == 1)  # top-1's coefficient is 1: no router gradient
-        torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-4)
+        # a weight's gradient sums 5,120 tokens' terms, which the two paths add in another order:
+        # fp32 rounding of that sum (seen at 2.4e-4 relative on one CPU), not a missing term
+        torch.testing.assert_close(a, c, rtol=1e-3, atol=1e-4 * float(c.abs().max()))
 
 
 def test_grouped_path_is_not_taken_below_its_expert_count_or_while_top_any_trains():

@@ -9,7 +9,8 @@ Coefficient replay, as the paper states it, has two parts, and both are built:
 * L_RS in the adaptation loss (Sec. III-B: "we store their coefficients for supervision during
   learning the n-th new task"; Implementation details: "additionally include L_RS for the
   lifelong learning stage"): during task n, each step adds L_RS on a mini-batch of every earlier
-  task's memory (`replay_batch` rows per task), in each task's first `replay_epochs` epochs.
+  task's memory (`replay_batch` rows per task; `replay_split`: in all), in each task's first
+  `replay_epochs` epochs.
 * The after-task replay ("We perform expert coefficient replay for 10 epochs after each task"):
   once task n's selected checkpoint is restored and its memory stored, `post_replay_epochs`
   router-only epochs over the memory of tasks 1..n (task n included), in mini-batches, with a
@@ -70,7 +71,12 @@ class LiMoDEConfig(Typed):
             random among the window's tokens that reach the loss.
         replay_tokens: cap on the stored router inputs per layer and task (0: no cap).
         replay_batch: stored rows per task in one L_RS mini-batch (training steps and after-task
-            replay steps).
+            replay steps); with `replay_split`, a training step's rows in all.
+        replay_split: beyond the paper (which leaves L_RS's mini-batch open): a training step's
+            L_RS mini-batch holds `replay_batch` rows in all, split evenly over the stored tasks
+            (each task still weighs the same), so its cost stays flat in the tasks learned, as
+            ER's one replay batch does; off, every stored task gives `replay_batch` rows, a cost
+            that grows with tasks x experts. The after-task replay is the same either way.
         replay_weight: weight of L_RS.
         replay_epochs: how many of each task's first training epochs carry L_RS on the stored
             coefficients of the earlier tasks (capped at the epochs per task; 0 = none).
@@ -99,6 +105,7 @@ class LiMoDEConfig(Typed):
     replay_tokens_per_window: int = 1
     replay_tokens: int = 0
     replay_batch: int = 256
+    replay_split: bool = False
     replay_weight: float = 1.0
     replay_epochs: int = 10
     post_replay_epochs: int = 10
@@ -116,6 +123,20 @@ class LiMoDEConfig(Typed):
         check_choice("LiMoDEConfig.query_init", self.query_init, ("task", "centred", "random"))
         check_choice("LiMoDEConfig.routing", self.routing, ("top_k", "top_any"))
         check_placement(type(self).__name__, self.scopes, self.targets)
+
+
+def replay_picks(sizes: list[int], batch: int, split: bool, rng: np.random.Generator) -> list[torch.Tensor | None]:
+    """Per stored task (memory sizes `sizes`), the rows of one L_RS mini-batch, drawn with
+    replacement; None: all of that task's rows (it has no more than it would be given). Not split:
+    `batch` rows from each task. Split: `batch` rows in all, batch // T per task and one more for
+    batch % T tasks drawn at random (a task given none is left out of that step's L_RS)."""
+    if not split:
+        counts = [batch] * len(sizes)
+    else:
+        T = len(sizes)
+        counts = np.full(T, batch // T)
+        counts[rng.permutation(T)[:batch % T]] += 1
+    return [torch.from_numpy(rng.integers(0, m, c)) if m > c else None for m, c in zip(sizes, counts)]
 
 
 def layer_group(name: str) -> str:
@@ -175,12 +196,10 @@ class LiMoDE(AdapterLearner):
         e = self.config
         return e.replay and bool(self.banks[0].memory) and self.epoch <= e.replay_epochs
 
-    def replay_picks(self) -> list[torch.Tensor]:
-        """One L_RS mini-batch: `replay_batch` rows drawn from each stored task's memory (the same
-        rows in every layer: a row is one stored token of one window)."""
-        b = self.config.replay_batch
-        return [torch.from_numpy(self.rng.integers(0, m, b)) if m > b else None
-                for m in self.banks[0].memory_sizes()]
+    def replay_picks(self) -> list[torch.Tensor | None]:
+        """One training step's L_RS mini-batch (the same rows in every layer: a row is one stored
+        token of one window); see `replay_picks`."""
+        return replay_picks(self.banks[0].memory_sizes(), self.config.replay_batch, self.config.replay_split, self.rng)
 
     replay_kind = "mse"  # the paper's L_RS (limode_plus: a choice)
 

@@ -438,8 +438,8 @@ class LiMoEAM(ExpertBank):
 
     def replay_loss(self, picks: list[torch.Tensor | None] | None = None, kind: str = "mse") -> torch.Tensor:
         """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2 (kind "mse", the paper's), tasks
-        weighted equally; `picks`: per stored task the rows of its memory to use (a mini-batch),
-        None for all of them. Every stored task's rows go through the router in one call: the
+        weighted equally; `picks`: per stored task the rows of its memory to use (a mini-batch;
+        empty: the task is left out), None for all of them. Every stored task's rows go through the router in one call: the
         targets C_j are padded to the widest j and masked. kind "ce" (beyond the paper): the
         cross-entropy -sum_t C_j(e)_t log p(e)_t with p the dense softmax over every expert's
         logit, whose gradient (p - C_j) neither saturates nor skips experts outside the top-k."""
@@ -448,6 +448,8 @@ class LiMoEAM(ExpertBank):
         es, ds, cs, targets, counts = [], [], [], [], []
         for t, (e, d, c_old) in enumerate(self.memory):
             p = None if picks is None else picks[t]
+            if p is not None and p.numel() == 0:
+                continue
             if p is not None:  # index_select: several times faster than advanced indexing here
                 p = p.to(e.device)
                 e, c_old = e.index_select(0, p), c_old.index_select(0, p)

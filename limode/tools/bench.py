@@ -28,6 +28,7 @@ import torch
 
 from limode.config import PolicyConfig, RunConfig, get_preset
 from limode.learners import make_learner
+from limode.learners.limode import replay_picks
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 from limode.policy.rollout import RolloutPolicy
@@ -314,9 +315,10 @@ def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5)
 def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int, rounds: int,
                       amp: bool = False) -> dict[int, dict[str, list[float]]]:
     """Per lifelong-expert count n (SCALING): LiMoDE-n's training step (ms, one per round) without
-    L_RS and in a replay epoch, L_RS on: every layer replays `replay_batch` rows of each of the
-    n - 1 earlier tasks' memory (random router inputs), as the learner's training step does; both
-    steps of every n timed in the same interleaved rounds. The memory is emptied afterwards."""
+    L_RS ("plain") and in a replay epoch, L_RS on, with the learner's mini-batch of the n - 1
+    earlier tasks' memory (random router inputs): `replay_batch` rows of each ("replay", the
+    default) or in all (`replay_split`, "replay_split"); every kind of every n timed in the same
+    interleaved rounds. The memory is emptied afterwards."""
     lc = s.cfg.learners["limode"]
     batch = _train_batch(s, train_batch, device)
     sync, autocast = _device_hooks(device, amp)
@@ -328,23 +330,24 @@ def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int
             for _ in range(n - 1):
                 b.remember(torch.randn(lc.replay_batch, b.base.in_features, device=device))
         opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=1e-4)
-        g = torch.Generator().manual_seed(0)
+        rng = np.random.default_rng(0)
 
-        def step(replay: bool, pol=pol, banks=banks, opt=opt, g=g, n=n):
+        def step(kind: str, pol=pol, banks=banks, opt=opt, rng=rng):
             with autocast():
                 loss = pol(batch)[0]
-                if replay:
-                    picks = [torch.randint(0, lc.replay_batch, (lc.replay_batch,), generator=g) for _ in range(n - 1)]
+                if kind != "plain":
+                    picks = replay_picks(banks[0].memory_sizes(), lc.replay_batch, kind == "replay_split", rng)
                     loss = loss + lc.replay_weight * torch.stack([b.replay_loss(picks) for b in banks]).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
         steps[n] = step
-    times = {n: {"plain": [], "replay": []} for n in SCALING}
+    kinds = ("plain", "replay", "replay_split")
+    times = {n: {kind: [] for kind in kinds} for n in SCALING}
     for r in range(rounds + 1):  # round 0 warms up
         for n in SCALING[r % len(SCALING):] + SCALING[:r % len(SCALING)]:
-            for kind in (("plain", "replay") if r % 2 else ("replay", "plain")):
-                t = _median_time(lambda: steps[n](kind == "replay"), 1, 0, sync)
+            for kind in kinds[r % len(kinds):] + kinds[:r % len(kinds)]:
+                t = _median_time(lambda: steps[n](kind), 1, 0, sync)
                 if r:
                     times[n][kind].append(1e3 * t)
     for n in SCALING:
@@ -410,9 +413,12 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
                         "model_mb": _model_mb(pol), "replay_mb_all_tasks": (n - 1) * replay / 2**20,
                         "train_step_replay_ms": statistics.median(replay_ms[n]["replay"]),
                         "replay_vs_plain": _round_ratio(replay_ms[n]["replay"], replay_ms[n]["plain"]),
+                        "train_step_replay_split_ms": statistics.median(replay_ms[n]["replay_split"]),
                         "vs_10": {"control_step": _round_ratio(timed[name]["latency_rounds_ms"], timed[base]["latency_rounds_ms"]),
                                   "train_step": _round_ratio(timed[name]["train_rounds_ms"], timed[base]["train_rounds_ms"]),
-                                  "train_step_replay": _round_ratio(replay_ms[n]["replay"], replay_ms[SCALING[0]]["replay"])}})
+                                  "train_step_replay": _round_ratio(replay_ms[n]["replay"], replay_ms[SCALING[0]]["replay"]),
+                                  "train_step_replay_split": _round_ratio(replay_ms[n]["replay_split"],
+                                                                          replay_ms[SCALING[0]]["replay_split"])}})
     res = {"preset": preset, "device": _device_name(device), "threads": torch.get_num_threads(),
            "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
            "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
@@ -463,7 +469,9 @@ def format_bench(res: dict) -> str:
                          f"({e['vs_10']['control_step']:.2f}x), training step {e['train_step_ms']:.1f} ms "
                          f"({e['vs_10']['train_step']:.2f}x), with L_RS over the {e['experts'] - 1} earlier tasks "
                          f"{e['train_step_replay_ms']:.1f} ms ({e['vs_10']['train_step_replay']:.2f}x; "
-                         f"{e['replay_vs_plain']:.2f}x its step without), weights {e['model_mb']:.1f} MB, "
+                         f"{e['replay_vs_plain']:.2f}x its step without), with L_RS split "
+                         f"(replay_split) {e['train_step_replay_split_ms']:.1f} ms "
+                         f"({e['vs_10']['train_step_replay_split']:.2f}x), weights {e['model_mb']:.1f} MB, "
                          f"replay memory of the earlier tasks {e['replay_mb_all_tasks']:.0f} MB")
     if res["noisy"]:
         lines.append(f"WARNING: ratios of {', '.join(res['noisy'])} vary by more than {SPREAD_WARN:.0%} between "
