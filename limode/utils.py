@@ -41,16 +41,36 @@ def atomic_path(path: Path):
     return Path(tmp)
 
 
+def cpu_model() -> str:
+    """The CPU's model name with its family and model numbers (Linux: /proc/cpuinfo; a VM may
+    name only the vendor line, "AMD EPYC"), else what platform reports."""
+    import platform
+
+    try:
+        fields = {}
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
+        if fields.get("model name"):
+            return f"{fields['model name']} (family {fields.get('cpu family', '?')}, model {fields.get('model', '?')})"
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def provenance() -> dict:
     """What produced a result: package version, git commit (and whether the tree had edits) when
-    the package runs from a checkout, torch, numpy and Python versions, the host's CPU count."""
+    the package runs from a checkout, torch, numpy and Python versions, the host's CPU count and
+    model and the vector kernels torch chose (AVX2, AVX512: another choice sums floats in another
+    order, so the same code and seed train along another trajectory)."""
     import platform
     import subprocess
 
     import limode
 
     out = {"limode": limode.__version__, "torch": torch.__version__, "numpy": np.__version__,
-           "python": platform.python_version(), "cpus": os.cpu_count()}
+           "python": platform.python_version(), "cpus": os.cpu_count(), "cpu": cpu_model(),
+           "cpu_capability": torch.backends.cpu.get_cpu_capability()}
     root = Path(limode.__file__).resolve().parent.parent
     if not (root / ".git").exists():  # an installed package: no commit (not some enclosing repo's)
         return out

@@ -98,6 +98,8 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
     import limode
 
     assert res["provenance"]["limode"] == limode.__version__ and res["provenance"]["torch"] == torch.__version__
+    # the machine's part of a float trajectory: which CPU and which torch kernels
+    assert res["provenance"]["cpu"] and res["provenance"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     mask = os.umask(0)
     os.umask(mask)
     assert os.stat(out / "results.json").st_mode & 0o777 == 0o666 & ~mask  # not mkstemp's 0600
