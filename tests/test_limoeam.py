@@ -125,6 +125,72 @@ def test_replay_loss_over_picked_rows_equals_each_tasks_loss_averaged(kind):
     torch.testing.assert_close(c.replay_loss(None, kind), b.replay_loss(None, kind), rtol=0, atol=0)
 
 
+def _replay_loss_per_task(b, picks, kind):
+    """L_RS as it was computed before the memory was gathered in one call: each stored task's
+    rows selected from its own tensors, then concatenated (the reference for bit equality)."""
+    es, ds, cs, targets, counts = [], [], [], [], []
+    for t, (e, d, c_old) in enumerate(b.memory):
+        p = None if picks is None else picks[t]
+        if p is not None and p.numel() == 0:
+            continue
+        if p is not None:
+            e, c_old = e.index_select(0, p), c_old.index_select(0, p)
+            d = None if d is None else d.index_select(0, p)
+        es.append(e), ds.append(d), cs.append(b._memory_ctx(t, e.shape[0])), targets.append(c_old)
+        counts.append(e.shape[0])
+    J = max(c.shape[1] for c in targets)
+    x = torch.cat(es).float()
+    dyn = None if ds[0] is None else torch.cat(ds).float()
+    ctx = None if cs[0] is None else torch.cat(cs)
+    target = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in targets]).float()
+    reps = torch.tensor(counts)
+    width = torch.tensor([c.shape[1] for c in targets]).repeat_interleave(reps)
+    mask = torch.arange(J)[None, :] < width[:, None]
+    w = torch.tensor([1.0 / (n * len(counts)) for n in counts]).repeat_interleave(reps)
+    zero = torch.zeros((), dtype=x.dtype)
+    if kind == "ce":
+        logp = torch.log_softmax(b.router_logits(x, ctx), dim=-1)[:, :J]
+        return (-torch.where(mask, target * logp, zero).sum(-1) * w).sum()
+    err = torch.where(mask, b.coefficients(x, dyn, ctx)[:, :J] - target, zero)
+    return (0.5 * (err ** 2).sum(-1) * w).sum()
+
+
+@pytest.mark.parametrize("kind", ["mse", "ce"])
+@pytest.mark.parametrize("context", [False, True])
+def test_replay_loss_gathered_from_one_memory_equals_the_per_task_loop_bit_for_bit(kind, context):
+    """L_RS gathers its rows from the memory concatenated once per stored task: loss and router
+    gradient equal the per-task loop's exactly (so runs keep their records), for whole tasks,
+    per-task mini-batches, split ones that leave a task out, and after a new task is stored."""
+    import numpy as np
+
+    from limode.learners.limode import replay_picks
+    from limode.moe.limoeam import instruction_context
+
+    b = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2, context_dim=6 if context else None)
+    rng = np.random.default_rng(0)
+    for t, m in enumerate([40, 7, 65, 30]):
+        b.add_expert()
+        b.remember(torch.randn(m, 16), ctx=torch.randn(1, 6).expand(m, -1) if context else None)
+    b.add_expert()
+    with torch.no_grad():
+        b.router.add_(torch.randn_like(b.router))
+        if context:
+            b.context_router.add_(torch.randn_like(b.context_router))
+    params = [b.router] + ([b.context_router] if context else [])
+    sizes = b.memory_sizes()
+    cases = [None, [None] * 4, replay_picks(sizes, 16, False, rng), replay_picks(sizes, 3, True, rng),
+             replay_picks(sizes, 256, True, rng)]
+    assert any(p is not None and p.numel() == 0 for p in cases[3])  # 3 rows over 4 tasks: one left out
+    with instruction_context(None):
+        for picks in cases:
+            new, old = b.replay_loss(picks, kind), _replay_loss_per_task(b, picks, kind)
+            assert torch.equal(new, old)
+            for g_new, g_old in zip(torch.autograd.grad(new, params), torch.autograd.grad(old, params)):
+                assert torch.equal(g_new, g_old)
+        b.remember(torch.randn(9, 16), ctx=torch.randn(1, 6).expand(9, -1) if context else None)  # rebuilt
+        assert torch.equal(b.replay_loss(None, kind), _replay_loss_per_task(b, None, kind))
+
+
 def test_frozen_router_and_shared_expert_ablations():
     b = bank(frozen_router=True)
     b.add_expert()

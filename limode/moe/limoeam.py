@@ -162,6 +162,7 @@ class ExpertBank(nn.Module):
         state = super().__getstate__().copy()
         state["_cache"] = None  # derived: not shipped to rollout workers
         state.pop("_grouped_cache", None)
+        state.pop("_replay_cat", None)
         return state
 
     def _stacked(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -445,29 +446,29 @@ class LiMoEAM(ExpertBank):
         logit, whose gradient (p - C_j) neither saturates nor skips experts outside the top-k."""
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
-        es, ds, cs, targets, counts = [], [], [], [], []
-        for t, (e, d, c_old) in enumerate(self.memory):
-            p = None if picks is None else picks[t]
-            if p is not None and p.numel() == 0:
-                continue
-            if p is not None:  # index_select: several times faster than advanced indexing here
-                p = p.to(e.device)
-                e, c_old = e.index_select(0, p), c_old.index_select(0, p)
-                d = None if d is None else d.index_select(0, p)
-            es.append(e)
-            ds.append(d)
-            cs.append(self._memory_ctx(t, e.shape[0]))
-            targets.append(c_old)
-            counts.append(e.shape[0])
-        J = max(c.shape[1] for c in targets)
-        x = torch.cat(es).float()  # (M, C_in)
-        dyn = None if ds[0] is None else torch.cat(ds).float()
-        ctx = None if cs[0] is None else torch.cat(cs)  # (M, D)
-        target = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in targets]).float()  # (M, J)
-        dev, reps = x.device, torch.tensor(counts, device=x.device)
-        width = torch.tensor([c.shape[1] for c in targets], device=dev).repeat_interleave(reps)  # (M,)
+        x_all, d_all, t_all, width_all, ctx_all, offsets = self._memory_cat()
+        sizes = [e.shape[0] for e, _, _ in self.memory]
+        dev = x_all.device
+        if picks is None:
+            counts, rows = sizes, None
+        else:  # the picked rows as indices into the concatenated memory: one gather per field
+            local = [torch.arange(m) if p is None else p.cpu() for p, m in zip(picks, sizes)]
+            counts = [len(p) for p in local]
+            rows = (torch.cat(local) + torch.tensor(offsets[:-1]).repeat_interleave(torch.tensor(counts))).to(dev)
+        reps = torch.tensor(counts, device=dev)
+        tasks = torch.arange(len(sizes), device=dev).repeat_interleave(reps)  # (M,) the stored task of each row
+
+        def take(t):
+            return None if t is None else (t if rows is None else t.index_select(0, rows))
+
+        width = width_all[tasks]  # (M,)
+        J = int(width.max())
+        x, dyn = take(x_all).float(), None if d_all is None else take(d_all).float()  # (M, C_in), (M, C)
+        ctx = None if ctx_all is None else ctx_all[tasks].float()  # (M, D)
+        target = take(t_all)[:, :J].float()  # (M, J), zero-padded past each row's j
         mask = torch.arange(J, device=dev)[None, :] < width[:, None]  # (M, J): columns 1..j of a task-j row
-        w = torch.tensor([1.0 / (n * len(counts)) for n in counts], device=dev).repeat_interleave(reps)  # (M,)
+        present = sum(1 for n in counts if n)  # tasks weighted equally; a task given no rows is left out
+        w = torch.tensor([1.0 / (n * present) if n else 0.0 for n in counts], device=dev).repeat_interleave(reps)  # (M,)
         zero = torch.zeros((), dtype=x.dtype, device=dev)
         if kind == "ce":
             logp = torch.log_softmax(self.router_logits(x, ctx), dim=-1)[:, :J]  # (M, J) of the dense softmax
@@ -477,6 +478,30 @@ class LiMoEAM(ExpertBank):
         c_now = self.coefficients(x, dyn, ctx)[:, :J]  # (M, J)
         err = torch.where(mask, c_now - target, zero)
         return (0.5 * (err ** 2).sum(-1) * w).sum()
+
+    def _memory_cat(self) -> tuple:
+        """The memory as one tensor per field, every task's rows in order, rebuilt only when a task
+        is stored (it holds a second copy of the memory, not pickled): inputs (M, C_in), dynamics
+        (M, C) or None, coefficients (M, J) zero-padded to the widest j, each task's j (T,), its
+        instruction (T, D) or None, and the row offsets of the tasks (T + 1 ints)."""
+        key = (id(self.memory), len(self.memory), self.memory[-1][0].data_ptr())
+        cached = getattr(self, "_replay_cat", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        es, ds, cs = zip(*self.memory)
+        J = max(c.shape[1] for c in cs)
+        x = torch.cat(es)
+        d = None if ds[0] is None else torch.cat(ds)
+        t = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in cs])
+        width = torch.tensor([c.shape[1] for c in cs], device=x.device)
+        langs = [self.memory_instruction[i] if i < len(self.memory_instruction) else None for i in range(len(cs))]
+        ctx = None if langs[0] is None else torch.stack(langs)
+        offsets = [0]
+        for e in es:
+            offsets.append(offsets[-1] + e.shape[0])
+        out = (x, d, t, width, ctx, offsets)
+        self._replay_cat = (key, out)
+        return out
 
     def memory_mean(self) -> torch.Tensor | None:
         """The mean of the stored tasks' mean router inputs (C_in,), tasks weighted equally; or None."""
