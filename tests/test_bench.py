@@ -50,6 +50,7 @@ def test_bench_cli(tmp_path, capsys):
     assert "100 experts: control step" in text  # the 100 / 10 ratios are printed
     res = json.loads(out.read_text())
     assert {"ratios_vs_tail", "replay_mb_per_task", "models", "data_loader", "eval_episodes_per_s"} <= set(res)
+    assert res["provenance"]["cpu_capability"] and res["provenance"]["torch"]  # which machine and kernels timed it
     assert set(res["eval_episodes_per_s"]) == {"1", "2", "4"}
     # quick stores every window (no cap): the memory of a 1,000-window task is reported, not zero
     assert res["replay_rows_per_task"] == 1000 and res["replay_mb_per_task"] > 1

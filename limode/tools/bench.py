@@ -32,6 +32,7 @@ from limode.learners.limode import replay_picks
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 from limode.policy.rollout import RolloutPolicy
+from limode.utils import provenance
 
 BENCH_PRESETS = ("small", "paper")
 SCALING = (10, 30, 100)  # lifelong expert counts of the cost-versus-tasks figures ("scaling")
@@ -419,7 +420,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
                                   "train_step_replay": _round_ratio(replay_ms[n]["replay"], replay_ms[SCALING[0]]["replay"]),
                                   "train_step_replay_split": _round_ratio(replay_ms[n]["replay_split"],
                                                                           replay_ms[SCALING[0]]["replay_split"])}})
-    res = {"preset": preset, "device": _device_name(device), "threads": torch.get_num_threads(),
+    res = {"preset": preset, "device": _device_name(device), "provenance": provenance(), "threads": torch.get_num_threads(),
            "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
            "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
            "ratio_spreads": spreads, "noisy": noisy,
