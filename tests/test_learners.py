@@ -321,6 +321,13 @@ def test_replay_picks_per_task_or_split_over_the_stored_tasks():
 
     rng = np.random.default_rng(0)
     sizes = [500, 3, 700, 900]
+    # the default draws what LiMoDE drew before the option existed, and leaves the generator alike
+    before = np.random.default_rng(7)
+    expected = [torch.from_numpy(before.integers(0, m, 256)) if m > 256 else None for m in sizes]
+    after = np.random.default_rng(7)
+    got = replay_picks(sizes, 256, False, after)
+    assert all((a is None and b is None) or torch.equal(a, b) for a, b in zip(got, expected))
+    assert before.integers(0, 10 ** 9) == after.integers(0, 10 ** 9)
     per_task = replay_picks(sizes, 256, False, rng)  # the default: 256 rows from each task
     assert per_task[1] is None and [len(p) for i, p in enumerate(per_task) if i != 1] == [256] * 3
     for batch in (256, 6, 2):  # split: batch rows in all, batch // 4 or one more per task
@@ -346,9 +353,9 @@ def test_coefficient_replay_keeps_old_tasks_routing_while_the_next_task_trains()
     _, without, _ = _limode_two_tasks(replay_epochs=0, perturb=True, epochs=10)
     assert without["coef_dist"][0] > 0.05  # the perturbation moved task 0's coefficients
     assert with_replay["coef_dist"][0] < 0.5 * without["coef_dist"][0]
-    # split (one stored task: its rows are the whole mini-batch), the same protection
+    # split with one stored task draws the per-task mini-batch, the same rows: the same run
     learner, split, _ = _limode_two_tasks(replay_epochs=10, perturb=True, epochs=10, replay_split=True)
-    assert split["coef_dist"][0] < 0.5 * without["coef_dist"][0]
+    assert split["coef_dist"] == with_replay["coef_dist"]
     assert [len(p) for p in learner.replay_picks()] == [2, 2]  # two tasks stored: 4 rows in all
 
 

@@ -156,7 +156,7 @@ def _replay_loss_per_task(b, picks, kind):
 
 
 @pytest.mark.parametrize("kind", ["mse", "ce"])
-@pytest.mark.parametrize("context", [False, True])
+@pytest.mark.parametrize("context", [False, True, "top_any"])
 def test_replay_loss_gathered_from_one_memory_equals_the_per_task_loop_bit_for_bit(kind, context):
     """L_RS gathers its rows from the memory concatenated once per stored task: loss and router
     gradient equal the per-task loop's exactly (so runs keep their records), for whole tasks,
@@ -166,29 +166,49 @@ def test_replay_loss_gathered_from_one_memory_equals_the_per_task_loop_bit_for_b
     from limode.learners.limode import replay_picks
     from limode.moe.limoeam import instruction_context
 
-    b = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2, context_dim=6 if context else None)
+    top_any, context = context == "top_any", context is True
+    b = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2, context_dim=6 if context else None,
+                routing="top_any" if top_any else "top_k", dyn_dim=5 if top_any else None)
     rng = np.random.default_rng(0)
-    for t, m in enumerate([40, 7, 65, 30]):
+
+    def store(m):
+        b.remember(torch.randn(m, 16), d=torch.randn(m, 5) if top_any else None,
+                   ctx=torch.randn(1, 6).expand(m, -1) if context else None)
+
+    for m in [40, 7, 65, 30]:
         b.add_expert()
-        b.remember(torch.randn(m, 16), ctx=torch.randn(1, 6).expand(m, -1) if context else None)
+        store(m)
     b.add_expert()
     with torch.no_grad():
         b.router.add_(torch.randn_like(b.router))
         if context:
             b.context_router.add_(torch.randn_like(b.context_router))
-    params = [b.router] + ([b.context_router] if context else [])
+        if top_any:
+            b.threshold.weight.add_(torch.randn_like(b.threshold.weight))
+    params = [p for p in b.router_parameters() if p.requires_grad]
     sizes = b.memory_sizes()
+    empty = torch.tensor([], dtype=torch.long)
     cases = [None, [None] * 4, replay_picks(sizes, 16, False, rng), replay_picks(sizes, 3, True, rng),
-             replay_picks(sizes, 256, True, rng)]
+             replay_picks(sizes, 256, True, rng), [torch.tensor([1, 1]), None, None, empty], [empty, empty, None, empty]]
     assert any(p is not None and p.numel() == 0 for p in cases[3])  # 3 rows over 4 tasks: one left out
     with instruction_context(None):
         for picks in cases:
             new, old = b.replay_loss(picks, kind), _replay_loss_per_task(b, picks, kind)
             assert torch.equal(new, old)
-            for g_new, g_old in zip(torch.autograd.grad(new, params), torch.autograd.grad(old, params)):
-                assert torch.equal(g_new, g_old)
-        b.remember(torch.randn(9, 16), ctx=torch.randn(1, 6).expand(9, -1) if context else None)  # rebuilt
+            # (the cross-entropy replay does not read top-any's threshold: no gradient there)
+            for g_new, g_old in zip(torch.autograd.grad(new, params, allow_unused=True),
+                                    torch.autograd.grad(old, params, allow_unused=True)):
+                assert (g_new is None and g_old is None) or torch.equal(g_new, g_old)
+        store(9)  # a fifth task: the concatenated memory is rebuilt
         assert torch.equal(b.replay_loss(None, kind), _replay_loss_per_task(b, None, kind))
+        b.memory[0] = (b.memory[0][0] * 2, b.memory[0][1], b.memory[0][2])  # an entry replaced in place: rebuilt too
+        assert torch.equal(b.replay_loss(None, kind), _replay_loss_per_task(b, None, kind))
+    with pytest.raises(IndexError, match="outside its task's memory"):
+        b.replay_loss([torch.tensor([40]), None, None, None, None], kind)  # task 0 holds rows 0..39
+    assert "_replay_cat" not in b.__getstate__()  # the concatenated copy is not pickled
+    assert float(b.replay_loss([empty] * 5, kind)) == 0.0
+    b.clear_memory()
+    assert b.replay_loss(None, kind).item() == 0.0 and b._replay_cat is None
 
 
 def test_frozen_router_and_shared_expert_ablations():
@@ -442,7 +462,7 @@ def test_grouped_path_equals_the_dense_path_in_value_and_gradient(top_k):
     for i, (a, c) in enumerate(zip(g_g, g_d)):
         assert c.abs().sum() > 0 or (i == 3 and top_k == 1)  # top-1's coefficient is 1: no router gradient
         # a weight's gradient sums 5,120 tokens' terms, which the two paths add in another order:
-        # fp32 rounding of that sum (seen at 2.4e-4 relative on one CPU), not a missing term
+        # the tolerance is fp32 rounding of such a sum, far below what a missing term would give
         torch.testing.assert_close(a, c, rtol=1e-3, atol=1e-4 * float(c.abs().max()))
 
 

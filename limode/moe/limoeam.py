@@ -440,35 +440,43 @@ class LiMoEAM(ExpertBank):
     def replay_loss(self, picks: list[torch.Tensor | None] | None = None, kind: str = "mse") -> torch.Tensor:
         """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2 (kind "mse", the paper's), tasks
         weighted equally; `picks`: per stored task the rows of its memory to use (a mini-batch;
-        empty: the task is left out), None for all of them. Every stored task's rows go through the router in one call: the
-        targets C_j are padded to the widest j and masked. kind "ce" (beyond the paper): the
+        empty: the task is left out), None for all of them. Every stored task's rows go through
+        the router in one call: the targets C_j are padded to the widest j and masked. kind "ce" (beyond the paper): the
         cross-entropy -sum_t C_j(e)_t log p(e)_t with p the dense softmax over every expert's
         logit, whose gradient (p - C_j) neither saturates nor skips experts outside the top-k."""
         if not self.memory or self.shared_expert:
             return self.base.weight.new_zeros(())
-        x_all, d_all, t_all, width_all, ctx_all, offsets = self._memory_cat()
-        sizes = [e.shape[0] for e, _, _ in self.memory]
+        x_all, d_all, t_all, widths, ctx_all, offsets = self._memory_cat()
+        sizes = [b - a for a, b in zip(offsets, offsets[1:])]
         dev = x_all.device
         if picks is None:
             counts, rows = sizes, None
         else:  # the picked rows as indices into the concatenated memory: one gather per field
             local = [torch.arange(m) if p is None else p.cpu() for p, m in zip(picks, sizes)]
             counts = [len(p) for p in local]
-            rows = (torch.cat(local) + torch.tensor(offsets[:-1]).repeat_interleave(torch.tensor(counts))).to(dev)
-        reps = torch.tensor(counts, device=dev)
-        tasks = torch.arange(len(sizes), device=dev).repeat_interleave(reps)  # (M,) the stored task of each row
+            local = torch.cat(local)
+            reps = torch.tensor(counts)
+            limit = torch.tensor(sizes).repeat_interleave(reps)
+            if local.numel() and (local.min() < 0 or (local >= limit).any()):
+                raise IndexError(f"L_RS picks: a row outside its task's memory (task sizes {sizes})")
+            rows = (local + torch.tensor(offsets[:-1]).repeat_interleave(reps)).to(dev)
+        present = sum(1 for n in counts if n)  # tasks weighted equally; a task given no rows is left out
+        if not present:
+            return self.base.weight.new_zeros(())
+        # per-row bookkeeping built on the CPU from Python ints, moved once (no device sync)
+        reps = torch.tensor(counts)
+        tasks = torch.arange(len(sizes)).repeat_interleave(reps).to(dev)  # (M,) the stored task of each row
+        J = max(w for w, n in zip(widths, counts) if n)
 
         def take(t):
-            return None if t is None else (t if rows is None else t.index_select(0, rows))
+            return t if rows is None else t.index_select(0, rows)
 
-        width = width_all[tasks]  # (M,)
-        J = int(width.max())
+        width = torch.tensor(widths).repeat_interleave(reps).to(dev)  # (M,)
         x, dyn = take(x_all).float(), None if d_all is None else take(d_all).float()  # (M, C_in), (M, C)
-        ctx = None if ctx_all is None else ctx_all[tasks].float()  # (M, D)
+        ctx = None if ctx_all is None else ctx_all.index_select(0, tasks).float()  # (M, D)
         target = take(t_all)[:, :J].float()  # (M, J), zero-padded past each row's j
         mask = torch.arange(J, device=dev)[None, :] < width[:, None]  # (M, J): columns 1..j of a task-j row
-        present = sum(1 for n in counts if n)  # tasks weighted equally; a task given no rows is left out
-        w = torch.tensor([1.0 / (n * present) if n else 0.0 for n in counts], device=dev).repeat_interleave(reps)  # (M,)
+        w = torch.tensor([1.0 / (n * present) if n else 0.0 for n in counts]).repeat_interleave(reps).to(dev)  # (M,)
         zero = torch.zeros((), dtype=x.dtype, device=dev)
         if kind == "ce":
             logp = torch.log_softmax(self.router_logits(x, ctx), dim=-1)[:, :J]  # (M, J) of the dense softmax
@@ -480,28 +488,34 @@ class LiMoEAM(ExpertBank):
         return (0.5 * (err ** 2).sum(-1) * w).sum()
 
     def _memory_cat(self) -> tuple:
-        """The memory as one tensor per field, every task's rows in order, rebuilt only when a task
-        is stored (it holds a second copy of the memory, not pickled): inputs (M, C_in), dynamics
-        (M, C) or None, coefficients (M, J) zero-padded to the widest j, each task's j (T,), its
-        instruction (T, D) or None, and the row offsets of the tasks (T + 1 ints)."""
-        key = (id(self.memory), len(self.memory), self.memory[-1][0].data_ptr())
+        """The memory as one tensor per field, every task's rows in order: inputs (M, C_in),
+        dynamics (M, C) or None, coefficients (M, J) zero-padded to the widest j, each task's j
+        (list), its instruction (T, D) or None, and the tasks' row offsets (T + 1 ints). Rebuilt
+        whenever an entry of `memory` or `memory_instruction` is not the one it was built from;
+        a second copy of the memory in RAM, not pickled."""
+        entries, langs = list(self.memory), list(self.memory_instruction)
         cached = getattr(self, "_replay_cat", None)
-        if cached is not None and cached[0] == key:
-            return cached[1]
-        es, ds, cs = zip(*self.memory)
+        if (cached is not None and len(cached[0]) == len(entries) and len(cached[1]) == len(langs)
+                and all(a is b for a, b in zip(cached[0], entries)) and all(a is b for a, b in zip(cached[1], langs))):
+            return cached[2]
+        self._replay_cat = None  # the old copy goes before the new one is built
+        es, ds, cs = zip(*entries)
         J = max(c.shape[1] for c in cs)
         x = torch.cat(es)
         d = None if ds[0] is None else torch.cat(ds)
         t = torch.cat([torch.nn.functional.pad(c, (0, J - c.shape[1])) for c in cs])
-        width = torch.tensor([c.shape[1] for c in cs], device=x.device)
-        langs = [self.memory_instruction[i] if i < len(self.memory_instruction) else None for i in range(len(cs))]
-        ctx = None if langs[0] is None else torch.stack(langs)
+        lang = [langs[i] if i < len(langs) else None for i in range(len(cs))]
+        ctx = None if lang[0] is None else torch.stack(lang)
         offsets = [0]
         for e in es:
             offsets.append(offsets[-1] + e.shape[0])
-        out = (x, d, t, width, ctx, offsets)
-        self._replay_cat = (key, out)
+        out = (x, d, t, [c.shape[1] for c in cs], ctx, offsets)
+        self._replay_cat = (entries, langs, out)
         return out
+
+    def clear_memory(self) -> None:
+        """Forget every stored task's replay memory (and its concatenated copy)."""
+        self.memory, self.memory_instruction, self._replay_cat = [], [], None
 
     def memory_mean(self) -> torch.Tensor | None:
         """The mean of the stored tasks' mean router inputs (C_in,), tasks weighted equally; or None."""

@@ -354,7 +354,7 @@ def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int
     for n in SCALING:
         models[f"limode_stage2_{n}"][0].to("cpu")
         for b in models[f"limode_stage2_{n}"][1]:
-            b.memory, b.memory_instruction = [], []
+            b.clear_memory()
     return times
 
 
