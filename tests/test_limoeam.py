@@ -68,6 +68,43 @@ def test_output_is_pretrained_plus_weighted_experts():
     torch.testing.assert_close(b(x), ref, rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize("variant", ["plain", "expert_limit", "context"])
+def test_inference_with_many_experts_computes_the_selected_ones_and_equals_the_mixture(variant):
+    """From GROUPED_MIN_EXPERTS experts on, a small inference call (a control step) routes first
+    and computes each token's k experts only: equal to W_pre x + sum_j C_j(x) dE_j(x) over all
+    experts, with `expert_limit` (diagnostics) and instruction routing too."""
+    from limode.moe import limoeam
+    from limode.moe.limoeam import instruction_context
+
+    torch.manual_seed(0)
+    b = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2, context_dim=6 if variant == "context" else None)
+    for _ in range(limoeam.GROUPED_MIN_EXPERTS + 4):
+        b.add_expert()
+    randomize(b)
+    with torch.no_grad():
+        b.router.normal_()
+        if b.context_router is not None:
+            b.context_router.normal_()
+    if variant == "expert_limit":
+        b.expert_limit = 5
+    x = torch.randn(3, 10, 16)
+    lang = torch.randn(3, 6) if variant == "context" else None
+    b.eval()
+    calls = []
+    keep = b._gathered
+    b._gathered = lambda t: calls.append(1) or keep(t)
+    with torch.no_grad(), instruction_context(lang):
+        assert not b.grouped(30)  # small enough for the dense path's size rule
+        out = b(x)
+        xf = x.reshape(-1, 16)
+        C = b.coefficients(xf)
+        ref = b.base(xf) + sum(C[:, j:j + 1] * (xf @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(b.n_experts))
+    assert calls and (C > 0).sum(-1).max() == 2
+    if variant == "expert_limit":
+        assert (C[:, 5:] == 0).all()
+    torch.testing.assert_close(out.reshape(-1, 8), ref, rtol=1e-5, atol=1e-5)
+
+
 def test_replay_loss_zero_when_router_unchanged_and_positive_after_drift():
     b = bank(top_k=2)
     for _ in range(3):

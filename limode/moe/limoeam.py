@@ -163,6 +163,7 @@ class ExpertBank(nn.Module):
         state["_cache"] = None  # derived: not shipped to rollout workers
         state.pop("_grouped_cache", None)
         state.pop("_replay_cat", None)
+        state.pop("_all_grouped_cache", None)
         return state
 
     def _stacked(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -380,6 +381,8 @@ class LiMoEAM(ExpertBank):
         if (self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert
                 or self.grouped(x.numel() // x.shape[-1])):
             return super().forward(x)
+        if self.n_experts >= GROUPED_MIN_EXPERTS and self.routing == "top_k" and not torch.compiler.is_compiling():
+            return self._gathered(x)
         # inference: W_pre, all experts' A and the router in ONE matmul (weights fused and cached),
         # so a LiMoEAM layer issues as many matmuls as a LoRA layer does
         W, b, B = self._fused()
@@ -394,6 +397,39 @@ class LiMoEAM(ExpertBank):
         z = h[:, d_out:d_out + n * r].reshape(-1, n, r) * C.unsqueeze(-1)  # (N, n, r)
         y = torch.addmm(h[:, :d_out], z.reshape(-1, n * r), B)
         return y.reshape(*shape[:-1], d_out)
+
+    def _gathered(self, x: torch.Tensor) -> torch.Tensor:
+        """Top-k inference with many experts on a call too small for the grouped path (a control
+        step): route first, then compute each token's k selected experts only, instead of every
+        expert's rank slice for every token (the fused path's work grows with the experts)."""
+        shape = x.shape
+        xf = x.reshape(-1, shape[-1])  # (N, C_in)
+        logits = self.router_logits(xf)  # (N, n)
+        limit = getattr(self, "expert_limit", None)
+        if limit is not None and limit < logits.shape[1]:  # as _coefs: later experts left out
+            logits = logits.masked_fill(torch.arange(logits.shape[1], device=logits.device) >= limit, float("-inf"))
+        vals, ids = logits.topk(min(self.top_k, self.n_experts), dim=-1)  # (N, k)
+        w = softmax_rows(vals)  # the non-zero coefficients of _topk_softmax, exactly
+        A3, B3 = self._all_grouped()  # (n, C_in, r), (n, r, C_out)
+        z = torch.bmm(xf.unsqueeze(1).expand(-1, ids.shape[1], -1).reshape(-1, 1, xf.shape[1]),
+                      A3.index_select(0, ids.reshape(-1))).reshape(ids.shape[0], -1) * w.repeat_interleave(self.rank, dim=1)  # (N, k r)
+        Bs = B3.index_select(0, ids.reshape(-1)).reshape(ids.shape[0], -1, B3.shape[2])  # (N, k r, C_out)
+        y = torch.baddbmm(self.base(xf).unsqueeze(1), z.unsqueeze(1), Bs).squeeze(1)
+        return y.reshape(*shape[:-1], -1)
+
+    def _all_grouped(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every expert (the trainable one last) as A3 (n, C_in, r), B3 (n, r, C_out), cached until
+        a weight changes."""
+        key = (self.n_experts, self.A_old.data_ptr(), self.A_old._version, self.A_new.data_ptr(), self.A_new._version,
+               self.B_old.data_ptr(), self.B_old._version, self.B_new.data_ptr(), self.B_new._version)
+        cached = getattr(self, "_all_grouped_cache", None)
+        if cached is None or cached[0] != key:
+            with torch.no_grad():
+                A, B, _ = self._stacked()
+                n, r = self.n_experts, self.rank
+                cached = self._all_grouped_cache = (key, A.reshape(-1, n, r).transpose(0, 1).contiguous(),
+                                                    B.reshape(n, r, -1).contiguous())
+        return cached[1], cached[2]
 
     def _fused_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         A, B, _ = self._stacked()
