@@ -310,11 +310,13 @@ def test_fused_inference_path_matches_training_path_and_follows_weight_updates()
         torch.testing.assert_close(b(x), ref, rtol=1e-4, atol=1e-5)
 
 
-def test_inference_after_a_fused_optimiser_step_uses_the_new_weights():
+@pytest.mark.parametrize("n", [3, 20])
+def test_inference_after_a_fused_optimiser_step_uses_the_new_weights(n):
     """AdamW(fused=True) changes weights without bumping their version counters: after a training
-    step (module in train mode), eval-mode inference must not serve the old fused weights."""
+    step (module in train mode), eval-mode inference must not serve the old cached weights (the
+    fused ones; with 20 experts the gathered path's stacked ones)."""
     b = bank(top_k=2)
-    for _ in range(3):
+    for _ in range(n):
         b.add_expert()
     randomize(b)
     x = torch.randn(9, 16)
@@ -327,7 +329,7 @@ def test_inference_after_a_fused_optimiser_step_uses_the_new_weights():
     opt.step()
     b.eval()
     C = b.coefficients(x)
-    ref = b.base(x) + sum(C[:, j:j + 1] * (x @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(3))
+    ref = b.base(x) + sum(C[:, j:j + 1] * (x @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(n))
     with torch.no_grad():
         after = b(x)
     assert not torch.allclose(after, before)

@@ -145,6 +145,7 @@ class ExpertBank(nn.Module):
         # (AdamW(fused=True)) updates the weights in place without bumping their version counters
         if mode:
             self._cache = None
+            self._all_grouped_cache = None  # LiMoEAM's gathered-inference copy holds the trainable expert too
         return super().train(mode)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
