@@ -232,6 +232,7 @@ def test_replay_loss_gathered_from_one_memory_equals_the_per_task_loop_bit_for_b
         for picks in cases:
             new, old = b.replay_loss(picks, kind), _replay_loss_per_task(b, picks, kind)
             assert torch.equal(new, old)
+            assert torch.equal(b.replay_loss(b.replay_rows(picks), kind), new)  # rows made once, as LiMoDE does
             # (the cross-entropy replay does not read top-any's threshold: no gradient there)
             for g_new, g_old in zip(torch.autograd.grad(new, params, allow_unused=True),
                                     torch.autograd.grad(old, params, allow_unused=True)):
@@ -242,6 +243,11 @@ def test_replay_loss_gathered_from_one_memory_equals_the_per_task_loop_bit_for_b
         assert torch.equal(b.replay_loss(None, kind), _replay_loss_per_task(b, None, kind))
     with pytest.raises(IndexError, match="outside its task's memory"):
         b.replay_loss([torch.tensor([40]), None, None, None, None], kind)  # task 0 holds rows 0..39
+    other = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2)  # rows made for another memory are refused
+    other.add_expert()
+    other.remember(torch.randn(40, 16))
+    with pytest.raises(ValueError, match="rows per task"):
+        other.replay_loss(b.replay_rows(None), kind)
     assert "_replay_cat" not in b.__getstate__()  # the concatenated copy is not pickled
     assert float(b.replay_loss([empty] * 5, kind)) == 0.0
     b.clear_memory()

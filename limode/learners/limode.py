@@ -204,7 +204,10 @@ class LiMoDE(AdapterLearner):
     replay_kind = "mse"  # the paper's L_RS (limode_plus: a choice)
 
     def replay_loss(self, picks=None) -> torch.Tensor:
-        return torch.stack([b.replay_loss(picks, self.replay_kind) for b in self.banks]).sum()
+        """L_RS summed over the layers; the picked rows' bookkeeping is built once for all of them."""
+        first = self.banks[0]
+        rows = first.replay_rows(picks) if first.memory and not first.shared_expert else picks
+        return torch.stack([b.replay_loss(rows, self.replay_kind) for b in self.banks]).sum()
 
     def after_router_step(self) -> None:
         """After every optimiser step that moves the routers (training and after-task replay)."""

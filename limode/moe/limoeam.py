@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -320,12 +321,16 @@ class LiMoEAM(ExpertBank):
         q = e / (S + (1.0 - a) * e).clamp(min=1e-30)
         return m * q
 
-    def _coefs(self, logits: torch.Tensor, dyn: torch.Tensor | None) -> torch.Tensor:
+    def _limited(self, logits: torch.Tensor) -> torch.Tensor:
+        """logits (N, n) with the experts from `expert_limit` on left out (-inf), as before they
+        existed (diagnostics); unchanged without a limit."""
         limit = getattr(self, "expert_limit", None)  # absent on layers pickled before it existed
-        if limit is not None and limit < logits.shape[1]:
-            # diagnostics: the experts from `expert_limit` on are left out, as before they existed
-            logits = logits.masked_fill(torch.arange(logits.shape[1], device=logits.device) >= limit,
-                                        float("-inf"))
+        if limit is None or limit >= logits.shape[1]:
+            return logits
+        return logits.masked_fill(torch.arange(logits.shape[1], device=logits.device) >= limit, float("-inf"))
+
+    def _coefs(self, logits: torch.Tensor, dyn: torch.Tensor | None) -> torch.Tensor:
+        logits = self._limited(logits)
         if self.routing == "top_any" and dyn is not None:
             return self._top_any(logits, dyn)
         return self._topk_softmax(logits)
@@ -371,11 +376,18 @@ class LiMoEAM(ExpertBank):
     def _old_grouped(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The frozen experts as A3 (n-1, C_in, r), B3 (n-1, r, C_out), cached until they change."""
         key = (self.n_experts, self.A_old.data_ptr(), self.A_old._version, self.B_old.data_ptr(), self.B_old._version)
-        cached = getattr(self, "_grouped_cache", None)
+        return self._per_expert("_grouped_cache", key, self.n_experts - 1, lambda: (self.A_old, self.B_old))
+
+    def _per_expert(self, attr: str, key: tuple, n: int, weights) -> tuple[torch.Tensor, torch.Tensor]:
+        """weights() -> A (C_in, n r), B (n r, C_out) laid out per expert as A3 (n, C_in, r),
+        B3 (n, r, C_out), kept in `attr` until `key` (what the copy was made from) changes."""
+        cached = getattr(self, attr, None)
         if cached is None or cached[0] != key:
-            n, r = self.n_experts - 1, self.rank
-            cached = self._grouped_cache = (key, self.A_old.reshape(-1, n, r).transpose(0, 1).contiguous(),
-                                            self.B_old.reshape(n, r, -1).contiguous())
+            with torch.no_grad():
+                A, B = weights()
+                cached = (key, A.reshape(-1, n, self.rank).transpose(0, 1).contiguous(),
+                          B.reshape(n, self.rank, -1).contiguous())
+            setattr(self, attr, cached)
         return cached[1], cached[2]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -405,10 +417,7 @@ class LiMoEAM(ExpertBank):
         expert's rank slice for every token (the fused path's work grows with the experts)."""
         shape = x.shape
         xf = x.reshape(-1, shape[-1])  # (N, C_in)
-        logits = self.router_logits(xf)  # (N, n)
-        limit = getattr(self, "expert_limit", None)
-        if limit is not None and limit < logits.shape[1]:  # as _coefs: later experts left out
-            logits = logits.masked_fill(torch.arange(logits.shape[1], device=logits.device) >= limit, float("-inf"))
+        logits = self._limited(self.router_logits(xf))  # (N, n)
         vals, ids = logits.topk(min(self.top_k, self.n_experts), dim=-1)  # (N, k)
         w = softmax_rows(vals)  # the non-zero coefficients of _topk_softmax, exactly
         A3, B3 = self._all_grouped()  # (n, C_in, r), (n, r, C_out)
@@ -423,14 +432,7 @@ class LiMoEAM(ExpertBank):
         a weight changes."""
         key = (self.n_experts, self.A_old.data_ptr(), self.A_old._version, self.A_new.data_ptr(), self.A_new._version,
                self.B_old.data_ptr(), self.B_old._version, self.B_new.data_ptr(), self.B_new._version)
-        cached = getattr(self, "_all_grouped_cache", None)
-        if cached is None or cached[0] != key:
-            with torch.no_grad():
-                A, B, _ = self._stacked()
-                n, r = self.n_experts, self.rank
-                cached = self._all_grouped_cache = (key, A.reshape(-1, n, r).transpose(0, 1).contiguous(),
-                                                    B.reshape(n, r, -1).contiguous())
-        return cached[1], cached[2]
+        return self._per_expert("_all_grouped_cache", key, self.n_experts, lambda: self._stacked()[:2])
 
     def _fused_weights(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         A, B, _ = self._stacked()
@@ -474,16 +476,12 @@ class LiMoEAM(ExpertBank):
         lang = self.memory_instruction[t] if t < len(self.memory_instruction) else None
         return None if lang is None else lang.float().expand(m, -1)
 
-    def replay_loss(self, picks: list[torch.Tensor | None] | None = None, kind: str = "mse") -> torch.Tensor:
-        """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2 (kind "mse", the paper's), tasks
-        weighted equally; `picks`: per stored task the rows of its memory to use (a mini-batch;
-        empty: the task is left out), None for all of them. Every stored task's rows go through
-        the router in one call: the targets C_j are padded to the widest j and masked. kind "ce" (beyond the paper): the
-        cross-entropy -sum_t C_j(e)_t log p(e)_t with p the dense softmax over every expert's
-        logit, whose gradient (p - C_j) neither saturates nor skips experts outside the top-k."""
-        if not self.memory or self.shared_expert:
-            return self.base.weight.new_zeros(())
-        x_all, d_all, t_all, widths, ctx_all, offsets = self._memory_cat()
+    def replay_rows(self, picks: list[torch.Tensor | None] | None = None) -> "ReplayRows":
+        """The rows of one L_RS mini-batch in the concatenated memory, with their bookkeeping:
+        `picks` per stored task the rows of its memory (empty: the task is left out), None for
+        all of them. Every layer of a policy stores the same number of rows per task (a row is one
+        token of one window), so one ReplayRows serves all of them."""
+        x_all, _, _, widths, _, offsets = self._memory_cat()
         sizes = [b - a for a, b in zip(offsets, offsets[1:])]
         dev = x_all.device
         if picks is None:
@@ -498,22 +496,43 @@ class LiMoEAM(ExpertBank):
                 raise IndexError(f"L_RS picks: a row outside its task's memory (task sizes {sizes})")
             rows = (local + torch.tensor(offsets[:-1]).repeat_interleave(reps)).to(dev)
         present = sum(1 for n in counts if n)  # tasks weighted equally; a task given no rows is left out
-        if not present:
-            return self.base.weight.new_zeros(())
         # per-row bookkeeping built on the CPU from Python ints, moved once (no device sync)
         reps = torch.tensor(counts)
-        tasks = torch.arange(len(sizes)).repeat_interleave(reps).to(dev)  # (M,) the stored task of each row
-        J = max(w for w, n in zip(widths, counts) if n)
+        return ReplayRows(
+            sizes=tuple(sizes), rows=rows, present=present,
+            J=max((w for w, n in zip(widths, counts) if n), default=0),
+            tasks=torch.arange(len(sizes)).repeat_interleave(reps).to(dev),
+            width=torch.tensor(widths).repeat_interleave(reps).to(dev),
+            weight=torch.tensor([1.0 / (n * present) if n else 0.0 for n in counts]).repeat_interleave(reps).to(dev))
+
+    def replay_loss(self, picks: "list[torch.Tensor | None] | ReplayRows | None" = None,
+                    kind: str = "mse") -> torch.Tensor:
+        """L_RS = E_(e, C_j) 1/2 ||C_n(e)_{1:j} - C_j(e)||^2 (kind "mse", the paper's), tasks
+        weighted equally; `picks`: per stored task the rows of its memory to use (a mini-batch;
+        empty: the task is left out), None for all of them, or those rows as `replay_rows` made
+        them (once for every layer). Every stored task's rows go through the router in one call:
+        the targets C_j are padded to the widest j and masked. kind "ce" (beyond the paper): the
+        cross-entropy -sum_t C_j(e)_t log p(e)_t with p the dense softmax over every expert's
+        logit, whose gradient (p - C_j) neither saturates nor skips experts outside the top-k."""
+        if not self.memory or self.shared_expert:
+            return self.base.weight.new_zeros(())
+        x_all, d_all, t_all, _, ctx_all, _ = self._memory_cat()
+        plan = picks if isinstance(picks, ReplayRows) else self.replay_rows(picks)
+        if plan.sizes != tuple(self.memory_sizes()):
+            raise ValueError(f"L_RS rows made for memories of {list(plan.sizes)} rows per task; "
+                             f"this layer stores {self.memory_sizes()}")
+        if not plan.present:
+            return self.base.weight.new_zeros(())
+        J, rows, dev = plan.J, plan.rows, x_all.device
 
         def take(t):
             return t if rows is None else t.index_select(0, rows)
 
-        width = torch.tensor(widths).repeat_interleave(reps).to(dev)  # (M,)
         x, dyn = take(x_all).float(), None if d_all is None else take(d_all).float()  # (M, C_in), (M, C)
-        ctx = None if ctx_all is None else ctx_all.index_select(0, tasks).float()  # (M, D)
+        ctx = None if ctx_all is None else ctx_all.index_select(0, plan.tasks).float()  # (M, D)
         target = take(t_all)[:, :J].float()  # (M, J), zero-padded past each row's j
-        mask = torch.arange(J, device=dev)[None, :] < width[:, None]  # (M, J): columns 1..j of a task-j row
-        w = torch.tensor([1.0 / (n * present) if n else 0.0 for n in counts]).repeat_interleave(reps).to(dev)  # (M,)
+        mask = torch.arange(J, device=dev)[None, :] < plan.width[:, None]  # (M, J): columns 1..j of a task-j row
+        w = plan.weight  # (M,)
         zero = torch.zeros((), dtype=x.dtype, device=dev)
         if kind == "ce":
             logp = torch.log_softmax(self.router_logits(x, ctx), dim=-1)[:, :J]  # (M, J) of the dense softmax
@@ -599,6 +618,17 @@ class LiMoEAM(ExpertBank):
         lang = self.memory_instruction + [None] * (len(self.memory) - len(self.memory_instruction))
         return [sum(t.numel() * t.element_size() for t in (*entry, c) if t is not None)
                 for entry, c in zip(self.memory, lang)]
+
+
+class ReplayRows(NamedTuple):
+    """One L_RS mini-batch (`LiMoEAM.replay_rows`): indices into the concatenated memory."""
+    sizes: tuple  # rows stored per task, as the rows were made for
+    rows: torch.Tensor | None  # (M,) the picked rows; None: every row
+    present: int  # tasks with at least one row (each weighted 1 / present)
+    J: int  # the widest stored coefficient vector among them
+    tasks: torch.Tensor  # (M,) each row's stored task
+    width: torch.Tensor  # (M,) each row's j (its task's number of experts when stored)
+    weight: torch.Tensor  # (M,) 1 / (rows of its task x present)
 
 
 def _f32(t: torch.Tensor | None) -> torch.Tensor | None:

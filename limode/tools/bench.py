@@ -338,7 +338,8 @@ def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int
                 loss = pol(batch)[0]
                 if kind != "plain":
                     picks = replay_picks(banks[0].memory_sizes(), lc.replay_batch, kind == "replay_split", rng)
-                    loss = loss + lc.replay_weight * torch.stack([b.replay_loss(picks) for b in banks]).sum()
+                    rows = banks[0].replay_rows(picks)  # as LiMoDE.replay_loss: once for every layer
+                    loss = loss + lc.replay_weight * torch.stack([b.replay_loss(rows) for b in banks]).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
