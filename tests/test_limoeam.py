@@ -615,3 +615,45 @@ def test_centred_init_falls_back_to_the_task_mean_when_the_difference_cannot_win
     b.init_query_from(new_x, centre=b.memory_mean())
     assert not torch.equal(b.router[:, 1], before)  # not left at its random start
     assert float((b.coefficients(new_x)[:, 1] > 0).float().mean()) > 0.5
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_top_rows_equals_topk_in_values_indices_and_gradient(k):
+    """LiMoEAM's top-k by max passes (from GROUPED_MIN_EXPERTS experts on) picks what topk picks."""
+    from limode.moe import limoeam
+
+    torch.manual_seed(0)
+    for n in (limoeam.GROUPED_MIN_EXPERTS - 6, limoeam.GROUPED_MIN_EXPERTS + 84):
+        logits = torch.randn(300, n, requires_grad=True)
+        w = torch.randn(300, k)
+        got, want = limoeam.top_rows(logits, k), logits.topk(k, dim=-1)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+        g_got = torch.autograd.grad((got[0] * w).sum(), logits)[0]
+        g_want = torch.autograd.grad((want[0] * w).sum(), logits)[0]
+        assert torch.equal(g_got, g_want)
+
+
+def test_grouped_top_any_inference_equals_the_dense_path():
+    """Top-any inference with many experts takes the grouped path from the dense coefficients
+    (its gates are not a fixed k per token): equal to the all-experts path."""
+    from limode.moe import limoeam
+    from limode.moe.limoeam import dynamics_context
+
+    torch.manual_seed(0)
+    b = LiMoEAM(torch.nn.Linear(16, 16), rank=8, routing="top_any", dyn_dim=4)
+    for _ in range(limoeam.GROUPED_MIN_EXPERTS + 3):
+        b.add_expert()
+    randomize(b)
+    x, dyn = torch.randn(8, 64, 16), torch.randn(8, 64, 4)
+    outs = []
+    for work in (0, float("inf")):
+        keep = limoeam.GROUPED_MIN_WORK
+        limoeam.GROUPED_MIN_WORK = work
+        try:
+            with dynamics_context(dyn), torch.no_grad():
+                assert b.grouped(8 * 64) is (work == 0)
+                outs.append(b.mix(x.reshape(-1, 16), b.base(x.reshape(-1, 16))))
+        finally:
+            limoeam.GROUPED_MIN_WORK = keep
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-5)
+    assert (outs[0] - b.base(x.reshape(-1, 16))).abs().max() > 0.1  # the experts do contribute

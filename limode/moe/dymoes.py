@@ -95,20 +95,27 @@ def grouped_lowrank_mix(x: torch.Tensor, A3: torch.Tensor, B3: torch.Tensor, wei
     <dL/dy, dE_j(x)>, is not computed: top-k's zeros pass none on).
 
     x: (N, C_in); A3: (n, C_in, r), B3: (n, r, C_out) contiguous; weights: (N, n); add: (N, C_out)."""
-    N, n = weights.shape
-    base = x.new_zeros(N, B3.shape[-1]) if add is None else add
+    e, tok = weights.T.nonzero(as_tuple=True)  # (M,) each, expert-major: the grouped layout
+    return grouped_pairs_mix(x, A3, B3, tok, e, weights[tok, e], add)
+
+
+def grouped_pairs_mix(x: torch.Tensor, A3: torch.Tensor, B3: torch.Tensor, tok: torch.Tensor, e: torch.Tensor,
+                      w: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """`grouped_lowrank_mix` given its pairs: token tok[m] takes expert e[m] with weight w[m] (M,
+    each; e sorted, ascending). A router that picks each token's experts (top-k) hands its picks
+    over without a dense (N, n) weight matrix to search."""
+    base = x.new_zeros(x.shape[0], B3.shape[-1]) if add is None else add
     dev = x.device.type
     if torch.is_autocast_enabled(dev):  # grouped matmuls have no autocast rule: cast by hand
         dt = torch.get_autocast_dtype(dev)
-        x, A3, B3, weights = x.to(dt), A3.to(dt), B3.to(dt), weights.to(dt)
-    e, tok = weights.T.nonzero(as_tuple=True)  # (M,) each, expert-major: the grouped layout
+        x, A3, B3, w = x.to(dt), A3.to(dt), B3.to(dt), w.to(dt)
     if e.numel() == 0:
         return base
-    counts = torch.bincount(e, minlength=n)  # (n,)
+    counts = torch.bincount(e, minlength=A3.shape[0])  # (n,)
     used = counts.nonzero().squeeze(1)  # (g,) experts some token picked: a matmul per group is the cost
     ends = counts.index_select(0, used).cumsum(0).to(torch.int32)  # (g,) end row of each group
     A3, B3 = A3.index_select(0, used), B3.index_select(0, used)  # (g, C_in, r), (g, r, C_out)
-    z = torch._grouped_mm(x.index_select(0, tok), A3, offs=ends) * weights[tok, e].unsqueeze(-1)  # (M, r)
+    z = torch._grouped_mm(x.index_select(0, tok), A3, offs=ends) * w.unsqueeze(-1)  # (M, r)
     ys = torch._grouped_mm(z, B3, offs=ends)  # (M, C_out)
     return base.index_add(0, tok, ys.to(base.dtype))
 

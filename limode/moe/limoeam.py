@@ -37,7 +37,7 @@ from typing import NamedTuple
 import torch
 import torch.nn as nn
 
-from limode.moe.dymoes import grouped_lowrank_mix, lowrank_mix, softmax_rows
+from limode.moe.dymoes import grouped_lowrank_mix, grouped_pairs_mix, lowrank_mix, softmax_rows
 
 # From this many experts on, and where the dense path's work N n r (C_in + C_out) reaches
 # GROUPED_MIN_WORK, LiMoEAM computes each token's selected experts only (grouped_lowrank_mix), so
@@ -45,6 +45,19 @@ from limode.moe.dymoes import grouped_lowrank_mix, lowrank_mix, softmax_rows
 # cheaper than sorting tokens by expert (README, Efficiency: `limode bench` scaling).
 GROUPED_MIN_EXPERTS = 16
 GROUPED_MIN_WORK = 2 ** 23
+
+
+def top_rows(logits: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """logits.topk(k, dim=-1) for logits (N, n): (values (N, k), indices (N, k)), largest first.
+    From GROUPED_MIN_EXPERTS experts on and for k <= 2, by k max passes (torch's CPU topk is
+    several times slower there); the same values and, barring exact ties, indices and gradient."""
+    if k > 2 or logits.shape[1] < GROUPED_MIN_EXPERTS:
+        return logits.topk(k, dim=-1)
+    vals, ids = logits.max(-1, keepdim=True)  # (N, 1)
+    if k == 2:
+        v2, i2 = logits.scatter(-1, ids, float("-inf")).max(-1, keepdim=True)
+        vals, ids = torch.cat([vals, v2], -1), torch.cat([ids, i2], -1)
+    return vals, ids
 
 
 # (dyn (B, L, C), keep (Lq,) or None): the visual dynamics of the tokens the policy is running
@@ -302,7 +315,7 @@ class LiMoEAM(ExpertBank):
         k = min(self.top_k, logits.shape[1])
         if k == logits.shape[1]:
             return softmax_rows(logits)
-        vals, ids = logits.topk(k, dim=-1)  # (N, k)
+        vals, ids = top_rows(logits, k)  # (N, k)
         # softmax over the kept logits, scattered into place: the others get exactly 0
         return torch.zeros_like(logits).scatter_(-1, ids, softmax_rows(vals))
 
@@ -364,12 +377,22 @@ class LiMoEAM(ExpertBank):
         top_any = self.routing == "top_any" and not self.shared_expert
         if not top_any and (self.n_experts == 1 or self.shared_expert):
             return super().mix(xf, y)
-        C = self.coefficients(xf, dynamics_rows(xf.shape[0]) if top_any else None)  # (N, n)
         if self.grouped(xf.shape[0]):
             # the frozen experts grouped (their weights need no gradient), the trainable one as a LoRA
             A3, B3 = self._old_grouped()
-            y = grouped_lowrank_mix(xf, A3, B3, C[:, :-1], add=y)
-            return torch.addmm(y, (xf @ self.A_new) * C[:, -1:], self.B_new)
+            if top_any:
+                C = self.coefficients(xf, dynamics_rows(xf.shape[0]))  # (N, n)
+                y, c_new = grouped_lowrank_mix(xf, A3, B3, C[:, :-1], add=y), C[:, -1:]
+            else:  # top-k: the picks themselves, in the layout grouped_lowrank_mix would find them
+                ids, w = self._selected(xf)  # (N, k) each
+                old = ids < self.n_experts - 1
+                tok = torch.arange(ids.shape[0], device=ids.device).unsqueeze(1).expand_as(ids)[old]
+                e = ids[old]
+                order = e.argsort(stable=True)  # expert-major, tokens ascending
+                y = grouped_pairs_mix(xf, A3, B3, tok[order], e[order], w[old][order], add=y)
+                c_new = torch.where(old, 0.0, w).sum(-1, keepdim=True)  # (N, 1) the trainable expert's
+            return torch.addmm(y, (xf @ self.A_new) * c_new, self.B_new)
+        C = self.coefficients(xf, dynamics_rows(xf.shape[0]) if top_any else None)  # (N, n)
         A, B, idx = self._stacked()
         return lowrank_mix(xf, A, B, C, idx, add=y)
 
@@ -417,15 +440,19 @@ class LiMoEAM(ExpertBank):
         expert's rank slice for every token (the fused path's work grows with the experts)."""
         shape = x.shape
         xf = x.reshape(-1, shape[-1])  # (N, C_in)
-        logits = self._limited(self.router_logits(xf))  # (N, n)
-        vals, ids = logits.topk(min(self.top_k, self.n_experts), dim=-1)  # (N, k)
-        w = softmax_rows(vals)  # the non-zero coefficients of _topk_softmax, exactly
+        ids, w = self._selected(xf)  # (N, k)
         A3, B3 = self._all_grouped()  # (n, C_in, r), (n, r, C_out)
         z = torch.bmm(xf.unsqueeze(1).expand(-1, ids.shape[1], -1).reshape(-1, 1, xf.shape[1]),
                       A3.index_select(0, ids.reshape(-1))).reshape(ids.shape[0], -1) * w.repeat_interleave(self.rank, dim=1)  # (N, k r)
         Bs = B3.index_select(0, ids.reshape(-1)).reshape(ids.shape[0], -1, B3.shape[2])  # (N, k r, C_out)
         y = torch.baddbmm(self.base(xf).unsqueeze(1), z.unsqueeze(1), Bs).squeeze(1)
         return y.reshape(*shape[:-1], -1)
+
+    def _selected(self, xf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Top-k routing of xf (N, C_in): each token's experts (N, k) and their coefficients
+        (N, k), the non-zero entries of `_topk_softmax`'s, exactly."""
+        vals, ids = top_rows(self._limited(self.router_logits(xf)), min(self.top_k, self.n_experts))
+        return ids, softmax_rows(vals)
 
     def _all_grouped(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Every expert (the trainable one last) as A3 (n, C_in, r), B3 (n, r, C_out), cached until
