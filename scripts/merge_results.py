@@ -9,6 +9,10 @@ the file it came from. `FILE:er=er-random` takes that file's `er` under another 
 run with other learner settings, e.g. `--set er.memory=random`). Prints the table the README
 shows, grouped by what a method is told at evaluation (mean ± std over seeds, per-seed AUC,
 final row, curve maximum per task, trainable parameters).
+
+Files may also hold other seeds of the same method (seeds run as separate runs, `--seeds 1`):
+a method's seeds are then pooled (they must not overlap, and its learner settings must agree)
+and aggregated as one run of those seeds would be; every method must end with the same seeds.
 """
 from __future__ import annotations
 
@@ -17,8 +21,9 @@ import sys
 from pathlib import Path
 
 
-SHARED = ("benchmark", "preset", "seeds")
-IGNORED_CONFIG = {"methods", "learners", "jobs"}  # results do not depend on the number of parallel jobs
+SHARED = ("benchmark", "preset")
+# results do not depend on the number of parallel jobs; the seeds are checked per method
+IGNORED_CONFIG = {"methods", "learners", "jobs", "seeds"}
 
 
 def _config(res: dict) -> dict:
@@ -37,12 +42,13 @@ def _split(arg: str) -> tuple[Path, dict]:
 
 
 def merge(paths: list) -> dict:
+    from limode.eval.report import aggregate
+
     specs = [_split(str(p)) for p in paths]
     files = [(p, json.loads(Path(p).read_text()), ren) for p, ren in specs]
     first_p, first, _ = files[0]
     base_cfg = _config(first)
-    out = {k: first[k] for k in SHARED}
-    out.update(methods={}, sources={}, config=first["config"])
+    parts: dict[str, list] = {}  # method -> [(file, its name there, results)]
     for p, res, renames in files:
         for k in SHARED:
             if res[k] != first[k]:
@@ -51,13 +57,44 @@ def merge(paths: list) -> dict:
         for k in sorted(set(cfg) | set(base_cfg)):
             if cfg.get(k) != base_cfg.get(k):
                 raise SystemExit(f"{p}: config section {k!r} differs from {first_p}'s")
-        for method, rec in res["methods"].items():
-            m = renames.get(method, method)
-            if m in out["methods"]:
-                raise SystemExit(f"{p}: method {m!r} is already in {out['sources'][m]['file']}")
-            out["methods"][m] = rec
-            out["sources"][m] = {"file": str(p), "method": method, "provenance": res.get("provenance"),
-                                 "wall_s": res.get("wall_s"), "learner_config": _learners(res).get(method)}
+        for method in res["methods"]:
+            parts.setdefault(renames.get(method, method), []).append((p, method, res))
+    out = {k: first[k] for k in SHARED}
+    out.update(methods={}, sources={}, config=first["config"])
+    seeds_of = {}
+    for m, got in parts.items():
+        seeds = [s for _, _, res in got for s in res["seeds"]]
+        if len(set(seeds)) < len(seeds):
+            raise SystemExit(f"method {m!r}: seed(s) {sorted({s for s in seeds if seeds.count(s) > 1})} in more "
+                             f"than one of {[str(p) for p, _, _ in got]}")
+        settings = {json.dumps(_learners(res).get(method), sort_keys=True) for _, method, res in got}
+        if len(settings) > 1:
+            raise SystemExit(f"method {m!r}: its learner settings differ between {[str(p) for p, _, _ in got]}")
+        seeds_of[m] = sorted(seeds)
+        if len(got) == 1:
+            p, method, res = got[0]
+            out["methods"][m] = res["methods"][method]
+        else:  # seeds of separate runs: pooled, in seed order, and aggregated as one run's
+            rows = sorted(((s, p_seed, res["methods"][method]) for _, method, res in got
+                           for s, p_seed in zip(res["seeds"], res["methods"][method]["per_seed"])),
+                          key=lambda t: t[0])
+            static = ("tasks", "trainable_params", "total_params", "replay_bytes_per_task")
+            for s, _, rec in rows:
+                if any(rec[k] != rows[0][2][k] for k in static[:3]):
+                    raise SystemExit(f"method {m!r}: seed {s} learned other tasks or another model")
+            out["methods"][m] = aggregate([{**{k: rec[k] for k in static}, "eval_epochs": rec.get("eval_epochs"), **ps}
+                                           for _, ps, rec in rows],
+                                          [s for s, _, _ in rows])
+        out["sources"][m] = {"file": [str(p) for p, _, _ in got] if len(got) > 1 else str(got[0][0]),
+                             "method": got[0][1], "seeds": seeds_of[m],
+                             "provenance": [res.get("provenance") for _, _, res in got] if len(got) > 1
+                             else got[0][2].get("provenance"),
+                             "wall_s": [res.get("wall_s") for _, _, res in got] if len(got) > 1 else got[0][2].get("wall_s"),
+                             "learner_config": _learners(got[0][2]).get(got[0][1])}
+    if len({tuple(v) for v in seeds_of.values()}) > 1:
+        raise SystemExit("the methods end with different seeds: "
+                         + "; ".join(f"{m} {v}" for m, v in seeds_of.items()))
+    out["seeds"] = next(iter(seeds_of.values()))
     return out
 
 

@@ -1,0 +1,79 @@
+"""scripts/merge_results.py on a real run's results: seeds run separately pool into what one run
+of those seeds records; mismatches are refused."""
+import copy
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+RUN = ROOT / "results" / "evidence-limode-zen2-7ffdbc1.json"  # a 3-seed LiMoDE run
+
+
+def _one_seed(res: dict, i: int) -> dict:
+    """The results file a `--seeds S` run of seed i alone writes: its method records in
+    aggregate's one-seed layout."""
+    out = copy.deepcopy(res)
+    s = res["seeds"][i]
+    out["seeds"] = [s]
+    out["config"]["seeds"] = [s]
+    for m, rec in res["methods"].items():
+        ps = rec["per_seed"][i]
+        out["methods"][m] = {**{k: rec[k] for k in ("tasks", "trainable_params", "total_params",
+                                                  "replay_bytes_per_task", "eval_epochs")},
+                             "success_matrix": ps["success_matrix"], "curves": ps["curves"],
+                             "selected": ps["selected"], "metrics": ps["metrics"],
+                             "selected_epoch": [ps["selected_epoch"]], "per_seed": [ps]}
+    return out
+
+
+def _merge(tmp_path, *files):
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "merge_results.py"), str(tmp_path / "out.json"),
+                        *map(str, files)], capture_output=True, text=True)
+    return r, (json.loads((tmp_path / "out.json").read_text()) if r.returncode == 0 else None)
+
+
+def test_seeds_of_separate_runs_pool_into_the_three_seed_record(tmp_path):
+    res = json.loads(RUN.read_text())
+    paths = []
+    for i in (2, 0, 1):  # any order
+        paths.append(tmp_path / f"seed{i}.json")
+        paths[-1].write_text(json.dumps(_one_seed(res, i)))
+    r, merged = _merge(tmp_path, *paths)
+    assert r.returncode == 0, r.stderr
+    assert merged["seeds"] == res["seeds"]
+    want, got = res["methods"]["limode"], merged["methods"]["limode"]
+    for k in ("success_matrix", "selected_epoch", "eval_epochs", "tasks"):
+        assert got[k] == want[k], k
+    for k in ("curves", "selected"):
+        np.testing.assert_allclose(np.array(got[k], dtype=float), np.array(want[k], dtype=float), rtol=0, atol=1e-12)
+    for k in ("metrics", "metrics_std"):
+        assert got[k] == pytest.approx(want[k], abs=1e-12)
+    assert [p["seed"] for p in got["per_seed"]] == res["seeds"]
+    assert f"{want['metrics']['auc']:.3f} ± {want['metrics_std']['auc']:.3f}" in r.stdout
+    assert merged["sources"]["limode"]["seeds"] == res["seeds"] and len(merged["sources"]["limode"]["file"]) == 3
+
+
+def test_overlapping_seeds_other_settings_or_unequal_seed_sets_are_refused(tmp_path):
+    res = json.loads(RUN.read_text())
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(_one_seed(res, 0)))
+    b.write_text(json.dumps(_one_seed(res, 0)))
+    r, _ = _merge(tmp_path, a, b)
+    assert r.returncode != 0 and "more than one" in r.stderr
+    other = _one_seed(res, 1)
+    other["config"]["learners"]["limode"]["replay_split"] = True  # another variant under the same name
+    b.write_text(json.dumps(other))
+    r, _ = _merge(tmp_path, a, b)
+    assert r.returncode != 0 and "learner settings differ" in r.stderr
+    r, _ = _merge(tmp_path, a, f"{b}:limode=limode-split")  # a variant of its own, but of another seed
+    assert r.returncode != 0 and "different seeds" in r.stderr
+    other = _one_seed(res, 0)
+    other["config"]["learners"]["limode"]["replay_split"] = True
+    b.write_text(json.dumps(other))
+    r, merged = _merge(tmp_path, a, f"{b}:limode=limode-split")  # the variant on the same seed: a row of its own
+    assert r.returncode == 0, r.stderr
+    assert merged["seeds"] == [0] and set(merged["methods"]) == {"limode", "limode-split"}
