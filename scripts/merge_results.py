@@ -68,16 +68,17 @@ def merge(paths: list) -> dict:
             raise SystemExit(f"method {m!r}: seed(s) {sorted({s for s in seeds if seeds.count(s) > 1})} in more "
                              f"than one of {[str(p) for p, _, _ in got]}")
         settings = {json.dumps(_learners(res).get(method), sort_keys=True) for _, method, res in got}
-        if len(settings) > 1:
-            raise SystemExit(f"method {m!r}: its learner settings differ between {[str(p) for p, _, _ in got]}")
-        seeds_of[m] = sorted(seeds)
+        if len({method for _, method, _ in got}) > 1 or len(settings) > 1:
+            raise SystemExit(f"method {m!r}: another learner or other learner settings in {[str(p) for p, _, _ in got]}")
         if len(got) == 1:
             p, method, res = got[0]
             out["methods"][m] = res["methods"][method]
+            seeds_of[m] = [ps.get("seed", s) for ps, s in zip(res["methods"][method]["per_seed"], res["seeds"])]
         else:  # seeds of separate runs: pooled, in seed order, and aggregated as one run's
-            rows = sorted(((s, p_seed, res["methods"][method]) for _, method, res in got
+            rows = sorted(((p_seed.get("seed", s), p_seed, res["methods"][method]) for _, method, res in got
                            for s, p_seed in zip(res["seeds"], res["methods"][method]["per_seed"])),
                           key=lambda t: t[0])
+            seeds_of[m] = [s for s, _, _ in rows]
             static = ("tasks", "trainable_params", "total_params", "replay_bytes_per_task")
             for s, _, rec in rows:
                 if any(rec[k] != rows[0][2][k] for k in static[:3]):
@@ -92,9 +93,10 @@ def merge(paths: list) -> dict:
                              "wall_s": [res.get("wall_s") for _, _, res in got] if len(got) > 1 else got[0][2].get("wall_s"),
                              "learner_config": _learners(got[0][2]).get(got[0][1])}
     if len({tuple(v) for v in seeds_of.values()}) > 1:
-        raise SystemExit("the methods end with different seeds: "
+        raise SystemExit("the methods end with different seeds (or in another order): "
                          + "; ".join(f"{m} {v}" for m, v in seeds_of.items()))
     out["seeds"] = next(iter(seeds_of.values()))
+    out["config"] = {**first["config"], "seeds": out["seeds"]}
     return out
 
 

@@ -617,20 +617,51 @@ def test_centred_init_falls_back_to_the_task_mean_when_the_difference_cannot_win
     assert float((b.coefficients(new_x)[:, 1] > 0).float().mean()) > 0.5
 
 
-@pytest.mark.parametrize("k", [1, 2, 3])
+@pytest.mark.parametrize("k", [1, 2])
 def test_top_rows_equals_topk_in_values_indices_and_gradient(k):
-    """LiMoEAM's top-k by max passes (from GROUPED_MIN_EXPERTS experts on) picks what topk picks."""
+    """LiMoEAM's top-k by max passes (from GROUPED_MIN_EXPERTS experts on) picks what topk picks,
+    and never one expert twice when a row has fewer finite logits than k (expert_limit = 1)."""
     from limode.moe import limoeam
 
     torch.manual_seed(0)
-    for n in (limoeam.GROUPED_MIN_EXPERTS - 6, limoeam.GROUPED_MIN_EXPERTS + 84):
-        logits = torch.randn(300, n, requires_grad=True)
-        w = torch.randn(300, k)
-        got, want = limoeam.top_rows(logits, k), logits.topk(k, dim=-1)
-        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
-        g_got = torch.autograd.grad((got[0] * w).sum(), logits)[0]
-        g_want = torch.autograd.grad((want[0] * w).sum(), logits)[0]
-        assert torch.equal(g_got, g_want)
+    n = limoeam.GROUPED_MIN_EXPERTS + 84
+    logits = torch.randn(300, n, requires_grad=True)
+    w = torch.randn(300, k)
+    got, want = limoeam.top_rows(logits, k), logits.topk(k, dim=-1)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+    g_got = torch.autograd.grad((got[0] * w).sum(), logits)[0]
+    g_want = torch.autograd.grad((want[0] * w).sum(), logits)[0]
+    assert torch.equal(g_got, g_want)
+    one = torch.full((4, n), float("-inf"))
+    one[torch.arange(4), torch.tensor([0, 5, n - 1, 0])] = 1.0  # one finite logit per row
+    vals, ids = limoeam.top_rows(one, k)
+    assert torch.equal(vals[:, 0], torch.ones(4)) and (ids[:, 0] == torch.tensor([0, 5, n - 1, 0])).all()
+    assert k == 1 or (ids[:, 0] != ids[:, 1]).all()
+
+
+@pytest.mark.parametrize("routing", ["top_k", "top_any"])
+def test_expert_limit_of_one_gives_the_first_expert_all_weight_with_many_experts(routing):
+    """The forgetting probe routes as after task 1 (`expert_limit` = 1, top-2): with many experts
+    the first expert's coefficient must still be 1 on every path (dense training, fused and
+    gathered inference; top-any layers without published dynamics fall back to top-k)."""
+    from limode.moe import limoeam
+
+    torch.manual_seed(0)
+    b = LiMoEAM(torch.nn.Linear(16, 16), rank=8, top_k=2, routing=routing, dyn_dim=4 if routing == "top_any" else None)
+    for _ in range(limoeam.GROUPED_MIN_EXPERTS + 2):
+        b.add_expert()
+    randomize(b)
+    b.expert_limit = 1
+    x = torch.randn(3, 7, 16)
+    C = b.coefficients(x.reshape(-1, 16))
+    assert torch.equal(C[:, 0], torch.ones(21)) and C[:, 1:].abs().sum() == 0
+    A, B = b.expert(0)
+    want = b.base(x) + x @ A @ B
+    b.train()
+    torch.testing.assert_close(b(x), want, rtol=1e-5, atol=1e-5)
+    b.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(b(x), want, rtol=1e-5, atol=1e-5)
 
 
 def test_grouped_top_any_inference_equals_the_dense_path():

@@ -44,7 +44,7 @@ def test_seeds_of_separate_runs_pool_into_the_three_seed_record(tmp_path):
         paths[-1].write_text(json.dumps(_one_seed(res, i)))
     r, merged = _merge(tmp_path, *paths)
     assert r.returncode == 0, r.stderr
-    assert merged["seeds"] == res["seeds"]
+    assert merged["seeds"] == res["seeds"] == merged["config"]["seeds"]
     want, got = res["methods"]["limode"], merged["methods"]["limode"]
     for k in ("success_matrix", "selected_epoch", "eval_epochs", "tasks"):
         assert got[k] == want[k], k
@@ -68,7 +68,7 @@ def test_overlapping_seeds_other_settings_or_unequal_seed_sets_are_refused(tmp_p
     other["config"]["learners"]["limode"]["replay_split"] = True  # another variant under the same name
     b.write_text(json.dumps(other))
     r, _ = _merge(tmp_path, a, b)
-    assert r.returncode != 0 and "learner settings differ" in r.stderr
+    assert r.returncode != 0 and "other learner settings" in r.stderr
     r, _ = _merge(tmp_path, a, f"{b}:limode=limode-split")  # a variant of its own, but of another seed
     assert r.returncode != 0 and "different seeds" in r.stderr
     other = _one_seed(res, 0)

@@ -92,7 +92,8 @@ def grouped_lowrank_mix(x: torch.Tensor, A3: torch.Tensor, B3: torch.Tensor, wei
     (token, expert) pairs, sorted by expert, go through two grouped matmuls, so the cost grows with
     the pairs (N k under top-k routing), not with the experts (N n). Equal to lowrank_mix in value
     and in the gradients of x, the weights' non-zero entries and A3, B3 (a zero weight's gradient,
-    <dL/dy, dE_j(x)>, is not computed: top-k's zeros pass none on).
+    <dL/dy, dE_j(x)>, is not computed: a router whose zeros pass no gradient on, as top-k's and
+    inference's, is served exactly).
 
     x: (N, C_in); A3: (n, C_in, r), B3: (n, r, C_out) contiguous; weights: (N, n); add: (N, C_out)."""
     e, tok = weights.T.nonzero(as_tuple=True)  # (M,) each, expert-major: the grouped layout

@@ -40,7 +40,7 @@ import torch.nn as nn
 from limode.moe.dymoes import grouped_lowrank_mix, grouped_pairs_mix, lowrank_mix, softmax_rows
 
 # From this many experts on, and where the dense path's work N n r (C_in + C_out) reaches
-# GROUPED_MIN_WORK, LiMoEAM computes each token's selected experts only (grouped_lowrank_mix), so
+# GROUPED_MIN_WORK, LiMoEAM computes each token's selected experts only (grouped_pairs_mix), so
 # its cost stays flat in the number of tasks learned; below, computing every expert's slice is
 # cheaper than sorting tokens by expert (README, Efficiency: `limode bench` scaling).
 GROUPED_MIN_EXPERTS = 16
@@ -50,12 +50,15 @@ GROUPED_MIN_WORK = 2 ** 23
 def top_rows(logits: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """logits.topk(k, dim=-1) for logits (N, n): (values (N, k), indices (N, k)), largest first.
     From GROUPED_MIN_EXPERTS experts on and for k <= 2, by k max passes (torch's CPU topk is
-    several times slower there); the same values and, barring exact ties, indices and gradient."""
+    several times slower there); the same values and gradient, and the same indices unless two
+    logits of a row are equal (then another of the equal ones may be picked; never one twice)."""
     if k > 2 or logits.shape[1] < GROUPED_MIN_EXPERTS:
         return logits.topk(k, dim=-1)
     vals, ids = logits.max(-1, keepdim=True)  # (N, 1)
     if k == 2:
         v2, i2 = logits.scatter(-1, ids, float("-inf")).max(-1, keepdim=True)
+        # a row with one finite logit (expert_limit = 1): its second pick is any other expert
+        i2 = torch.where(i2 == ids, (ids + 1) % logits.shape[1], i2)
         vals, ids = torch.cat([vals, v2], -1), torch.cat([ids, i2], -1)
     return vals, ids
 
@@ -383,7 +386,7 @@ class LiMoEAM(ExpertBank):
             if top_any:
                 C = self.coefficients(xf, dynamics_rows(xf.shape[0]))  # (N, n)
                 y, c_new = grouped_lowrank_mix(xf, A3, B3, C[:, :-1], add=y), C[:, -1:]
-            else:  # top-k: the picks themselves, in the layout grouped_lowrank_mix would find them
+            else:  # top-k: the picks themselves as pairs, expert-major (a zero-weight pick adds 0)
                 ids, w = self._selected(xf)  # (N, k) each
                 old = ids < self.n_experts - 1
                 tok = torch.arange(ids.shape[0], device=ids.device).unsqueeze(1).expand_as(ids)[old]
