@@ -632,10 +632,12 @@ def test_top_rows_equals_topk_in_values_indices_and_gradient(k):
     g_got = torch.autograd.grad((got[0] * w).sum(), logits)[0]
     g_want = torch.autograd.grad((want[0] * w).sum(), logits)[0]
     assert torch.equal(g_got, g_want)
-    one = torch.full((4, n), float("-inf"))
-    one[torch.arange(4), torch.tensor([0, 5, n - 1, 0])] = 1.0  # one finite logit per row
+    assert logits.numel() >= limoeam.TOP_ROWS_MIN  # the max passes, not topk
+    where = torch.tensor([0, 5, n - 1, 0]).repeat(25)
+    one = torch.full((100, n), float("-inf"))
+    one[torch.arange(100), where] = 1.0  # one finite logit per row
     vals, ids = limoeam.top_rows(one, k)
-    assert torch.equal(vals[:, 0], torch.ones(4)) and (ids[:, 0] == torch.tensor([0, 5, n - 1, 0])).all()
+    assert torch.equal(vals[:, 0], torch.ones(100)) and (ids[:, 0] == where).all()
     assert k == 1 or (ids[:, 0] != ids[:, 1]).all()
 
 
@@ -652,9 +654,10 @@ def test_expert_limit_of_one_gives_the_first_expert_all_weight_with_many_experts
         b.add_expert()
     randomize(b)
     b.expert_limit = 1
-    x = torch.randn(3, 7, 16)
+    x = torch.randn(4, 128, 16)  # enough logits for top_rows' max passes
+    assert x.numel() // 16 * b.n_experts >= limoeam.TOP_ROWS_MIN
     C = b.coefficients(x.reshape(-1, 16))
-    assert torch.equal(C[:, 0], torch.ones(21)) and C[:, 1:].abs().sum() == 0
+    assert torch.equal(C[:, 0], torch.ones(512)) and C[:, 1:].abs().sum() == 0
     A, B = b.expert(0)
     want = b.base(x) + x @ A @ B
     b.train()

@@ -45,14 +45,16 @@ from limode.moe.dymoes import grouped_lowrank_mix, grouped_pairs_mix, lowrank_mi
 # cheaper than sorting tokens by expert (README, Efficiency: `limode bench` scaling).
 GROUPED_MIN_EXPERTS = 16
 GROUPED_MIN_WORK = 2 ** 23
+TOP_ROWS_MIN = 2 ** 13  # logits from which top_rows' max passes beat topk (docs/speed.md)
 
 
 def top_rows(logits: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """logits.topk(k, dim=-1) for logits (N, n): (values (N, k), indices (N, k)), largest first.
-    From GROUPED_MIN_EXPERTS experts on and for k <= 2, by k max passes (torch's CPU topk is
-    several times slower there); the same values and gradient, and the same indices unless two
-    logits of a row are equal (then another of the equal ones may be picked; never one twice)."""
-    if k > 2 or logits.shape[1] < GROUPED_MIN_EXPERTS:
+    From GROUPED_MIN_EXPERTS experts and TOP_ROWS_MIN logits on and for k <= 2, by k max passes
+    (torch's CPU topk is several times slower there, faster on a control step's few tokens); the
+    same values and gradient, and the same indices unless two logits of a row are equal (then
+    another of the equal ones may be picked; never one twice)."""
+    if k > 2 or logits.shape[1] < GROUPED_MIN_EXPERTS or logits.numel() < TOP_ROWS_MIN:
         return logits.topk(k, dim=-1)
     vals, ids = logits.max(-1, keepdim=True)  # (N, 1)
     if k == 2:
