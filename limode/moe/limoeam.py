@@ -391,10 +391,12 @@ class LiMoEAM(ExpertBank):
             else:  # top-k: the picks themselves as pairs, expert-major (a zero-weight pick adds 0)
                 ids, w = self._selected(xf)  # (N, k) each
                 old = ids < self.n_experts - 1
-                tok = torch.arange(ids.shape[0], device=ids.device).unsqueeze(1).expand_as(ids)[old]
-                e = ids[old]
+                pick = old.reshape(-1).nonzero().squeeze(1)  # (M,) the frozen experts' picks, token-major
+                e = ids.reshape(-1).index_select(0, pick)
                 order = e.argsort(stable=True)  # expert-major, tokens ascending
-                y = grouped_pairs_mix(xf, A3, B3, tok[order], e[order], w[old][order], add=y)
+                pick = pick.index_select(0, order)
+                y = grouped_pairs_mix(xf, A3, B3, pick // ids.shape[1], e.index_select(0, order),
+                                      w.reshape(-1).index_select(0, pick), add=y)
                 c_new = torch.where(old, 0.0, w).sum(-1, keepdim=True)  # (N, 1) the trainable expert's
             return torch.addmm(y, (xf @ self.A_new) * c_new, self.B_new)
         C = self.coefficients(xf, dynamics_rows(xf.shape[0]) if top_any else None)  # (N, n)
@@ -516,20 +518,18 @@ class LiMoEAM(ExpertBank):
         x_all, _, _, widths, _, offsets = self._memory_cat()
         sizes = [b - a for a, b in zip(offsets, offsets[1:])]
         dev = x_all.device
-        if picks is None:
-            counts, rows = sizes, None
-        else:  # the picked rows as indices into the concatenated memory: one gather per field
-            local = [torch.arange(m) if p is None else p.cpu() for p, m in zip(picks, sizes)]
-            counts = [len(p) for p in local]
+        local = None if picks is None else [torch.arange(m) if p is None else p.cpu() for p, m in zip(picks, sizes)]
+        counts = sizes if local is None else [len(p) for p in local]
+        # per-row bookkeeping built on the CPU from Python ints, moved once (no device sync)
+        reps = torch.tensor(counts)
+        rows = None
+        if local is not None:  # the picked rows as indices into the concatenated memory: one gather per field
             local = torch.cat(local)
-            reps = torch.tensor(counts)
             limit = torch.tensor(sizes).repeat_interleave(reps)
             if local.numel() and (local.min() < 0 or (local >= limit).any()):
                 raise IndexError(f"L_RS picks: a row outside its task's memory (task sizes {sizes})")
             rows = (local + torch.tensor(offsets[:-1]).repeat_interleave(reps)).to(dev)
         present = sum(1 for n in counts if n)  # tasks weighted equally; a task given no rows is left out
-        # per-row bookkeeping built on the CPU from Python ints, moved once (no device sync)
-        reps = torch.tensor(counts)
         return ReplayRows(
             sizes=tuple(sizes), rows=rows, present=present,
             J=max((w for w, n in zip(widths, counts) if n), default=0),
