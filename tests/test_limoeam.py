@@ -254,6 +254,41 @@ def test_replay_loss_gathered_from_one_memory_equals_the_per_task_loop_bit_for_b
     assert b.replay_loss(None, kind).item() == 0.0 and b._replay_cat is None
 
 
+def test_replay_memory_is_held_once_as_views_of_its_concatenated_copy():
+    """After L_RS has concatenated the memory, each stored task's entry is a view of that copy
+    (the same values, one copy in RAM); a task stored later is appended, and the next L_RS
+    rebuilds the copy with the new task and views it again."""
+    import pickle
+
+    b = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2, routing="top_any", dyn_dim=5)
+
+    def storages():
+        return {t.untyped_storage().data_ptr() for entry in b.memory for t in entry if t is not None}
+
+    for m in [40, 7, 65]:
+        b.add_expert()
+        b.remember(torch.randn(m, 16), d=torch.randn(m, 5))
+    b.add_expert()
+    before = [tuple(None if t is None else t.clone() for t in entry) for entry in b.memory]
+    nbytes = b.memory_bytes()
+    loss = b.replay_loss()
+    x_all, d_all, t_all = b._memory_cat()[:3]
+    assert storages() == {t.untyped_storage().data_ptr() for t in (x_all, d_all, t_all)}
+    for entry, old in zip(b.memory, before):
+        assert all(torch.equal(a, o) for a, o in zip(entry, old))
+    assert b.memory_bytes() == nbytes and b.memory_sizes() == [40, 7, 65]
+    b.remember(torch.randn(9, 16), d=torch.randn(9, 5))
+    assert len(storages()) == 3 + 3  # the new task's own tensors until the next L_RS
+    assert torch.equal(b.replay_loss(), b.replay_loss())  # rebuilt once, then cached
+    x_all = b._memory_cat()[0]
+    assert len(storages()) == 3 and x_all.shape[0] == 40 + 7 + 65 + 9
+    assert torch.equal(b.memory[3][0], x_all[-9:])
+    # pickled (a run's resume state), the views come back with the same values and L_RS
+    again = pickle.loads(pickle.dumps(b))
+    assert all(torch.equal(a, o) for entry, other in zip(again.memory, b.memory) for a, o in zip(entry, other))
+    assert torch.equal(again.replay_loss(), b.replay_loss()) and loss.item() >= 0
+
+
 def test_frozen_router_and_shared_expert_ablations():
     b = bank(frozen_router=True)
     b.add_expert()

@@ -580,7 +580,7 @@ class LiMoEAM(ExpertBank):
         dynamics (M, C) or None, coefficients (M, J) zero-padded to the widest j, each task's j
         (list), its instruction (T, D) or None, and the tasks' row offsets (T + 1 ints). Rebuilt
         whenever an entry of `memory` or `memory_instruction` is not the one it was built from;
-        a second copy of the memory in RAM, not pickled."""
+        then `memory`'s entries become views of it, so the memory is held once in RAM."""
         entries, langs = list(self.memory), list(self.memory_instruction)
         cached = getattr(self, "_replay_cat", None)
         if (cached is not None and len(cached[0]) == len(entries) and len(cached[1]) == len(langs)
@@ -598,7 +598,11 @@ class LiMoEAM(ExpertBank):
         for e in es:
             offsets.append(offsets[-1] + e.shape[0])
         out = (x, d, t, [c.shape[1] for c in cs], ctx, offsets)
-        self._replay_cat = (entries, langs, out)
+        # the same values as views (the entries' own tensors are then freed); the list is mutated
+        # in place, so a caller holding `memory` sees the views too
+        self.memory[:] = [(x[a:b], None if d is None else d[a:b], t[a:b, :c.shape[1]])
+                          for a, b, c in zip(offsets, offsets[1:], cs)]
+        self._replay_cat = (list(self.memory), langs, out)
         return out
 
     def clear_memory(self) -> None:
