@@ -1,0 +1,108 @@
+"""Whether this machine computes the floats another one did: a short, fixed computation of each
+kind a run does, hashed. Two machines that print the same hashes train and evaluate along the
+same trajectory for this code (the same records, bit for bit); another hash means another
+trajectory (results comparable in distribution, not equal). A few seconds on 2 cores.
+
+    python scripts/float_fingerprint.py [--json FILE]
+
+- `train`: the small presets' DyMoES policy (seed 0) trained 20 AdamW steps on a fixed random
+  batch, then LiMoDE with 10 lifelong experts on it 10 steps with coefficient replay over 9
+  stored tasks: a hash of every parameter's bytes after the steps.
+- `env`: Meta-World push-wall from one held-out layout, 150 steps of the scripted expert's
+  actions: a hash of the observations' bytes (MuJoCo's physics, no torch).
+
+It prints the CPU, torch's vector kernels (`cpu_capability`) and the float-related environment
+variables it was run under (MKL_CBWR, ATEN_CPU_CAPABILITY, ONEDNN_MAX_CPU_ISA), which change
+which kernels run and so the hashes.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import time
+
+import numpy as np
+import torch
+
+ENV_VARS = ("MKL_CBWR", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
+
+
+def _digest(arrays) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
+def train_hash() -> str:
+    from limode.learners.limode import replay_picks
+    from limode.tools import bench as B
+
+    torch.manual_seed(0)
+    s = B.setup("small")
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    pol = B._policy(s.cfg, s.shapes, s.action_dim, "dymoes")
+    batch = B._train_batch(s, 8, "cpu")  # drawn from the global generator, seeded above
+    opt = torch.optim.AdamW(pol.parameters(), lr=1e-3)
+    pol.train()
+    for _ in range(20):
+        loss = pol(batch)[0]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    pol, banks = B._adapted("limode", s.cfg, pol, 10)
+    pol.train()
+    for b in banks:
+        for _ in range(9):
+            b.remember(torch.randn(64, b.base.in_features, generator=gen))
+    opt = torch.optim.AdamW([p for p in pol.parameters() if p.requires_grad], lr=1e-3)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        rows = banks[0].replay_rows(replay_picks(banks[0].memory_sizes(), 16, False, rng))
+        loss = pol(batch)[0] + torch.stack([b.replay_loss(rows) for b in banks]).sum()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return _digest(v.detach().float().numpy() for v in pol.state_dict().values())
+
+
+def env_hash(task: str = "push-wall-v3", steps: int = 150) -> str:
+    from limode.benchmarks import get_benchmark
+
+    bench = get_benchmark("metaworld")
+    env = bench.make_env(task, "state")
+    try:
+        expert, out = bench.expert(task), []
+        obs = env.reset(bench.eval_seed(task, 0))
+        for _ in range(steps):
+            out.extend(obs[k] for k in sorted(obs))
+            obs, _ = env.step(expert(env))
+        return _digest(out)
+    finally:
+        env.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", help="also write the result to this file")
+    args = ap.parse_args()
+    torch.set_num_threads(1)  # the presets' setting (another thread count splits sums otherwise)
+    from limode.utils import provenance
+
+    t0 = time.perf_counter()
+    prov = provenance()  # the hashes hold for this code: the commit is part of the answer
+    res = {**{k: prov.get(k) for k in ("cpu", "cpu_capability", "torch", "commit", "dirty")},
+           "env_vars": {k: os.environ.get(k) for k in ENV_VARS}, "train": train_hash(), "env": env_hash()}
+    res["seconds"] = round(time.perf_counter() - t0, 1)
+    print(json.dumps(res, indent=1))
+    if args.json:
+        from limode.utils import write_json_atomic
+
+        write_json_atomic(args.json, res)
+
+
+if __name__ == "__main__":
+    main()
