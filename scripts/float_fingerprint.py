@@ -1,19 +1,22 @@
 """Whether this machine computes the floats another one did: a short, fixed computation of each
-kind a run does, hashed. Two machines that print the same hashes train and evaluate along the
-same trajectory for this code (the same records, bit for bit); another hash means another
-trajectory (results comparable in distribution, not equal). A few seconds on 2 cores.
+kind a run does, hashed. Different hashes mean different trajectories (results comparable in
+distribution, not equal: the same code and seed train along another path). Equal hashes are
+necessary for equal records, not sufficient: they cover the small presets' policy on one thread
+(state observations, 64 wide), not the paper-scale or image policies, LIBERO's physics or a GPU.
+A few seconds on 2 cores.
 
     python scripts/float_fingerprint.py [--json FILE]
 
 - `train`: the small presets' DyMoES policy (seed 0) trained 20 AdamW steps on a fixed random
   batch, then LiMoDE with 10 lifelong experts on it 10 steps with coefficient replay over 9
-  stored tasks: a hash of every parameter's bytes after the steps.
+  stored tasks, then one control step in evaluation mode (the fused inference path): a hash of
+  every parameter's bytes and of the action.
 - `env`: Meta-World push-wall from one held-out layout, 150 steps of the scripted expert's
   actions: a hash of the observations' bytes (MuJoCo's physics, no torch).
 
-It prints the CPU, torch's vector kernels (`cpu_capability`) and the float-related environment
-variables it was run under (MKL_CBWR, ATEN_CPU_CAPABILITY, ONEDNN_MAX_CPU_ISA), which change
-which kernels run and so the hashes.
+It prints the CPU, torch's vector kernels (`cpu_capability`), the versions the hashes depend on
+and the environment variables that choose kernels (MKL_CBWR, MKL_ENABLE_INSTRUCTIONS,
+ATEN_CPU_CAPABILITY, ONEDNN_MAX_CPU_ISA, DNNL_MAX_CPU_ISA) it was run under.
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ import time
 import numpy as np
 import torch
 
-ENV_VARS = ("MKL_CBWR", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA")
+ENV_VARS = ("MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA")
 
 
 def _digest(arrays) -> str:
@@ -66,7 +69,10 @@ def train_hash() -> str:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-    return _digest(v.detach().float().numpy() for v in pol.state_dict().values())
+    pol.eval()
+    with torch.no_grad():
+        action = pol.select_action({k: v[:1] for k, v in batch["obs"].items()}, batch["lang"][:1])
+    return _digest([*(v.detach().float().numpy() for v in pol.state_dict().values()), np.asarray(action)])
 
 
 def env_hash(task: str = "push-wall-v3", steps: int = 150) -> str:
@@ -94,7 +100,11 @@ def main() -> None:
 
     t0 = time.perf_counter()
     prov = provenance()  # the hashes hold for this code: the commit is part of the answer
-    res = {**{k: prov.get(k) for k in ("cpu", "cpu_capability", "torch", "commit", "dirty")},
+    from importlib.metadata import version
+
+    versions = {"numpy": np.__version__, "mujoco": version("mujoco"), "metaworld": version("metaworld"),
+                "python": prov.get("python")}
+    res = {**{k: prov.get(k) for k in ("cpu", "cpu_capability", "torch", "commit", "dirty")}, **versions,
            "env_vars": {k: os.environ.get(k) for k in ENV_VARS}, "train": train_hash(), "env": env_hash()}
     res["seconds"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(res, indent=1))

@@ -1,8 +1,8 @@
 """The RAM the coefficient-replay memory takes, read from the process's resident set (VmRSS,
-Linux): the small bench's LiMoDE with TASKS + 1 lifelong experts stores ROWS random router inputs
-per layer for each of TASKS earlier tasks, then runs one L_RS over all of it (which concatenates
-the memory). Prints the memory's own size (`memory_bytes`) and how much the process grew when
-storing it and at the first L_RS.
+Linux) and its peak (VmHWM): the small bench's LiMoDE with TASKS + 1 lifelong experts stores
+ROWS random router inputs per layer for each of TASKS earlier tasks, then runs one L_RS over all
+of it (which concatenates the memory). Prints the memory's own size (`memory_bytes`), how much
+the process grew storing it and at the first L_RS, and how far its peak rose during that L_RS.
 
     python scripts/replay_memory_rss.py [--tasks 99] [--rows 1000]
 """
@@ -12,9 +12,10 @@ import os
 import torch
 
 
-def rss_mb() -> float:
+def rss_mb(field: str = "VmRSS") -> float:
+    """VmRSS (resident now) or VmHWM (the peak so far) of this process, MB."""
     with open(f"/proc/{os.getpid()}/status") as f:
-        return int(next(line for line in f if line.startswith("VmRSS")).split()[1]) / 1024
+        return int(next(line for line in f if line.startswith(field)).split()[1]) / 1024
 
 
 def main() -> None:
@@ -32,14 +33,15 @@ def main() -> None:
         for b in banks:
             for _ in range(args.tasks):
                 b.remember(torch.randn(args.rows, b.base.in_features))
-        stored = rss_mb()
+        stored, stored_peak = rss_mb(), rss_mb("VmHWM")
         rows = banks[0].replay_rows(None)
         for b in banks:
             b.replay_loss(rows)
-        replayed = rss_mb()
+        replayed, replayed_peak = rss_mb(), rss_mb("VmHWM")
     logical = sum(sum(b.memory_bytes()) for b in banks) / 2**20
     print(f"replay memory {logical:.0f} MB ({args.tasks} tasks x {args.rows} rows x {len(banks)} layers); "
-          f"the process grew {stored - start:.0f} MB storing it and {replayed - stored:.0f} MB more at the first L_RS")
+          f"the process grew {stored - start:.0f} MB storing it and {replayed - stored:.0f} MB more at the first L_RS "
+          f"(its peak rose {max(0.0, replayed_peak - stored_peak):.0f} MB there)")
 
 
 if __name__ == "__main__":

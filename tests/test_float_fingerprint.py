@@ -23,7 +23,7 @@ def test_fingerprint_repeats_on_one_machine_and_tells_another_kernel_choice(tmp_
     a, b = _run(tmp_path, "a"), _run(tmp_path, "b")
     assert a["train"] == b["train"] and a["env"] == b["env"]
     assert len(a["train"]) == 16 and a["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
-    assert set(a["env_vars"]) == {"MKL_CBWR", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA"}
+    assert {"MKL_CBWR", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA"} <= set(a["env_vars"])
     if a["cpu_capability"] == "DEFAULT":
         pytest.skip("torch already runs its default (unvectorised) kernels here")
     c = _run(tmp_path, "c", ATEN_CPU_CAPABILITY="default")

@@ -265,7 +265,7 @@ def test_replay_memory_is_held_once_as_views_of_its_concatenated_copy():
     def storages():
         return {t.untyped_storage().data_ptr() for entry in b.memory for t in entry if t is not None}
 
-    for m in [40, 7, 65]:
+    for m in [400, 70, 650]:
         b.add_expert()
         b.remember(torch.randn(m, 16), d=torch.randn(m, 5))
     b.add_expert()
@@ -276,17 +276,26 @@ def test_replay_memory_is_held_once_as_views_of_its_concatenated_copy():
     assert storages() == {t.untyped_storage().data_ptr() for t in (x_all, d_all, t_all)}
     for entry, old in zip(b.memory, before):
         assert all(torch.equal(a, o) for a, o in zip(entry, old))
-    assert b.memory_bytes() == nbytes and b.memory_sizes() == [40, 7, 65]
-    b.remember(torch.randn(9, 16), d=torch.randn(9, 5))
+    assert b.memory_bytes() == nbytes and b.memory_sizes() == [400, 70, 650]
+    b.remember(torch.randn(90, 16), d=torch.randn(90, 5))
     assert len(storages()) == 3 + 3  # the new task's own tensors until the next L_RS
-    assert torch.equal(b.replay_loss(), b.replay_loss())  # rebuilt once, then cached
+    b.replay_loss()
+    cat = b._replay_cat
+    b.replay_loss()
+    assert b._replay_cat is cat  # rebuilt once, then cached
     x_all = b._memory_cat()[0]
-    assert len(storages()) == 3 and x_all.shape[0] == 40 + 7 + 65 + 9
-    assert torch.equal(b.memory[3][0], x_all[-9:])
-    # pickled (a run's resume state), the views come back with the same values and L_RS
-    again = pickle.loads(pickle.dumps(b))
+    assert len(storages()) == 3 and x_all.shape[0] == 400 + 70 + 650 + 90
+    assert torch.equal(b.memory[3][0], x_all[-90:])
+    # pickled (a run's resume state), each entry carries its own rows, not the whole copy: the same
+    # values and L_RS come back, and the pickle is about the memory's size, not tasks x that size
+    blob = pickle.dumps(b)
+    empty = pickle.loads(blob)
+    empty.clear_memory()
+    assert len(blob) < len(pickle.dumps(empty)) + 1.2 * sum(b.memory_bytes())
+    again = pickle.loads(blob)
     assert all(torch.equal(a, o) for entry, other in zip(again.memory, b.memory) for a, o in zip(entry, other))
     assert torch.equal(again.replay_loss(), b.replay_loss()) and loss.item() >= 0
+    assert all(t.is_contiguous() for entry in pickle.loads(blob).memory for t in entry if t is not None)
 
 
 def test_frozen_router_and_shared_expert_ablations():

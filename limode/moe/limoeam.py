@@ -259,6 +259,13 @@ class LiMoEAM(ExpertBank):
             V = v if self.context_router is None else torch.cat([self.context_router.detach(), v], dim=1)
             self.context_router = nn.Parameter(V, requires_grad=not self.frozen_router)
 
+    def __getstate__(self):
+        state = super().__getstate__()
+        # entries may be views of the concatenated copy; pickled as views, each would carry all of
+        # that copy (a plain pickle: once per entry): as their own tensors they carry the memory once
+        state["memory"] = [tuple(None if t is None else t.clone() for t in entry) for entry in self.memory]
+        return state
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         for name in ("router", "context_router"):
             if prefix + name in state_dict and getattr(self, name) is not None:
@@ -580,13 +587,14 @@ class LiMoEAM(ExpertBank):
         dynamics (M, C) or None, coefficients (M, J) zero-padded to the widest j, each task's j
         (list), its instruction (T, D) or None, and the tasks' row offsets (T + 1 ints). Rebuilt
         whenever an entry of `memory` or `memory_instruction` is not the one it was built from;
-        then `memory`'s entries become views of it, so the memory is held once in RAM."""
+        then `memory`'s entries become views of it, so between rebuilds the memory is held once in
+        RAM (during one, this layer's old copy and its new one)."""
         entries, langs = list(self.memory), list(self.memory_instruction)
         cached = getattr(self, "_replay_cat", None)
         if (cached is not None and len(cached[0]) == len(entries) and len(cached[1]) == len(langs)
                 and all(a is b for a, b in zip(cached[0], entries)) and all(a is b for a, b in zip(cached[1], langs))):
             return cached[2]
-        self._replay_cat = None  # the old copy goes before the new one is built
+        self._replay_cat = None  # (the old copy stays while the entries view it: this layer's ~2x at a rebuild)
         es, ds, cs = zip(*entries)
         J = max(c.shape[1] for c in cs)
         x = torch.cat(es)
@@ -651,6 +659,8 @@ class LiMoEAM(ExpertBank):
         return out
 
     def memory_bytes(self) -> list[int]:
+        """Per stored task: the bytes of its entries (inputs, dynamics, coefficients, instruction);
+        the concatenated copy's zero padding of the coefficients is not counted."""
         lang = self.memory_instruction + [None] * (len(self.memory) - len(self.memory_instruction))
         return [sum(t.numel() * t.element_size() for t in (*entry, c) if t is not None)
                 for entry, c in zip(self.memory, lang)]
