@@ -298,6 +298,39 @@ def test_replay_memory_is_held_once_as_views_of_its_concatenated_copy():
     assert all(t.is_contiguous() for entry in pickle.loads(blob).memory for t in entry if t is not None)
 
 
+def test_a_copy_for_inference_leaves_the_replay_memory_out():
+    """Pickled inside inference_copy (what rollout workers receive) a LiMoEAM layer carries its
+    weights and computes what the original does, without the stored router inputs; outside, the
+    memory travels (a run's resume state)."""
+    import io
+
+    from limode.moe.limoeam import inference_copy
+
+    b = bank(top_k=2)
+    for _ in range(3):
+        b.add_expert()
+        b.remember(torch.randn(500, 16))
+    b.replay_loss()  # the entries are views of the concatenated copy now
+
+    def saved(ctx) -> tuple[int, LiMoEAM]:
+        buf = io.BytesIO()
+        with ctx:
+            torch.save(b, buf)
+        return buf.tell(), torch.load(io.BytesIO(buf.getvalue()), weights_only=False)
+
+    import contextlib
+
+    small, worker = saved(inference_copy())
+    full, resumed = saved(contextlib.nullcontext())
+    assert worker.memory == [] and resumed.memory_sizes() == [500, 500, 500]
+    assert full - small > 0.9 * sum(b.memory_bytes())
+    x = torch.randn(4, 7, 16)
+    b.eval(), worker.eval()
+    with torch.no_grad():
+        assert torch.equal(worker(x), b(x))
+    assert b.memory_sizes() == [500, 500, 500]  # the original keeps its memory
+
+
 def test_frozen_router_and_shared_expert_ablations():
     b = bank(frozen_router=True)
     b.add_expert()

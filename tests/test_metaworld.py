@@ -193,3 +193,36 @@ def test_rollouts_of_one_policy_and_seeds_are_identical(bench):
     start = np.stack([bench.make_env("push-v3").reset(s)["proprio"][:3] for s in seeds])
     assert np.linalg.norm(finals[0][:, :3] - start, axis=1).min() > 0.05  # the policy moved every hand
     np.testing.assert_array_equal(finals[0], finals[1])
+
+
+def test_rollout_workers_return_the_in_process_results(bench):
+    """Evaluation on worker processes (eval.workers > 1) gets the policy pickled for inference
+    (a LiMoDE policy without its replay memory) and returns what in-process evaluation does."""
+    import torch
+
+    from limode.config import PolicyConfig
+    from limode.eval.rollout import Evaluator
+    from limode.moe import LiMoEAM, attach
+
+    from limode.policy import Policy
+
+    torch.manual_seed(0)
+    pol = Policy(PolicyConfig(embed_dim=16, n_layers=1, n_heads=2, history=3), bench.obs_shapes("state"), 4, 8)
+    banks = attach(pol.transformer, lambda lin: LiMoEAM(lin, rank=2, top_k=2))
+    with torch.no_grad():
+        pol.head.mean.bias.normal_(0, 1.0)
+        for b in banks:
+            for _ in range(2):
+                b.add_expert()
+                b.B_new.normal_(0, 0.5)
+                b.remember(torch.randn(200, b.base.in_features))
+    lang = np.ones(8, np.float32)
+    got = {}
+    for workers in (1, 2):
+        ev = Evaluator(bench, episodes=6, max_steps=25, workers=workers, obs_mode="state", image_size=64)
+        try:
+            got[workers] = ev.evaluate(pol, "drawer-close-v3", lang)
+        finally:
+            ev.close()
+    assert 0 < got[1] < 1 and got[1] == got[2]  # some episodes succeed, some do not: seeds matter
+    assert all(b.memory_sizes() == [200, 200] for b in banks)

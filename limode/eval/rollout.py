@@ -14,6 +14,7 @@ import io
 import numpy as np
 import torch
 
+from limode.moe.limoeam import inference_copy
 from limode.utils import spawn_pool, stop_pool
 
 _ENVS: dict = {}
@@ -131,7 +132,8 @@ class Evaluator:
                                        self.obs_mode, self.image_size, max_envs)
             else:
                 buf = io.BytesIO()
-                torch.save(policy, buf)
+                with inference_copy():  # the workers act: training-only state stays here
+                    torch.save(policy, buf)
                 blob = buf.getvalue()
                 chunks = [c.tolist() for c in np.array_split(seeds, self.workers) if len(c)]
                 futs = [pool.submit(_worker_job, blob, self.bench.name, task, c, lang, max_steps,

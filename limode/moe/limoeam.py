@@ -73,6 +73,21 @@ _DYNAMICS: contextvars.ContextVar = contextvars.ContextVar("limode_dynamics", de
 _INSTRUCTION: contextvars.ContextVar = contextvars.ContextVar("limode_instruction", default=None)
 
 
+# set while a policy is pickled for inference elsewhere (rollout workers)
+_INFERENCE_COPY: contextvars.ContextVar = contextvars.ContextVar("limode_inference_copy", default=False)
+
+
+@contextlib.contextmanager
+def inference_copy():
+    """Inside, a pickled LiMoEAM layer leaves out its replay memory (only training replays it):
+    a policy shipped to rollout workers carries its weights, not every stored router input."""
+    token = _INFERENCE_COPY.set(True)
+    try:
+        yield
+    finally:
+        _INFERENCE_COPY.reset(token)
+
+
 @contextlib.contextmanager
 def instruction_context(lang: torch.Tensor | None):
     """Inside, a LiMoEAM layer with `context_dim` reads its tokens' instruction from lang (B, D):
@@ -261,6 +276,9 @@ class LiMoEAM(ExpertBank):
 
     def __getstate__(self):
         state = super().__getstate__()
+        if _INFERENCE_COPY.get():
+            state["memory"], state["memory_instruction"] = [], []
+            return state
         # entries may be views of the concatenated copy; pickled as views, each would carry all of
         # that copy (a plain pickle: once per entry): as their own tensors they carry the memory once
         state["memory"] = [tuple(None if t is None else t.clone() for t in entry) for entry in self.memory]
