@@ -43,9 +43,8 @@ def train_hash() -> str:
     from limode.learners.limode import replay_picks
     from limode.tools import bench as B
 
-    torch.manual_seed(0)
     s = B.setup("small")
-    gen = torch.Generator().manual_seed(0)
+    gen = torch.Generator().manual_seed(0)  # the stored router inputs
     torch.manual_seed(0)
     pol = B._policy(s.cfg, s.shapes, s.action_dim, "dymoes")
     batch = B._train_batch(s, 8, "cpu")  # drawn from the global generator, seeded above

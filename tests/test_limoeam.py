@@ -302,6 +302,7 @@ def test_a_copy_for_inference_leaves_the_replay_memory_out():
     """Pickled inside inference_copy (what rollout workers receive) a LiMoEAM layer carries its
     weights and computes what the original does, without the stored router inputs; outside, the
     memory travels (a run's resume state)."""
+    import contextlib
     import io
 
     from limode.moe.limoeam import inference_copy
@@ -317,8 +318,6 @@ def test_a_copy_for_inference_leaves_the_replay_memory_out():
         with ctx:
             torch.save(b, buf)
         return buf.tell(), torch.load(io.BytesIO(buf.getvalue()), weights_only=False)
-
-    import contextlib
 
     small, worker = saved(inference_copy())
     full, resumed = saved(contextlib.nullcontext())

@@ -203,7 +203,6 @@ def test_rollout_workers_return_the_in_process_results(bench):
     from limode.config import PolicyConfig
     from limode.eval.rollout import Evaluator
     from limode.moe import LiMoEAM, attach
-
     from limode.policy import Policy
 
     torch.manual_seed(0)
