@@ -29,6 +29,7 @@ import torch
 from limode.config import PolicyConfig, RunConfig, get_preset
 from limode.learners import make_learner
 from limode.learners.limode import replay_picks
+from limode.moe.limoeam import grouped_kernels
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 from limode.policy.rollout import RolloutPolicy
@@ -193,9 +194,9 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
             rp.observe(frame)
             return rp.act()
 
-    with FlopCounterMode(display=False) as fc:
+    with grouped_kernels(), FlopCounterMode(display=False) as fc:
         control_step()
-    with FlopCounterMode(display=False) as fc_full:
+    with grouped_kernels(), FlopCounterMode(display=False) as fc_full:
         pol.select_action(window_obs, lang1)
     with autocast():
         full = _median_time(lambda: pol.select_action(window_obs, lang1), 5, 1, sync)
