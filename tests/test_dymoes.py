@@ -25,37 +25,6 @@ def test_lowrank_mix_equals_sum_over_experts():
     torch.testing.assert_close(lowrank_mix(x, A, B, w, idx), ref, rtol=1e-4, atol=1e-4)
 
 
-def test_csr_pairs_mix_equals_the_dense_mixture_in_value_and_gradient():
-    """The CPU selected-experts path: pairs in any order (here expert-major, shuffled), tokens with
-    no pair, one with three, an expert nobody picks; value and the gradients of x and the weights
-    equal lowrank_mix's over the dense (N, n) weights holding those pairs."""
-    from limode.moe.dymoes import csr_pairs_mix
-
-    torch.manual_seed(0)
-    N, n, r, C_in, C_out = 40, 20, 4, 16, 24
-    A, B = torch.randn(C_in, n * r), torch.randn(n * r, C_out)
-    pairs = {(t, e) for t in range(1, N) for e in torch.randperm(n - 1)[:2].tolist()}  # token 0: none; expert n-1: nobody
-    pairs |= {(5, 7), (5, 11), (5, 13)}
-    tok, e = (torch.tensor(v) for v in zip(*sorted(pairs, key=lambda p: (p[1], p[0]))))
-    shuffle = torch.randperm(tok.numel())
-    tok, e = tok[shuffle], e[shuffle]
-    w0, x0, add, g = torch.rand(tok.numel()), torch.randn(N, C_in), torch.randn(N, C_out), torch.randn(N, C_out)
-    x, w = x0.clone().requires_grad_(), w0.clone().requires_grad_()
-    y = csr_pairs_mix(x, A, B, r, tok, e, w, add=add)
-    y.backward(g)
-    xd, wd = x0.clone().requires_grad_(), w0.clone().requires_grad_()
-    W = torch.zeros(N, n).index_put((tok, e), wd)  # (N, n) dense weights of the same pairs
-    yd = lowrank_mix(xd, A, B, W, torch.arange(n).repeat_interleave(r), add=add)
-    yd.backward(g)
-    torch.testing.assert_close(y, yd, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(y[0], add[0])  # a token without pairs keeps `add`
-    torch.testing.assert_close(x.grad, xd.grad, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(w.grad, wd.grad, rtol=1e-5, atol=1e-5)
-    assert x.grad[0].abs().sum() == 0 and w.grad.abs().min() > 0
-    with pytest.raises(ValueError, match="frozen"):
-        csr_pairs_mix(x0, A.requires_grad_(), B, r, tok, e, w0)
-
-
 def test_number_of_active_experts_varies_per_token():
     layer = make()
     x = torch.randn(4, 30, 16)

@@ -1,6 +1,5 @@
 import pytest
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
 from limode.moe import LiMoEAM, TaskLoRA
 
@@ -543,27 +542,11 @@ def test_top_any_gates_a_single_expert_as_its_replay_memory_records_it():
     torch.testing.assert_close(layer.memory[0][2].float(), C, atol=1e-3, rtol=0)
 
 
-class OpsSeen(TorchDispatchMode):
-    """Records the aten ops that run inside it."""
-
-    def __init__(self):
-        super().__init__()
-        self.seen: set[str] = set()
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.seen.add(str(func.overloadpacket))
-        return func(*args, **(kwargs or {}))
-
-
-@pytest.mark.parametrize("kernels", ["csr", "grouped"])
 @pytest.mark.parametrize("top_k", [1, 2, 3])
-def test_grouped_path_equals_the_dense_path_in_value_and_gradient(top_k, kernels):
+def test_grouped_path_equals_the_dense_path_in_value_and_gradient(top_k):
     """From GROUPED_MIN_EXPERTS experts on, a large enough call computes only each token's own
-    experts (on a CPU as sparse products, or as grouped matmuls as on a GPU); training and
-    inference must give what the dense all-experts path gives, gradients included, with experts
-    no token picks (empty groups) among them."""
-    import contextlib
-
+    experts; training and inference must give what the dense all-experts path gives, gradients
+    included, with experts no token picks (empty groups) among them."""
     from limode.moe import limoeam
 
     b = bank(top_k=top_k)
@@ -582,18 +565,14 @@ def test_grouped_path_equals_the_dense_path_in_value_and_gradient(top_k, kernels
         keep = limoeam.GROUPED_MIN_WORK
         limoeam.GROUPED_MIN_WORK = 0 if grouped else float("inf")
         try:
-            with limoeam.grouped_kernels() if kernels == "grouped" else contextlib.nullcontext():
-                b.train()
-                out = b(x)
-                g = torch.autograd.grad((out * w).sum(), trained)
-                b.eval()
-                with torch.no_grad(), OpsSeen() as ops:
-                    inf = b(x)
+            b.train()
+            out = b(x)
+            g = torch.autograd.grad((out * w).sum(), trained)
+            b.eval()
+            with torch.no_grad():
+                inf = b(x)
         finally:
             limoeam.GROUPED_MIN_WORK = keep
-        if grouped:  # the kernels asked for, and no other
-            assert ("aten._grouped_mm" in ops.seen) is (kernels == "grouped")
-            assert ("aten.sparse_sampled_addmm" in ops.seen) is (kernels == "csr")
         return out, g, inf
 
     w = torch.randn(64, 80, 8)

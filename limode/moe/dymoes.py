@@ -28,7 +28,6 @@ costs the same two thin matmuls whatever K is.
 """
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import torch
@@ -120,64 +119,6 @@ def grouped_pairs_mix(x: torch.Tensor, A3: torch.Tensor, B3: torch.Tensor, tok: 
     z = torch._grouped_mm(x.index_select(0, tok), A3, offs=ends) * w.unsqueeze(-1)  # (M, r)
     ys = torch._grouped_mm(z, B3, offs=ends)  # (M, C_out)
     return base.index_add(0, tok, ys.to(base.dtype))
-
-
-_CSR_NOTICE = [False]
-
-
-def _csr(crow: torch.Tensor, col: torch.Tensor, values: torch.Tensor, shape: tuple[int, int]) -> torch.Tensor:
-    """A CSR matrix built by csr_pairs_mix (valid by construction: invariants not re-checked)."""
-    if not _CSR_NOTICE[0]:  # torch says once per process that CSR tensors are in beta: not the user's concern
-        _CSR_NOTICE[0] = True
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
-    return torch.sparse_csr_tensor(crow, col, values, shape, check_invariants=False)
-
-
-class _CSRMix(torch.autograd.Function):
-    """y = S B with S (N, n r) sparse: row t holds, for each of its pairs (t, e, w), w * (x_t A_e)
-    in expert e's r columns. Two sparse kernels forward (a sampled matmul for the picked slices
-    of x A, a CSR matmul with B) and two backward; A and B are frozen (no gradient)."""
-
-    @staticmethod
-    def forward(ctx, x, wr, A, B, crow, col):
-        shape = (x.shape[0], A.shape[1])
-        P = _csr(crow, col, x.new_ones(col.numel()), shape)
-        z = torch.sparse.sampled_addmm(P, x, A, beta=0.0).values()  # (M r,) the picked slices of x A
-        ctx.save_for_backward(z, wr, A, B, crow, col)
-        ctx.shape = shape
-        return _csr(crow, col, z * wr, shape) @ B
-
-    @staticmethod
-    def backward(ctx, gy):
-        z, wr, A, B, crow, col = ctx.saved_tensors
-        P = _csr(crow, col, z.new_ones(col.numel()), ctx.shape)
-        gv = torch.sparse.sampled_addmm(P, gy.contiguous(), B.T, beta=0.0).values()  # dL/d(w z)
-        gx = _csr(crow, col, gv * wr, ctx.shape) @ A.T if ctx.needs_input_grad[0] else None
-        return gx, gv * z, None, None, None, None
-
-
-def csr_pairs_mix(x: torch.Tensor, A: torch.Tensor, B: torch.Tensor, rank: int, tok: torch.Tensor,
-                  e: torch.Tensor, w: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
-    """`grouped_pairs_mix` for frozen experts stored as concatenated rank slices (A (C_in, n r),
-    B (n r, C_out), every expert of rank `rank`), as sparse matrix products: the pairs (token
-    tok[m], expert e[m], weight w[m]), in any order, form a CSR matrix of N rows, so the cost is
-    a few sparse kernels over the N k picked slices, not a matmul per expert. Equal to
-    lowrank_mix in value and in the gradients of x and w; A and B get none (frozen experts).
-    For fp32 on a CPU, where torch's grouped matmul runs one small matmul per expert."""
-    if A.requires_grad or B.requires_grad:
-        raise ValueError("csr_pairs_mix computes no gradient for A and B: pass frozen experts")
-    base = x.new_zeros(x.shape[0], B.shape[1]) if add is None else add
-    if e.numel() == 0:
-        return base
-    order = (tok * A.shape[1] + e).argsort()  # token-major, experts ascending in a row: CSR order
-    tok, e, w = tok.index_select(0, order), e.index_select(0, order), w.index_select(0, order)
-    col = (e.unsqueeze(1) * rank + torch.arange(rank, device=e.device)).reshape(-1)  # (M r,)
-    counts = torch.bincount(tok, minlength=x.shape[0]) * rank  # (N,) stored columns per row
-    crow = torch.cat([counts.new_zeros(1), counts.cumsum(0)])
-    y = _CSRMix.apply(x, w.repeat_interleave(rank), A, B, crow, col)
-    return base + y
 
 
 def softmax_rows(x: torch.Tensor) -> torch.Tensor:

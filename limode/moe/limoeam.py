@@ -37,7 +37,7 @@ from typing import NamedTuple
 import torch
 import torch.nn as nn
 
-from limode.moe.dymoes import csr_pairs_mix, grouped_lowrank_mix, grouped_pairs_mix, lowrank_mix, softmax_rows
+from limode.moe.dymoes import grouped_lowrank_mix, grouped_pairs_mix, lowrank_mix, softmax_rows
 
 # From this many experts on, and where the dense path's work N n r (C_in + C_out) reaches
 # GROUPED_MIN_WORK, LiMoEAM computes each token's selected experts only (grouped_pairs_mix), so
@@ -75,22 +75,6 @@ _INSTRUCTION: contextvars.ContextVar = contextvars.ContextVar("limode_instructio
 
 # set while a policy is pickled for inference elsewhere (rollout workers)
 _INFERENCE_COPY: contextvars.ContextVar = contextvars.ContextVar("limode_inference_copy", default=False)
-
-
-# False inside grouped_kernels(): the selected-experts path takes grouped matmuls on a CPU too
-_CSR_ON_CPU: contextvars.ContextVar = contextvars.ContextVar("limode_csr_on_cpu", default=True)
-
-
-@contextlib.contextmanager
-def grouped_kernels():
-    """Inside, a call on the selected-experts path runs the frozen experts as grouped matmuls on a
-    CPU too, instead of sparse matrix products (the same products: FLOP counting reads them off
-    the grouped matmuls, while it would count a sparse product as a dense one)."""
-    token = _CSR_ON_CPU.set(False)
-    try:
-        yield
-    finally:
-        _CSR_ON_CPU.reset(token)
 
 
 @contextlib.contextmanager
@@ -424,29 +408,20 @@ class LiMoEAM(ExpertBank):
         if not top_any and (self.n_experts == 1 or self.shared_expert):
             return super().mix(xf, y)
         if self.grouped(xf.shape[0]):
-            # the frozen experts grouped (their weights need no gradient), the trainable one as a LoRA;
-            # on a CPU in fp32 as sparse matrix products, elsewhere as grouped matmuls
-            csr = (xf.device.type == "cpu" and not torch.is_autocast_enabled("cpu") and xf.dtype == torch.float32
-                   and _CSR_ON_CPU.get())
+            # the frozen experts grouped (their weights need no gradient), the trainable one as a LoRA
+            A3, B3 = self._old_grouped()
             if top_any:
                 C = self.coefficients(xf, dynamics_rows(xf.shape[0]))  # (N, n)
-                if csr:
-                    tok, e = C[:, :-1].nonzero(as_tuple=True)  # (M,) each, token-major
-                    y = csr_pairs_mix(xf, self.A_old, self.B_old, self.rank, tok, e, C[tok, e], add=y)
-                else:
-                    y = grouped_lowrank_mix(xf, *self._old_grouped(), C[:, :-1], add=y)
-                c_new = C[:, -1:]
-            else:  # top-k: the picks themselves as pairs (a zero-weight pick adds 0)
+                y, c_new = grouped_lowrank_mix(xf, A3, B3, C[:, :-1], add=y), C[:, -1:]
+            else:  # top-k: the picks themselves as pairs, expert-major (a zero-weight pick adds 0)
                 ids, w = self._selected(xf)  # (N, k) each
                 old = ids < self.n_experts - 1
                 pick = old.reshape(-1).nonzero().squeeze(1)  # (M,) the frozen experts' picks, token-major
-                e, wp = ids.reshape(-1).index_select(0, pick), w.reshape(-1).index_select(0, pick)
-                if csr:
-                    y = csr_pairs_mix(xf, self.A_old, self.B_old, self.rank, pick // ids.shape[1], e, wp, add=y)
-                else:
-                    order = e.argsort(stable=True)  # expert-major, tokens ascending
-                    y = grouped_pairs_mix(xf, *self._old_grouped(), pick.index_select(0, order) // ids.shape[1],
-                                          e.index_select(0, order), wp.index_select(0, order), add=y)
+                e = ids.reshape(-1).index_select(0, pick)
+                order = e.argsort(stable=True)  # expert-major, tokens ascending
+                pick = pick.index_select(0, order)
+                y = grouped_pairs_mix(xf, A3, B3, pick // ids.shape[1], e.index_select(0, order),
+                                      w.reshape(-1).index_select(0, pick), add=y)
                 c_new = torch.where(old, 0.0, w).sum(-1, keepdim=True)  # (N, 1) the trainable expert's
             return torch.addmm(y, (xf @ self.A_new) * c_new, self.B_new)
         C = self.coefficients(xf, dynamics_rows(xf.shape[0]) if top_any else None)  # (N, n)

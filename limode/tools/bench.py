@@ -29,7 +29,6 @@ import torch
 from limode.config import PolicyConfig, RunConfig, get_preset
 from limode.learners import make_learner
 from limode.learners.limode import replay_picks
-from limode.moe.limoeam import grouped_kernels
 from limode.policy.language import MINILM_DIM
 from limode.policy.model import Policy
 from limode.policy.rollout import RolloutPolicy
@@ -194,9 +193,9 @@ def prepare(pol: Policy, s: BenchSetup, device: str, train_batch: int, compile: 
             rp.observe(frame)
             return rp.act()
 
-    with grouped_kernels(), FlopCounterMode(display=False) as fc:
+    with FlopCounterMode(display=False) as fc:
         control_step()
-    with grouped_kernels(), FlopCounterMode(display=False) as fc_full:
+    with FlopCounterMode(display=False) as fc_full:
         pol.select_action(window_obs, lang1)
     with autocast():
         full = _median_time(lambda: pol.select_action(window_obs, lang1), 5, 1, sync)
