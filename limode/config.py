@@ -283,6 +283,19 @@ def evidence() -> RunConfig:
 
 
 @preset
+def evidence_paper_opt() -> RunConfig:
+    """`evidence` with the paper's stage-2 optimiser and epoch budget for every method: AdamW 1e-4,
+    batch 32, 10 full passes over the task's windows, evaluated every 2 epochs (0, 2, ..., 10),
+    L_RS in every epoch. Pre-training is `evidence`'s (the paper gives no stage-1 schedule), so
+    `--pretrained` reuses an `evidence` run's backbones and the two runs differ in stage 2 only."""
+    cfg = evidence()
+    cfg.name = "evidence-paper-opt"
+    cfg.lifelong = TrainConfig(epochs=10, lr=1e-4, eval_every=2, batch_size=32)
+    cfg.learners["limode"].replay_epochs = 10
+    return cfg
+
+
+@preset
 def evidence_reverse() -> RunConfig:
     """`evidence` with its five lifelong tasks in reverse order (LIBERO's task-order question):
     the same base tasks, so `--pretrained` reuses an `evidence` run's pre-trained checkpoints."""
