@@ -296,6 +296,21 @@ def evidence_paper_opt() -> RunConfig:
 
 
 @preset
+def evidence_image() -> RunConfig:
+    """`evidence-paper-opt` in the paper's observation regime: the static corner camera's image
+    (as the paper uses LIBERO's static camera) plus proprio, no object-state vector, so DyMoES's
+    threshold reads the visual tokens' dynamics. 32 x 32 px, the side whose stage-1 step fits this
+    machine (docs/speed.md); stage 2 keeps the image tower frozen for every method and trains on
+    its cached per-frame features (`policy.frozen_vision`, a departure listed in docs/method.md).
+    The methods: LiMoDE, LiMoDE+, ER, TAIL, SeqFT, on the same data and optimiser."""
+    cfg = evidence_paper_opt()
+    cfg.name = "evidence-image"
+    cfg.methods = ("limode", "limode_plus", "er", "tail", "seqft")
+    cfg.policy = dataclasses.replace(cfg.policy, obs_mode="image", image_size=32, frozen_vision=True)
+    return cfg
+
+
+@preset
 def evidence_reverse() -> RunConfig:
     """`evidence` with its five lifelong tasks in reverse order (LIBERO's task-order question):
     the same base tasks, so `--pretrained` reuses an `evidence` run's pre-trained checkpoints."""

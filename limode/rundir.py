@@ -22,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+from limode.eval.metrics import METRICS, seed_metrics
 from limode.utils import atomic_write, read_json, write_json_atomic
 
 RUN_FILE = "run.json"
@@ -226,6 +227,11 @@ def checkpoint_identity(directory: Path) -> str:
     return h.hexdigest()[:16]
 
 
+# settings added after runs were made, with their default (the behaviour those runs had): at that
+# default they are left out of a job's fingerprint
+LATER_FIELDS = {("policy", "frozen_vision"): False}
+
+
 def job_fingerprint(config: dict, method: str, seed: int, tasks, pretrained) -> str:
     """What a job's saved state and record depend on: the run's settings (less those that do not
     change results: the method list, processes, threads), method, seed,
@@ -234,6 +240,9 @@ def job_fingerprint(config: dict, method: str, seed: int, tasks, pretrained) -> 
 
     keep = {k: v for k, v in config.items() if k not in ("methods", "jobs", "threads", "name")}
     keep["eval"] = {k: v for k, v in keep.get("eval", {}).items() if k != "workers"}
+    for (section, name), default in LATER_FIELDS.items():  # so runs made before such a field still resume
+        if isinstance(keep.get(section), dict) and keep[section].get(name, default) == default:
+            keep[section] = {k: v for k, v in keep[section].items() if k != name}
     blob = json.dumps({"config": keep, "method": method, "seed": seed, "tasks": list(tasks),
                        "pretrained": checkpoint_identity(pretrained) if pretrained is not None else None},
                       sort_keys=True, default=str)
@@ -282,6 +291,14 @@ def read_results(path: Path) -> dict:
         for i, r in enumerate(rec["per_seed"]):
             _expect(path, f"methods.{m}.per_seed[{i}]", r, dict, "a JSON object")
             _expect(path, f"methods.{m}.per_seed[{i}].metrics", r.get("metrics"), dict, "an object with fwt, nbt, auc")
+            for key in ("success_matrix", "curves"):
+                _expect(path, f"methods.{m}.per_seed[{i}].{key}", r.get(key), list, "a list")
+        if not set(METRICS) <= set(rec["metrics"]):  # written before a metric existed: computed from its seeds
+            each, rec["metrics"], std = seed_metrics(rec["per_seed"])
+            for r, e in zip(rec["per_seed"], each):
+                r["metrics"] = e
+            if std is not None:
+                rec["metrics_std"] = std
     return res
 
 

@@ -34,6 +34,11 @@ class PolicyConfig(Typed):
             decoder and the head on top of CLIP).
         clip_blocks_adapted: how many of the last CLIP layers get adapters in stage 2 (TAIL's
             "later layers").
+        frozen_vision: stage 2 keeps the conv image encoder's tower (convs, their FiLM layers,
+            keypoints) as stage 1 left it, for every learner, and trains on its per-frame features,
+            computed once per demonstration frame (exact: nothing in front of them trains); the
+            projection to tokens and everything after it train as before. No adapters go inside
+            the tower. What makes image-regime runs affordable on a CPU (docs/speed.md).
         gmm_modes / gmm_min_std: GMM head (paper/TAIL: 5 modes, min std 1e-4).
         moe: DyMoES in every other block; None gives the dense backbone.
     """
@@ -50,6 +55,7 @@ class PolicyConfig(Typed):
     clip: str = "tiny"
     clip_frozen: bool = True
     clip_blocks_adapted: int = 4
+    frozen_vision: bool = False
     gmm_modes: int = 5
     gmm_min_std: float = 1e-4
     moe: DyMoESConfig | None = None

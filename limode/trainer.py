@@ -244,6 +244,10 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         policy, _ = load_checkpoint(pretrained, expect={  # refuse a checkpoint made for other observations
             "obs_shapes": bench.obs_shapes(p.obs_mode, p.image_size), "action_dim": bench.action_dim,
             "lang_dim": lang_dim(p.language, bench)})
+        # a stage-2 setting: this run's, whatever the backbone's checkpoint recorded (the lifelong
+        # checkpoint then carries it, so a rebuild places adapters as this run did)
+        policy.cfg = dataclasses.replace(policy.cfg, frozen_vision=p.frozen_vision)
+        policy.freeze_vision()
         learner = make_learner(method, policy, cfg)
         rng = np.random.default_rng(seed)
         rows = {"S": [[None] * K for _ in range(K)], "curves": [], "selected": [], "selected_epoch": [], "drift": []}
@@ -261,7 +265,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
 
     for k in range(start, K):
         task = tasks[k]
-        data = learner.training_data(k, demo_list, lang, cfg.policy.history, keys)
+        data = training_windows(learner, k, demo_list, lang, cfg.policy.history, keys)
         tag = {"method": method, "seed": seed, "task": k + 1}
         curve, (at, best), unchanged = learn_task(learner, k, data, tc, rng, evaluate, spent, tag, out_dir,
                                             desc=f"{method} seed {seed}, task {k + 1}/{K} ({task})")
@@ -270,7 +274,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         selected.append(best)  # the restored checkpoint's success, before end_task
         selected_epoch.append(at)  # its index in the curve (0: before training)
         drift.append(learner.router_drift())
-        probe = learner.probe(k, evaluate, lambda j: learner.training_data(j, demo_list, lang, cfg.policy.history, keys))
+        probe = learner.probe(k, evaluate, lambda j: training_windows(learner, j, demo_list, lang, cfg.policy.history, keys))
         if probe is not None:
             rows.setdefault("probes", []).append(probe)
         log(f"[{method} seed {seed}] after task {k + 1}/{K} ({task}): curve {np.round(curve, 2).tolist()}, "
@@ -307,6 +311,15 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         rundir.log_event(out_dir, "job_done", method=method, seed=seed, metrics=record["metrics"],
                          wall_s=record["wall_s"])
     return record
+
+
+def training_windows(learner, k: int, demo_list, lang, history: int, keys) -> WindowDataset:
+    """The windows task k trains on (the learner's choice); with `policy.frozen_vision` their
+    frames replaced by the frozen tower's features, computed once per frame."""
+    data = learner.training_data(k, demo_list, lang, history, keys)
+    for key in learner.policy.feature_shapes():
+        data.obs[key] = learner.policy.frame_features(key, data.obs[key], data.lang[torch.from_numpy(data.task)])
+    return data
 
 
 def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict, out_dir: Path | None = None,

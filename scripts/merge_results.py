@@ -43,9 +43,10 @@ def _split(arg: str) -> tuple[Path, dict]:
 
 def merge(paths: list) -> dict:
     from limode.eval.report import aggregate
+    from limode.rundir import read_results
 
     specs = [_split(str(p)) for p in paths]
-    files = [(p, json.loads(Path(p).read_text()), ren) for p, ren in specs]
+    files = [(p, read_results(p), ren) for p, ren in specs]
     first_p, first, _ = files[0]
     base_cfg = _config(first)
     parts: dict[str, list] = {}  # method -> [(file, its name there, results)]
@@ -110,19 +111,23 @@ def table(res: dict) -> str:
     from limode.eval.report import TOLD_ORDER
     from limode.learners import get_learner
 
-    rows = ["| method | told at evaluation | FWT | NBT (lower is better) | AUC | AUC per seed | final row (mean over seeds) "
-            "| curve max per task (mean) | trainable params |", "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| method | told at evaluation | FWT | NBT (lower is better) | NBT vs selected | final | AUC | replay drop "
+            "| AUC per seed | final row per task (mean over seeds) | curve max per task (mean) | trainable params |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     told = {m: get_learner(res.get("sources", {}).get(m, {}).get("method", m)).told for m in res["methods"]}
     for m, rec in sorted(res["methods"].items(), key=lambda kv: TOLD_ORDER.index(told[kv[0]])):
         mt, sd = rec["metrics"], rec.get("metrics_std") or {k: 0.0 for k in rec["metrics"]}
         last = rec["success_matrix"][-1]
         peak = [max(c) for c in rec["curves"]] if len(rec["per_seed"]) == 1 else \
             [sum(max(p["curves"][k]) for p in rec["per_seed"]) / len(rec["per_seed"]) for k in range(len(last))]
-        rows.append(f"| {m} | {told[m]} | {mt['fwt']:.3f} ± {sd['fwt']:.3f} | {mt['nbt']:.3f} ± {sd['nbt']:.3f} | "
-                    f"{mt['auc']:.3f} ± {sd['auc']:.3f} | "
+        rows.append(f"| {m} | {told[m]} | "
+                    + " | ".join(f"{mt[k]:.3f} ± {sd[k]:.3f}" for k in ("fwt", "nbt", "nbt_selected", "final", "auc",
+                                                                      "replay_drop")) + " | "
                     + " / ".join(f"{p['metrics']['auc']:.3f}" for p in rec["per_seed"])
                     + " | " + " / ".join(f"{v:.2f}" for v in last) + " | " + " / ".join(f"{v:.2f}" for v in peak)
                     + f" | {rec['trainable_params']:,} |")
+    rows.append("")
+    rows.append("± : population std over seeds (ddof 0); metrics as in `limode.eval.metrics`")
     return "\n".join(rows)
 
 

@@ -90,7 +90,8 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
     out = tmp_path / "smoke"
     assert main(["run", "--preset", "smoke", "--out", str(out)]) == 0
     table = capsys.readouterr().out
-    assert "FWT" in table and "limode" in table
+    header = next(line for line in table.splitlines() if "FWT" in line)
+    assert "limode" in table and all(c in header.split() for c in ("NBT", "NBT@sel", "final", "AUC", "drop"))
     res = json.loads((out / "results.json").read_text())
     assert res["benchmark"] == "metaworld" and res["preset"] == "smoke" and res["seeds"] == [0]
     import os
@@ -115,7 +116,15 @@ def test_smoke_run_end_to_end(tmp_path, capsys):
         fwt = np.mean([h.mean() for h in held])
         nbt = np.mean([np.mean([S[k][k] - S[t][k] for t in range(k + 1, 2)]) if k < 1 else 0.0 for k in range(2)])
         auc = np.mean([(held[k].mean() + sum(S[t][k] for t in range(k + 1, 2))) / (2 - k) for k in range(2)])
-        assert rec["metrics"] == pytest.approx({"fwt": fwt, "nbt": nbt, "auc": auc})
+        sel = [max(c) for c in rec["curves"]]
+        final = np.mean(S[1])
+        nbt_sel = np.mean([sel[0] - S[1][0], 0.0])
+        drop = max(0.0, sel[0] - S[0][0], sel[1] - S[1][1])
+        assert rec["metrics"] == pytest.approx({"fwt": fwt, "nbt": nbt, "auc": auc, "final": final,
+                                                "nbt_selected": nbt_sel, "replay_drop": drop})
+        # the printed row carries them (one seed: no ±)
+        row = next(line.split() for line in table.splitlines() if line.split()[:1] == [name])
+        assert row[1:7] == [f"{v:.3f}" for v in (fwt, nbt, nbt_sel, final, auc, drop)]
         # LIBERO's checkpoint rule: the first evaluation of a curve's maximum is kept
         assert rec["selected"] == [max(c) for c in rec["curves"]]
         assert rec["selected_epoch"] == [[c.index(max(c)) for c in rec["curves"]]]

@@ -34,6 +34,23 @@ def test_lifelong_metrics_hand_computed():
     assert m["auc"] == pytest.approx((1.6 / 3 + 0.65 + 5 / 6) / 3)
 
 
+def test_metrics_beyond_libero_see_the_drop_after_selection():
+    # the curves select 0.8 / 0.9 / 1.0; each diagonal entry is measured after end_task and lower
+    S = [[0.7, None, None], [0.6, 0.5, None], [0.4, 0.7, 0.9]]
+    curves = [[0.2, 0.8, 0.6], [0.0, 0.9, 0.5], [0.5, 1.0, 1.0]]
+    m = lifelong_metrics(S, curves)
+    assert m["final"] == pytest.approx((0.4 + 0.7 + 0.9) / 3)
+    # against S[k][k]: task0 mean(.7-.6, .7-.4) = .2, task1 .5-.7 = -.2, task2 0
+    assert m["nbt"] == pytest.approx(0.0)
+    # against the selected checkpoint: task0 mean(.8-.6, .8-.4) = .3, task1 .9-.7 = .2, task2 0
+    assert m["nbt_selected"] == pytest.approx(0.5 / 3)
+    # drops below the selected success right after each task: .1, .4, .1
+    assert m["replay_drop"] == pytest.approx(0.4)
+    # where end_task changes nothing the diagonal is the selected success: no drop, both NBTs agree
+    same = lifelong_metrics([[0.8, None], [0.6, 0.9]], [[0.2, 0.8], [0.0, 0.9]])
+    assert same["replay_drop"] == 0.0 and same["nbt_selected"] == pytest.approx(same["nbt"])
+
+
 def test_lifelong_metrics_rejects_incomplete_matrix():
     with pytest.raises(ValueError, match=r"success_matrix\[1\]\[0\]"):
         lifelong_metrics([[1.0, None], [None, 1.0]], [[1.0], [1.0]])
@@ -51,10 +68,10 @@ def test_seeds_are_aggregated_as_mean_and_std():
 
     runs = [record(1.0, 0.8, [0.0, 1.0]), record(0.6, 0.4, [0.2, 0.6])]
     rec = aggregate(runs, [0, 1])
-    for m in ("fwt", "nbt", "auc"):
+    for m in ("fwt", "nbt", "auc", "final", "nbt_selected", "replay_drop"):
         vals = [r["metrics"][m] for r in runs]
         assert rec["metrics"][m] == pytest.approx(sum(vals) / 2)
-        assert rec["metrics_std"][m] == pytest.approx(abs(vals[0] - vals[1]) / 2)
+        assert rec["metrics_std"][m] == pytest.approx(abs(vals[0] - vals[1]) / 2)  # population std (ddof 0)
     assert rec["success_matrix"] == [[pytest.approx(0.8), None], [pytest.approx(0.5), pytest.approx(0.6)]]
     assert [r["seed"] for r in rec["per_seed"]] == [0, 1]
     assert rec["selected"] == [pytest.approx(0.8), pytest.approx(0.6)]  # mean over seeds, per task

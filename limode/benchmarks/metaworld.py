@@ -134,6 +134,9 @@ class MetaWorldEnv:
     def __init__(self, task: str, obs_mode: str = "state", image_size: int = 64):
         check_task(task)
         os.environ.setdefault("MUJOCO_GL", "egl")
+        # Mesa's llvmpipe rasterises in the calling thread: its worker threads make a frame slower
+        # here, not faster (the frames are bit-identical; docs/speed.md)
+        os.environ.setdefault("LP_NUM_THREADS", "0")
         warnings.filterwarnings("ignore", module="gymnasium")
         kw = {}
         if obs_mode == "image":

@@ -20,6 +20,10 @@ from limode.eval import plots
 from limode.utils import atomic_write
 
 
+# the metric columns of the page's table (limode.eval.metrics; ± is the population std over seeds)
+METRIC_COLUMNS = (("fwt", "FWT"), ("nbt", "NBT"), ("nbt_selected", "NBT vs selected"), ("final", "final row"),
+                  ("auc", "AUC"), ("replay_drop", "replay drop"))
+
 def _load(run_dir: Path) -> dict:
     path = Path(run_dir) / "results.json"
     if not path.exists():
@@ -81,8 +85,7 @@ def write_report(run_dirs: list[Path], out: Path | None = None) -> Path:
             per = rec.get("per_seed") or []
             rb = rec.get("replay_bytes_per_task") or []
             wall = [p["wall_s"] for p in per if p.get("wall_s") is not None]
-            rows.append({"run": label, "method": m, "fwt": _fmt(mt, sd, "fwt"), "nbt": _fmt(mt, sd, "nbt"),
-                         "auc": _fmt(mt, sd, "auc"),
+            rows.append({"run": label, "method": m, **{k: _fmt(mt, sd, k) for k, _ in METRIC_COLUMNS},
                          "per_seed": " / ".join(f"{p['metrics']['auc']:.3f}" for p in per if p.get("metrics")),
                          "trainable": f"{rec['trainable_params']:,}",
                          "replay": f"{np.mean(rb) / 2**20:.2f} MB" if rb else "-",
@@ -116,7 +119,7 @@ def _img(path: Path) -> str:
 
 def _page(runs, rows, figs) -> str:
     e = html.escape
-    cols = [("run", "run"), ("method", "method"), ("fwt", "FWT"), ("nbt", "NBT"), ("auc", "AUC"),
+    cols = [("run", "run"), ("method", "method"), *METRIC_COLUMNS,
             ("per_seed", "AUC per seed"), ("trainable", "trainable params"), ("replay", "replay / task"),
             ("wall", "wall time per seed")]
     head = "".join(f"<th>{e(t)}</th>" for _, t in cols)

@@ -3,22 +3,24 @@ from __future__ import annotations
 
 import numpy as np
 
+from limode.eval.metrics import seed_metrics
+
 
 def aggregate(per_seed: list[dict], seeds) -> dict:
     """One method's record: seed 0's layout when one seed, means (and stds) over seeds otherwise."""
     first = per_seed[0]
     rec = {k: first[k] for k in ("tasks", "trainable_params", "total_params", "replay_bytes_per_task")}
+    each, rec["metrics"], std = seed_metrics(per_seed)
+    per_seed = [{**r, "metrics": m} for r, m in zip(per_seed, each)]
     if len(per_seed) == 1:
-        rec.update(success_matrix=first["success_matrix"], curves=first["curves"], selected=first["selected"],
-                   metrics=first["metrics"])
+        rec.update(success_matrix=first["success_matrix"], curves=first["curves"], selected=first["selected"])
     else:
         K = len(first["tasks"])
         rec["success_matrix"] = [[float(np.mean([r["success_matrix"][k][j] for r in per_seed])) if j <= k else None
                                   for j in range(K)] for k in range(K)]
         rec["curves"] = [np.mean([r["curves"][k] for r in per_seed], axis=0).tolist() for k in range(K)]
         rec["selected"] = np.mean([r["selected"] for r in per_seed], axis=0).tolist()
-        rec["metrics"] = {m: float(np.mean([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
-        rec["metrics_std"] = {m: float(np.std([r["metrics"][m] for r in per_seed])) for m in ("fwt", "nbt", "auc")}
+        rec["metrics_std"] = std
     # per seed, per task: the index in its curve of the checkpoint kept (the first maximum)
     rec["selected_epoch"] = [r.get("selected_epoch") for r in per_seed]
     rec["eval_epochs"] = first.get("eval_epochs")
@@ -30,13 +32,16 @@ def aggregate(per_seed: list[dict], seeds) -> dict:
 
 
 def format_table(results: dict) -> str:
-    """Method x FWT / NBT / AUC (mean ± std over seeds when several), the per-seed AUCs, and the
-    largest drop from a task's selected checkpoint to its entry in the row after it (what the
-    learner's end_task did; 0 when it changes nothing)."""
+    """Method x metrics (mean ± population std over seeds when several; `limode.eval.metrics`):
+    FWT, NBT, NBT against the selected checkpoint, the mean final row, AUC, and the largest drop of a
+    task's entry below its selected success right after its own task (what the learner's end_task
+    did; 0 when it changes nothing); then the per-seed AUCs."""
     from limode.learners import available, get_learner
 
-    rows = [f"{'method':<10} {'FWT':>11} {'NBT':>11} {'AUC':>11} {'trainable':>10} {'replay/task':>12} "
-            f"{'max drop':>8}  per-seed AUC"]
+    cols = (("fwt", "FWT"), ("nbt", "NBT"), ("nbt_selected", "NBT@sel"), ("final", "final"), ("auc", "AUC"),
+            ("replay_drop", "drop"))
+    rows = [f"{'method':<10} " + " ".join(f"{t:>11}" for _, t in cols)
+            + f" {'trainable':>10} {'replay/task':>12}  per-seed AUC"]
     told = {m: get_learner(m).told if m in available() else "?" for m in results["methods"]}
     order = [t for t in TOLD_ORDER if t in told.values()] + sorted(set(told.values()) - set(TOLD_ORDER))
     group = None
@@ -48,11 +53,11 @@ def format_table(results: dict) -> str:
         fmt = (lambda k: f"{mt[k]:.3f}") if sd is None else (lambda k: f"{mt[k]:.3f}±{sd[k]:.3f}")
         rb = rec["replay_bytes_per_task"]
         replay = f"{np.mean(rb) / 2**20:.2f} MB" if rb else "-"
-        drops = [sel - r["success_matrix"][k][k] for r in rec["per_seed"] for k, sel in enumerate(r.get("selected") or [])]
-        drop = f"{max(drops):.2f}" if drops else "-"
         seeds = " / ".join(f"{r['metrics']['auc']:.3f}" for r in rec["per_seed"])
-        rows.append(f"{m:<10} {fmt('fwt'):>11} {fmt('nbt'):>11} {fmt('auc'):>11} {rec['trainable_params']:>10,} "
-                    f"{replay:>12} {drop:>8}  {seeds}")
+        rows.append(f"{m:<10} " + " ".join(f"{fmt(k):>11}" for k, _ in cols)
+                    + f" {rec['trainable_params']:>10,} {replay:>12}  {seeds}")
+    if len(results.get("seeds") or ()) > 1:
+        rows.append("± : population std over seeds (ddof 0)")
     return "\n".join(rows)
 
 

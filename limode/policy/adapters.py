@@ -31,7 +31,7 @@ def attach_scoped(policy: nn.Module, factory, scopes, targets) -> list[ExpertBan
             made += attach(root, factory, None)
             continue
         clips = [m for m in root.modules() if isinstance(m, CLIPEncoder)]
-        made += attach(root, factory, targets, skip=[c.vision for c in clips])
+        made += attach(root, factory, targets, skip=[c.vision for c in clips] + policy.frozen_towers())
         names = tuple(n for n, t in CLIP_TARGETS.items() if t in targets)
         for c in clips:
             for layer in c.adapted_layers(policy.cfg.clip_blocks_adapted):

@@ -50,10 +50,20 @@ class ConvEncoder(nn.Module):
             c_in = c
         self.convs, self.films = nn.ModuleList(convs), nn.ModuleList(films)
         self.kp = nn.Conv2d(c_in, keypoints, 1)
-        self.out = nn.Linear(2 * keypoints, dim)
+        self.feature_dim = 2 * keypoints  # the tower's output: keypoint coordinates
+        self.out = nn.Linear(self.feature_dim, dim)
+
+    def tower(self) -> list[nn.Module]:
+        """Everything in front of the projection `out`: the convs, their FiLM layers, the keypoints."""
+        return [self.convs, self.films, self.kp]
 
     def forward(self, img: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
-        """img (N, H, W, 3) uint8 (robomimic/LIBERO layout) -> (N, dim)."""
+        """img (N, H, W, 3) uint8 (robomimic/LIBERO layout), or the tower's features of those frames
+        (N, feature_dim) float as `features` gives them -> (N, dim)."""
+        return self.out(img if img.dim() == 2 else self.features(img, lang))
+
+    def features(self, img: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
+        """The tower alone: img (N, H, W, 3) uint8, lang (N, D) -> keypoints (N, feature_dim)."""
         x = img.permute(0, 3, 1, 2).float() / 127.5 - 1.0  # (N, 3, H, W) in [-1, 1]
         for conv, film in zip(self.convs, self.films):
             x = F.gelu(film(conv(x), lang))
@@ -63,4 +73,4 @@ class ConvEncoder(nn.Module):
         ys = torch.linspace(-1, 1, h, device=x.device).repeat_interleave(w)
         xs = torch.linspace(-1, 1, w, device=x.device).repeat(h)
         pts = torch.stack([att @ xs, att @ ys], dim=-1)  # (N, K, 2) expected keypoint positions
-        return self.out(pts.reshape(N, 2 * K))
+        return pts.reshape(N, 2 * K)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 
+import numpy as np
 import torch
 import torch.nn as nn
 
@@ -79,10 +80,40 @@ class Policy(nn.Module):
             getattr(self, f"mean_{k}").copy_(torch.as_tensor(mean))
             getattr(self, f"std_{k}").copy_(torch.where(std < 1e-3, torch.ones_like(std), std))
 
+    # ------------------------------------------------------------------ frozen image tower (stage 2)
+    def frozen_towers(self) -> list[nn.Module]:
+        """With `cfg.frozen_vision`: the conv image encoders' towers, which stage 2 neither trains nor
+        adapts (every learner); empty otherwise."""
+        if not self.cfg.frozen_vision:
+            return []
+        return [m for k in self.visual_keys if isinstance(self.encoders[k], ConvEncoder)
+                for m in self.encoders[k].tower()]
+
+    def freeze_vision(self) -> None:
+        for m in self.frozen_towers():
+            m.requires_grad_(False)
+
+    def feature_shapes(self) -> dict[str, tuple[int]]:
+        """Per-step shape of the observation keys a batch may carry as tower features instead of images."""
+        return {k: (self.encoders[k].feature_dim,) for k in self.visual_keys
+                if self.cfg.frozen_vision and isinstance(self.encoders[k], ConvEncoder)}
+
+    @torch.no_grad()
+    def frame_features(self, key: str, frames: np.ndarray, lang: torch.Tensor, chunk: int = 512) -> np.ndarray:
+        """The frozen tower of `key` on frames (N, H, W, 3) uint8 with their instructions lang (N, D)
+        -> (N, feature_dim) float32, in chunks (a task's frames at once would not fit a cache)."""
+        enc = self.encoders[key]
+        out = [enc.features(torch.from_numpy(frames[i:i + chunk]), lang[i:i + chunk]).numpy()
+               for i in range(0, len(frames), chunk)]
+        return np.concatenate(out).astype(np.float32, copy=False)
+
     def check_obs(self, obs: dict[str, torch.Tensor]) -> None:
+        feats = self.feature_shapes()
         for k, shape in self.obs_shapes.items():
             if k not in obs:
                 raise ValueError(f"observation key {k!r} missing; the policy expects {sorted(self.obs_shapes)}")
+            if k in feats and tuple(obs[k].shape[2:]) == feats[k]:
+                continue  # precomputed tower features (frozen_vision)
             if tuple(obs[k].shape[2:]) != shape:
                 raise ValueError(f"observation {k!r} has shape {tuple(obs[k].shape[2:])} per step; "
                                  f"the policy expects {shape}")
@@ -121,7 +152,7 @@ class Policy(nn.Module):
         """-> tokens (B, T, n_tok, C), dyn (B, T, C)."""
         self.check_obs(obs)
         B, T = obs[PROPRIO].shape[:2]
-        flat = {k: obs[k].reshape(B * T, *self.obs_shapes[k]) for k in self.obs_shapes}
+        flat = {k: obs[k].reshape(B * T, *obs[k].shape[2:]) for k in self.obs_shapes}
         tokens = self.encode_frames(flat, lang.repeat_interleave(T, dim=0)).reshape(B, T, self.n_tok, -1)
         return tokens, self.dynamics(tokens)
 
