@@ -22,7 +22,6 @@ from pathlib import Path
 
 import torch
 
-from limode.eval.metrics import METRICS, seed_metrics
 from limode.utils import atomic_write, read_json, write_json_atomic
 
 RUN_FILE = "run.json"
@@ -293,12 +292,6 @@ def read_results(path: Path) -> dict:
             _expect(path, f"methods.{m}.per_seed[{i}].metrics", r.get("metrics"), dict, "an object with fwt, nbt, auc")
             for key in ("success_matrix", "curves"):
                 _expect(path, f"methods.{m}.per_seed[{i}].{key}", r.get(key), list, "a list")
-        if not set(METRICS) <= set(rec["metrics"]):  # written before a metric existed: computed from its seeds
-            each, rec["metrics"], std = seed_metrics(rec["per_seed"])
-            for r, e in zip(rec["per_seed"], each):
-                r["metrics"] = e
-            if std is not None:
-                rec["metrics_std"] = std
     return res
 
 

@@ -42,11 +42,10 @@ def _split(arg: str) -> tuple[Path, dict]:
 
 
 def merge(paths: list) -> dict:
-    from limode.eval.report import aggregate
-    from limode.rundir import read_results
+    from limode.eval.report import aggregate, load_results
 
     specs = [_split(str(p)) for p in paths]
-    files = [(p, read_results(p), ren) for p, ren in specs]
+    files = [(p, load_results(p), ren) for p, ren in specs]
     first_p, first, _ = files[0]
     base_cfg = _config(first)
     parts: dict[str, list] = {}  # method -> [(file, its name there, results)]

@@ -45,11 +45,11 @@ def test_seeds_of_separate_runs_pool_into_the_three_seed_record(tmp_path):
     r, merged = _merge(tmp_path, *paths)
     assert r.returncode == 0, r.stderr
     assert merged["seeds"] == res["seeds"] == merged["config"]["seeds"]
-    from limode.rundir import read_results
+    from limode.eval.report import load_results
 
-    # the file predates final / nbt_selected / replay_drop: read_results computes them from its seeds
+    # the file predates final / nbt_selected / replay_drop: load_results computes them from its seeds
     assert set(res["methods"]["limode"]["metrics"]) == {"fwt", "nbt", "auc"}
-    want, got = read_results(RUN)["methods"]["limode"], merged["methods"]["limode"]
+    want, got = load_results(RUN)["methods"]["limode"], merged["methods"]["limode"]
     assert set(got["metrics"]) == {"fwt", "nbt", "auc", "final", "nbt_selected", "replay_drop"}
     for k in ("success_matrix", "selected_epoch", "eval_epochs", "tasks"):
         assert got[k] == want[k], k

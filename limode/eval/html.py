@@ -28,9 +28,9 @@ def _load(run_dir: Path) -> dict:
     path = Path(run_dir) / "results.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} not found: `limode report` reads finished runs (limode run / lifelong)")
-    from limode.rundir import read_results
+    from limode.eval.report import load_results
 
-    return read_results(path)
+    return load_results(path)
 
 
 def _eval_epochs(res: dict) -> list[int] | None:

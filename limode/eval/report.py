@@ -3,7 +3,22 @@ from __future__ import annotations
 
 import numpy as np
 
-from limode.eval.metrics import seed_metrics
+from limode.eval.metrics import METRICS, seed_metrics
+from limode.rundir import read_results
+
+
+def load_results(path) -> dict:
+    """A run's results.json, checked (`limode.rundir.read_results`), with every metric of
+    `limode.eval.metrics`: a file written before a metric existed gets it from its seeds' records."""
+    res = read_results(path)
+    for rec in res["methods"].values():
+        if not set(METRICS) <= set(rec["metrics"]):
+            each, rec["metrics"], std = seed_metrics(rec["per_seed"])
+            for r, e in zip(rec["per_seed"], each):
+                r["metrics"] = e
+            if std is not None:
+                rec["metrics_std"] = std
+    return res
 
 
 def aggregate(per_seed: list[dict], seeds) -> dict:
