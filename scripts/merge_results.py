@@ -38,7 +38,13 @@ def _config(res: dict) -> dict:
 def _split(arg: str) -> tuple[Path, dict]:
     """FILE or FILE:method=name[,method=name]."""
     path, _, renames = arg.partition(":")
-    return Path(path), dict(r.split("=", 1) for r in renames.split(",") if r)
+    out = {}
+    for r in filter(None, renames.split(",")):
+        method, eq, name = r.partition("=")
+        if not eq or not method or not name:
+            raise ValueError(f"{arg}: a rename is METHOD=NEW_NAME with both names given, got {r!r}")
+        out[method] = name
+    return Path(path), out
 
 
 def merge(paths: list) -> dict:
@@ -46,17 +52,21 @@ def merge(paths: list) -> dict:
 
     specs = [_split(str(p)) for p in paths]
     files = [(p, load_results(p), ren) for p, ren in specs]
+    for p, res, ren in files:
+        unknown = sorted(set(ren) - set(res["methods"]))
+        if unknown:
+            raise ValueError(f"{p}: no method {', '.join(unknown)} to rename (it has {', '.join(res['methods'])})")
     first_p, first, _ = files[0]
     base_cfg = _config(first)
     parts: dict[str, list] = {}  # method -> [(file, its name there, results)]
     for p, res, renames in files:
         for k in SHARED:
             if res[k] != first[k]:
-                raise SystemExit(f"{p}: {k} is {res[k]!r}, {first_p} has {first[k]!r}")
+                raise ValueError(f"{p}: {k} is {res[k]!r}, {first_p} has {first[k]!r}")
         cfg = _config(res)
         for k in sorted(set(cfg) | set(base_cfg)):
             if cfg.get(k) != base_cfg.get(k):
-                raise SystemExit(f"{p}: config section {k!r} differs from {first_p}'s")
+                raise ValueError(f"{p}: config section {k!r} differs from {first_p}'s")
         for method in res["methods"]:
             parts.setdefault(renames.get(method, method), []).append((p, method, res))
     out = {k: first[k] for k in SHARED}
@@ -65,11 +75,11 @@ def merge(paths: list) -> dict:
     for m, got in parts.items():
         seeds = [s for _, _, res in got for s in res["seeds"]]
         if len(set(seeds)) < len(seeds):
-            raise SystemExit(f"method {m!r}: seed(s) {sorted({s for s in seeds if seeds.count(s) > 1})} in more "
+            raise ValueError(f"method {m!r}: seed(s) {sorted({s for s in seeds if seeds.count(s) > 1})} in more "
                              f"than one of {[str(p) for p, _, _ in got]}")
         settings = {json.dumps(_learners(res).get(method), sort_keys=True) for _, method, res in got}
         if len({method for _, method, _ in got}) > 1 or len(settings) > 1:
-            raise SystemExit(f"method {m!r}: another learner or other learner settings in {[str(p) for p, _, _ in got]}")
+            raise ValueError(f"method {m!r}: another learner or other learner settings in {[str(p) for p, _, _ in got]}")
         if len(got) == 1:
             p, method, res = got[0]
             out["methods"][m] = res["methods"][method]
@@ -82,7 +92,7 @@ def merge(paths: list) -> dict:
             static = ("tasks", "trainable_params", "total_params", "replay_bytes_per_task")
             for s, _, rec in rows:
                 if any(rec[k] != rows[0][2][k] for k in static[:3]):
-                    raise SystemExit(f"method {m!r}: seed {s} learned other tasks or another model")
+                    raise ValueError(f"method {m!r}: seed {s} learned other tasks or another model")
             out["methods"][m] = aggregate([{**{k: rec[k] for k in static}, "eval_epochs": rec.get("eval_epochs"), **ps}
                                            for _, ps, rec in rows],
                                           [s for s, _, _ in rows])
@@ -93,7 +103,7 @@ def merge(paths: list) -> dict:
                              "wall_s": [res.get("wall_s") for _, _, res in got] if len(got) > 1 else got[0][2].get("wall_s"),
                              "learner_config": _learners(got[0][2]).get(got[0][1])}
     if len({tuple(v) for v in seeds_of.values()}) > 1:
-        raise SystemExit("the methods end with different seeds (or in another order): "
+        raise ValueError("the methods end with different seeds (or in another order): "
                          + "; ".join(f"{m} {v}" for m, v in seeds_of.items()))
     out["seeds"] = next(iter(seeds_of.values()))
     out["config"] = {**first["config"], "seeds": out["seeds"]}
@@ -130,20 +140,45 @@ def table(res: dict) -> str:
     return "\n".join(rows)
 
 
-def main(argv: list[str]) -> None:
-    if len(argv) < 2:
-        raise SystemExit(__doc__)
-    out, paths = Path(argv[0]), [Path(p) for p in argv[1:]]
+def _check_out(out: Path, inputs: list[Path]) -> None:
+    """The output is a new file or an earlier merge's output, never an input or a run's own results."""
+    if any(out.resolve() == p.resolve() for p in inputs):
+        raise ValueError(f"{out} is also an input; give the merged file a path of its own (the first argument)")
+    if out.exists():
+        try:
+            merged_before = "sources" in json.loads(out.read_text())
+        except (OSError, ValueError, TypeError):
+            merged_before = False
+        if not merged_before:
+            raise ValueError(f"{out} exists and is not an earlier merge's output (it has no 'sources'): not "
+                             f"overwritten. The first argument is the OUTPUT file: "
+                             f"merge_results.py OUT.json RESULTS.json [RESULTS.json ...]")
+
+
+def main(argv: list[str]) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="merge_results.py", description=__doc__.split("\n\n")[0],
+                                 epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out", type=Path, help="the merged file to write (new, or an earlier merge's output)")
+    ap.add_argument("inputs", nargs="+", metavar="RESULTS.json[:METHOD=NAME]",
+                    help="results.json files of runs (or merges) of one protocol")
+    args = ap.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     from limode.utils import write_json_atomic
 
-    res = merge(paths)
-    write_json_atomic(out, res)
+    try:
+        _check_out(args.out, [_split(a)[0] for a in args.inputs])
+        res = merge(args.inputs)
+    except (ValueError, OSError) as e:  # a bad input: one line, nothing written
+        print(f"merge_results.py: error: {e}", file=sys.stderr)
+        return 2
+    write_json_atomic(args.out, res)
     print(table(res))
-    print(f"written {out} ({len(res['methods'])} methods, seeds {res['seeds']}; AUC order: "
+    print(f"written {args.out} ({len(res['methods'])} methods, seeds {res['seeds']}; AUC order: "
           + " > ".join(sorted(res["methods"], key=lambda m: -res["methods"][m]["metrics"]["auc"])) + ")")
-
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main(sys.argv[1:]))

@@ -82,3 +82,41 @@ def test_overlapping_seeds_other_settings_or_unequal_seed_sets_are_refused(tmp_p
     r, merged = _merge(tmp_path, a, f"{b}:limode=limode-split")  # the variant on the same seed: a row of its own
     assert r.returncode == 0, r.stderr
     assert merged["seeds"] == [0] and set(merged["methods"]) == {"limode", "limode-split"}
+
+
+def test_bad_inputs_are_one_line_errors_and_no_input_is_overwritten(tmp_path):
+    res = json.loads(RUN.read_text())
+    a, b = tmp_path / "a" / "results.json", tmp_path / "b" / "results.json"
+    for p, i in ((a, 0), (b, 1)):
+        p.parent.mkdir()
+        p.write_text(json.dumps(_one_seed(res, i)))
+    before = a.read_bytes()
+
+    def run(*args):
+        r = subprocess.run([sys.executable, str(ROOT / "scripts" / "merge_results.py"), *map(str, args)],
+                           capture_output=True, text=True)
+        assert "Traceback" not in r.stderr, r.stderr
+        return r
+
+    # the output left out: the first run's own results would have been replaced by the second's rows
+    r = run(a, b)
+    assert r.returncode == 2 and "is not an earlier merge's output" in r.stderr and a.read_bytes() == before
+    r = run(a, a, b)
+    assert r.returncode == 2 and "also an input" in r.stderr and a.read_bytes() == before
+    bad = tmp_path / "bad.json"
+    for content, words in (("{not json", "not valid JSON"), ('{"methods": 5}', "an object of method records")):
+        bad.write_text(content)
+        r = run(tmp_path / "out.json", a, bad)
+        assert r.returncode == 2 and words in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = run(tmp_path / "out.json", a, tmp_path / "missing.json")
+    assert r.returncode == 2 and "missing.json" in r.stderr
+    r = run(tmp_path / "out.json", a, f"{b}:limode=")  # an empty new name
+    assert r.returncode == 2 and "both names" in r.stderr
+    r = run(tmp_path / "out.json", a, f"{b}:nosuch=x")
+    assert r.returncode == 2 and "no method nosuch" in r.stderr
+    assert not (tmp_path / "out.json").exists()
+    # an earlier merge's output may be written again
+    assert run(tmp_path / "out.json", a).returncode == 0
+    assert run(tmp_path / "out.json", a).returncode == 0
+    r = run("--help")
+    assert r.returncode == 0 and "OUT" in r.stdout.upper()
