@@ -99,6 +99,25 @@ def start_run(out: Path, command: str, config: dict, options: dict) -> None:
     log_event(out, "start", command=command)
 
 
+def check_pretrained(root: Path, needed: list[tuple[str, int]]) -> None:
+    """`--pretrained ROOT` must be a run directory whose pretrain/ holds a checkpoint of every
+    (backbone, seed) in `needed`; otherwise an error that says what was found there."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"--pretrained {root}: no such directory (give the directory of an earlier run, the one "
+                         f"holding pretrain/)")
+    if (root / "config.json").exists() and (root / "model.safetensors").exists():
+        raise ValueError(f"--pretrained {root}: that is a checkpoint directory; give the run directory that holds "
+                         f"pretrain/<backbone>-seed<s> (e.g. {root.parent.parent if root.parent.name == 'pretrain' else 'RUN'})")
+    have = sorted(p.name for p in (root / "pretrain").glob("*-seed*")
+                  if (p / "config.json").exists() and (p / "model.safetensors").exists())
+    missing = [f"{b}-seed{s}" for b, s in needed if f"{b}-seed{s}" not in have]
+    if missing:
+        found = f"it holds {', '.join(have)}" if have else "it holds no pre-trained checkpoint"
+        raise ValueError(f"--pretrained {root}: {root / 'pretrain'} lacks {', '.join(missing)}, which this run's "
+                         f"methods and seeds need ({found}); drop --pretrained to pre-train them")
+
+
 def read_run(out: Path, command: str) -> tuple[dict, dict]:
     """(config dict, options) of the run in `out`, for --resume."""
     out = Path(out)

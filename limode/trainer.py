@@ -472,6 +472,8 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
     for m in cfg.methods:
         get_learner(m)  # fail fast on an unknown method name
     options = {"pretrained": str(Path(pretrained).resolve()) if pretrained is not None else None}
+    if pretrained is not None:  # before anything is laid out or recorded
+        rundir.check_pretrained(pretrained, [(backbone_of(m, cfg), s) for s in cfg.seeds for m in cfg.methods])
     if resume:
         rundir.check_resumed(out, "run", cfg.to_dict())
     else:

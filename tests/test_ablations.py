@@ -37,3 +37,18 @@ def test_run_reuses_pretrained_checkpoints_of_the_same_settings(tmp_path, capsys
     assert main(common + ["--pretrained", str(tmp_path / "a"), "--set", "pretrain.lr=0.5",
                           "--out", str(tmp_path / "c")]) == 2
     assert "not reused" in capsys.readouterr().err
+    # --pretrained must name a run directory holding every backbone the methods need
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for given, words in ((tmp_path / "missing", "no such directory"),
+                         (tmp_path / "a" / "pretrain" / "dymoes-seed0", "checkpoint directory"),
+                         (empty, "lacks dymoes-seed0")):
+        assert main(common + ["--pretrained", str(given), "--out", str(tmp_path / "d")]) == 2
+        assert words in capsys.readouterr().err and not (tmp_path / "d").exists()
+    assert main(["run", "--preset", "smoke", "--methods", "limode,seqft", "--pretrained", str(tmp_path / "a"),
+                 "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert "lacks dense-seed0" in err and "dymoes-seed0" in err and not (tmp_path / "d").exists()
+    # `ablate` on the run made with --pretrained finds the backbone where its run.json says
+    assert main(["ablate", str(tmp_path / "b"), "--rows", "top1", "--tasks", "1"]) == 0
+    assert (tmp_path / "b" / "ablations.json").exists()

@@ -114,7 +114,8 @@ def register(sub, methods: list[str]) -> None:
     p.add_argument("--jobs", type=int, help="parallel processes for the (seed, method) runs, 1 torch thread each "
                    "(default 1; results do not depend on the number of jobs > 1)")
     p.add_argument("--pretrained", metavar="RUN_DIR", help="use RUN_DIR/pretrain/<backbone>-seed<s> (made with the "
-                   "same settings) instead of pre-training again; missing ones are pre-trained")
+                   "same settings) instead of pre-training again; RUN_DIR must hold every backbone the methods and "
+                   "seeds need")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the stopped run in RUN_DIR with its own settings "
                    "(run.json): finished pre-trainings, tasks and jobs are kept, the results equal an uninterrupted run's")
     p.set_defaults(fn=cmd_run)

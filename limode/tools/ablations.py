@@ -31,7 +31,7 @@ from limode.config import RunConfig, apply_set
 from limode.eval.report import aggregate
 from limode.trainer import _job_init, _lifelong_job, reusable_pretrain
 from limode.rundir import read_results
-from limode.utils import worker_pool, write_json_atomic
+from limode.utils import read_json, worker_pool, write_json_atomic
 
 # row -> (pre-trained backbone, --set assignments)
 ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -90,6 +90,11 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
     reuse = tasks in (None, len(res["config"]["lifelong_tasks"])) and "limode" in res["methods"]
     if reuse and "selected" not in res["methods"]["limode"]:
         reuse = False  # a run from before `selected` was recorded: recompute its row too
+    roots = [run_dir]
+    if (run_dir / "run.json").exists():
+        opts = (read_json(run_dir / "run.json").get("options") or {})
+        if opts.get("pretrained"):
+            roots.append(Path(opts["pretrained"]))
     work = []
     for row in rows:
         if row == "default" and reuse:
@@ -99,10 +104,12 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
         for a in sets:
             apply_set(c, a)
         for s in cfg.seeds:
-            ckpt = reusable_pretrain(cfg, bench, backbone, s, base_tasks, run_dir)
+            # the run's own pre-training, or the --pretrained directory its run.json names
+            ckpt = next(filter(None, (reusable_pretrain(cfg, bench, backbone, s, base_tasks, r) for r in roots)), None)
             if ckpt is None:
-                raise FileNotFoundError(f"{run_dir / 'pretrain' / f'{backbone}-seed{s}'} not found: row {row!r} needs "
-                                        f"the run's {backbone} backbone for seed {s} (add a method that uses it)")
+                raise FileNotFoundError(f"{' nor '.join(str(Path(r) / 'pretrain' / f'{backbone}-seed{s}') for r in roots)} "
+                                        f"not found: row {row!r} needs the run's {backbone} backbone for seed {s} "
+                                        f"(add a method that uses it)")
             work.append((row, s, c.to_dict(), str(ckpt)))
     t0 = time.time()
     records: dict[str, list] = {r: [] for r in rows}
