@@ -98,11 +98,13 @@ def record_task(benchmark_name: str, task: str, n: int, path: str, obs_mode: str
 
 def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: str = "state", image_size: int = 64,
                  extra_steps: int = 5, workers: int = 2, progress=None, strict: bool = True,
-                 action_noise: float | None = None) -> dict[str, Path]:
+                 action_noise: float | None = None, writable: bool = False) -> dict[str, Path]:
     """Make sure a demo file with >= n episodes exists per task (resumable); returns task -> path.
 
     strict=False reports a task the expert cannot solve through `progress` (with an "error" entry)
-    and leaves it out of the result instead of raising.
+    and leaves it out of the result instead of raising. A user's `data_dir` is input, read as it
+    is: demos are recorded into it only when `writable` (`limode demos --out DIR`, where the user
+    asks for exactly that); otherwise a task it lacks is an error naming the folder.
     """
     from limode.benchmarks import get_benchmark
 
@@ -113,6 +115,14 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
     for t, p in paths.items():
         _check_noise(p, noise, user=user)
     todo = [t for t, p in paths.items() if count_demos(p) < n]
+    if user and todo and not writable:
+        folder = Path(data_dir)
+        what = ("it holds no hdf5 demo files and is not a LeRobot dataset (no meta/info.json)"
+                if not folder.is_dir() or not any(folder.rglob("*.hdf5")) else
+                f"it lacks {n} demos of {', '.join(todo)}")
+        raise ValueError(f"--data-dir {folder}: {what}; a --data-dir is read, never written into: record demos with "
+                         f"`limode demos --benchmark {benchmark_name} --tasks {','.join(todo)} --out DIR`, or drop "
+                         f"--data-dir to use limode's cache")
     if user:  # files limode did not write are never replaced
         for t in todo:
             p = paths[t]
@@ -220,7 +230,7 @@ def record_demos(cfg, benchmark: str, tasks=None, split: str | None = None, n: i
     t0, rows = time.time(), []
     paths = ensure_demos(bench.name, tasks, n, (None if lerobot else out) or cfg.data.data_dir, cfg.policy.obs_mode,
                          image_size, cfg.data.extra_steps, cfg.eval.workers, progress=rows.append, strict=False,
-                         action_noise=action_noise)
+                         action_noise=action_noise, writable=True)
     where = str(Path(next(iter(paths.values()))).parent) if paths else "-"
     if lerobot and paths:
         from limode.data.lerobot import write_lerobot

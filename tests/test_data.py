@@ -77,9 +77,9 @@ def test_a_users_demo_files_are_never_replaced(tmp_path):
     broken.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)  # a truncated hdf5 header
     before = {p: (p.read_bytes(), os.stat(p).st_mtime_ns) for p in (user, broken)}
     with pytest.raises(ValueError, match=r"push-v3.hdf5 holds 2 demos, fewer than the 3 .* not replaced"):
-        ensure_demos("metaworld", ["push-v3"], 3, data_dir=tmp_path, action_noise=0.0)
+        ensure_demos("metaworld", ["push-v3"], 3, data_dir=tmp_path, action_noise=0.0, writable=True)
     with pytest.raises(ValueError, match=r"reach-v3.hdf5: not a readable hdf5 file"):
-        ensure_demos("metaworld", ["reach-v3"], 3, data_dir=tmp_path, action_noise=0.0)
+        ensure_demos("metaworld", ["reach-v3"], 3, data_dir=tmp_path, action_noise=0.0, writable=True)
     assert {p: (p.read_bytes(), os.stat(p).st_mtime_ns) for p in (user, broken)} == before
     # enough demos: the user's file is used as it is
     assert ensure_demos("metaworld", ["push-v3"], 2, data_dir=tmp_path, action_noise=0.0) == {"push-v3": user}
@@ -92,3 +92,28 @@ def test_a_users_demo_files_are_never_replaced(tmp_path):
     with h5py.File(older, "a") as f:
         del f["data"].attrs["recorded_by"]
     assert recorded_by_limode(ours) and recorded_by_limode(older) and not recorded_by_limode(user)
+
+
+def test_a_data_dir_is_read_never_written_into(tmp_path, capsys):
+    """`--data-dir` is input: a folder that lacks a task's demos, or is neither hdf5 demos nor a
+    LeRobot dataset (here: a LeRobot folder without meta/info.json), is an error naming it, and
+    nothing is recorded into it."""
+    import os
+
+    from limode.cli import main
+
+    folder = tmp_path / "my_dataset"
+    (folder / "data" / "chunk-000").mkdir(parents=True)
+    (folder / "data" / "chunk-000" / "episode_000000.parquet").write_bytes(b"PAR1")
+    before = sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*"))
+    assert main(["pretrain", "--preset", "smoke", "--data-dir", str(folder), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "not a LeRobot dataset (no meta/info.json)" in err and "never written into" in err
+    assert sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*")) == before
+    # a folder of hdf5 demos that lacks one task: named, nothing recorded
+    write_demos(folder / "reach-v3.hdf5", _demos(2), "metaworld", {"action_noise": 0.1})
+    before = sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*"))
+    assert main(["pretrain", "--preset", "smoke", "--data-dir", str(folder), "--out", str(tmp_path / "run2")]) == 2
+    assert "lacks 10 demos of reach-v3, drawer-close-v3" in capsys.readouterr().err
+    assert sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*")) == before
+    assert not os.path.exists(tmp_path / "run2" / "pretrain")
