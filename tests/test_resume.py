@@ -270,3 +270,37 @@ def test_damaged_run_files_are_named_with_their_key(reference, tmp_path, capsys)
         err = capsys.readouterr().err
         assert str(run / name.strip()) in err and message in err, err
         assert not (run / "report").exists()
+
+
+def test_sigterm_stops_a_run_as_ctrl_c_does(tmp_path):
+    """SIGTERM to `limode run` (a scheduler, `kill`): the same message and resume command as Ctrl-C,
+    exit 143, and no worker left behind."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "limode.cli", *ARGS, "--out", str(out)],
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while not ((out / "log.jsonl").exists() and '"epoch"' in (out / "log.jsonl").read_text()):
+        assert proc.poll() is None and time.time() - t0 < 300
+        time.sleep(0.05)
+    workers = _descendants(proc.pid)
+    assert workers
+    proc.terminate()
+    err = proc.communicate(timeout=60)[1].decode()
+    assert proc.returncode == 143, err[-2000:]
+    assert f"terminated (SIGTERM); continue with `limode run --resume {out}`" in err and "Traceback" not in err
+    t0 = time.time()
+    while any(_alive(w) for w in workers):
+        assert time.time() - t0 < 30, "a worker outlived the terminated run"
+        time.sleep(0.1)
+
+
+def test_an_unwritable_long_out_path_is_one_line(tmp_path, capsys):
+    long = tmp_path / ("x" * 300)
+    assert main(["run", "--preset", "smoke", "--out", str(long)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "name too long" in err.lower()
+
+
+def test_a_seed_list_with_a_hole_is_refused(capsys):
+    assert main(["run", "--preset", "smoke", "--seeds", "0,,1"]) == 2
+    assert "--seeds: expected comma-separated integers" in capsys.readouterr().err

@@ -10,6 +10,7 @@ section named after it: `--set er.memories_per_task=500`, `--set tail.rank=16`).
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -33,7 +34,20 @@ def parser() -> argparse.ArgumentParser:
 def _resume_hint(args) -> str | None:
     """The command that continues the failed run, when its directory was laid out."""
     run_dir = getattr(args, "run_dir", None)
-    return args.resume_hint if run_dir is not None and (Path(run_dir) / "run.json").exists() else None
+    try:
+        laid_out = run_dir is not None and (Path(run_dir) / "run.json").exists()
+    except OSError:  # the path itself is what failed (a name too long): no run there to continue
+        laid_out = False
+    return args.resume_hint if laid_out else None
+
+
+class Terminated(Exception):
+    """SIGTERM (a scheduler, `kill`, a container stopping) in a command that does work: stopped
+    as Ctrl-C stops it, workers and all, with the same message and resume command."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
 
 
 def main(argv=None) -> int:
@@ -45,6 +59,8 @@ def main(argv=None) -> int:
         print(f"limode {args.cmd}: error: only `limode pretrain` runs data-parallel under torchrun; run "
               f"`limode {args.cmd}` as one process", file=sys.stderr)
         return 2
+    if args.cmd != "serve":  # the server closes its connections on SIGTERM itself
+        signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         from limode.utils import route_mujoco_log
 
@@ -63,10 +79,11 @@ def main(argv=None) -> int:
         print(f"limode {args.cmd}: error: a worker process died (out of memory, or killed)"
               + (f"; finished work is kept: continue with `{hint}`" if hint else "; run the command again"), file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as e:
         hint = _resume_hint(args)
-        print(f"limode {args.cmd}: interrupted" + (f"; continue with `{hint}`" if hint else ""), file=sys.stderr)
-        return 130
+        print(f"limode {args.cmd}: " + ("terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted")
+              + (f"; continue with `{hint}`" if hint else ""), file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
     return 0
 
 

@@ -17,7 +17,10 @@ def csv(s: str) -> tuple[str, ...]:
 
 def ints(s: str) -> tuple[int, ...]:
     try:
-        return tuple(int(x) for x in csv(s))
+        parts = [x.strip() for x in s.split(",")]
+        if not all(parts):  # `0,,1` or a stray comma: a seed left out by mistake, not silently dropped
+            raise ValueError
+        return tuple(int(x) for x in parts)
     except ValueError:
         raise ValueError(f"--seeds: expected comma-separated integers, got {s!r}") from None
 
