@@ -147,6 +147,8 @@ def test_malformed_messages_get_structured_errors_and_the_server_keeps_answering
         (msgpack.packb({"obs": {**{k: v.tolist() for k, v in good.items()}, "object": bad_array},
                         "task": "hammer-v3"}), "bad_message"),
         (packb({"obs": good, "task": "hammer-v2"}), "unknown_task"),
+        (packb({"obs": good, "task": "x" * 50_000}), "unknown_task"),
+        (packb({"obs": good, "prompt": "y" * 50_000}), "unknown_task"),
         (packb({"obs": good, "task": 7}), "bad_task"),
         (packb({"obs": good}), "missing_task"),
         (packb({"obs": "not a map", "task": "hammer-v3"}), "bad_observation"),
@@ -164,6 +166,7 @@ def test_malformed_messages_get_structured_errors_and_the_server_keeps_answering
             reply = unpackb(ws.recv())
             assert reply.get("error", {}).get("code") == code, (frame[:40], reply)
             assert "Traceback" not in reply["error"]["message"]
+            assert len(reply["error"]["message"]) < 1000  # a client's 50 KB text is not echoed back whole
         ws.send(cases[3][0])
         err = unpackb(ws.recv())["error"]
         assert err["key"] == "object" and err["expected"]["shape"] == [35] and err["got"]["shape"] == [34]

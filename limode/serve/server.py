@@ -42,6 +42,11 @@ from limode.serve.wire import WireError, packb, unpackb
 from limode.settings import ServeConfig
 
 log = logging.getLogger("limode.serve")
+def _clip(text: str, n: int = 120) -> str:
+    """A client's text as an error quotes it: at most n characters (a 100 KB prompt is not echoed back)."""
+    return repr(text) if len(text) <= n else f"{text[:n]!r}... ({len(text)} characters)"
+
+
 LANG_CACHE = 1024  # instruction embeddings kept (task names and free-text prompts)
 
 
@@ -123,17 +128,19 @@ class PolicyServer:
             task = named[0] if named else None
             if task is None:
                 if self.by_id:
-                    raise RequestError("unknown_task", f"this policy picks its adapters by task id; {prompt!r} is "
+                    raise RequestError("unknown_task", f"this policy picks its adapters by task id; {_clip(prompt)} is "
                                        f"not the instruction of a task it learned ({self.tasks})")
                 if self.policy.cfg.language != "minilm":
                     raise RequestError("unknown_task", f"a {self.policy.cfg.language} language policy knows only "
-                                       f"its benchmark's instructions; {prompt!r} is none of them")
+                                       f"its benchmark's instructions; {_clip(prompt)} is none of them")
                 return prompt, self._embedding(prompt, lambda: embed_minilm([prompt])[0]), None
         if task is None:
             raise RequestError("missing_task", "no task: send \"task\" (a task name) or \"prompt\" (its instruction) "
                                "with the first observation, or start the server with --task")
         if not isinstance(task, str):
             raise RequestError("bad_task", f"\"task\" must be a string, got {type(task).__name__}")
+        if len(task) > 200:  # no task has such a name: not looked up, and not echoed back whole
+            raise RequestError("unknown_task", f"unknown task {_clip(task)}")
         try:
             self.bench.check_task(task)
         except ValueError as e:
@@ -142,7 +149,7 @@ class PolicyServer:
         if self.by_id:
             if task not in self.tasks:
                 raise RequestError("unknown_task", f"this policy picks its adapters by task id (TAIL-style) and has "
-                                   f"none for {task!r}; it learned {self.tasks}")
+                                   f"none for {_clip(task)}; it learned {self.tasks}")
             task_id = self.tasks.index(task)
         return task, self._embedding(task, lambda: task_embeddings(self.bench, [task], self.policy.cfg.language)[0]), \
             task_id
