@@ -55,6 +55,19 @@ def test_demos_written_as_lerobot_read_back_equal(recorded):
                 np.testing.assert_array_equal(a.obs[k], b.obs[k])
 
 
+def test_total_episodes_must_match_the_episode_table(recorded, tmp_path):
+    import shutil
+
+    out, _ = recorded
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    info = json.loads((copy / "meta" / "info.json").read_text())
+    info["total_episodes"] = 500
+    (copy / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match=r"info.json: total_episodes is 500, but meta/episodes/ lists 6 episodes"):
+        read_lerobot(copy, BENCH, "state", 64)
+
+
 def test_video_features_round_trip_bit_exact(tmp_path):
     rng = np.random.default_rng(0)
 

@@ -155,7 +155,9 @@ def read_lerobot(root, bench, obs_mode: str, image_size: int, tasks=None, per_ta
     if version.startswith("v2"):
         task_names = {int(r["task_index"]): r["task"] for r in _read_jsonl(root / "meta" / "tasks.jsonl")}
         chunk = int(info.get("chunks_size", 1000))
-        for ep in _read_jsonl(root / "meta" / "episodes.jsonl"):
+        listed = _read_jsonl(root / "meta" / "episodes.jsonl")
+        _check_total(root, info, len(listed), "meta/episodes.jsonl")
+        for ep in listed:
             i = int(ep["episode_index"])
             path = root / info["data_path"].format(episode_chunk=i // chunk, episode_index=i)
             table = None
@@ -186,8 +188,9 @@ def read_lerobot(root, bench, obs_mode: str, image_size: int, tasks=None, per_ta
         if not ep_files:
             raise ValueError(f"{root}: no meta/episodes/chunk-*/file-*.parquet (a v3.0 dataset's episode table)")
         data_cache: dict[Path, tuple] = {}  # data file -> (table, {episode: (first row, rows)})
-        for ef in ep_files:
-            rows = pq.read_table(ef).to_pylist()
+        ep_tables = [pq.read_table(ef).to_pylist() for ef in ep_files]
+        _check_total(root, info, sum(map(len, ep_tables)), "meta/episodes/")
+        for rows in ep_tables:
             for ep in rows:
                 i = int(ep["episode_index"])
                 path = root / info["data_path"].format(chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"])
@@ -216,6 +219,15 @@ def read_lerobot(root, bench, obs_mode: str, image_size: int, tasks=None, per_ta
     for task, ep in episodes:
         out.setdefault(task, Demos(task, bench.instruction(task), [])).episodes.append(ep)
     return out
+
+
+def _check_total(root: Path, info: dict, listed: int, where: str) -> None:
+    """info.json's total_episodes must be the number of episodes the episode table lists (a
+    mismatch means a truncated copy or a hand-edited file)."""
+    total = info.get("total_episodes")
+    if total is not None and int(total) != listed:
+        raise ValueError(f"{root / 'meta' / 'info.json'}: total_episodes is {total}, but {where} lists {listed} "
+                         f"episodes (a partial copy of the dataset?)")
 
 
 def _episode(root: Path, where: str, obs: dict, actions: np.ndarray, wanted: dict) -> Episode:
