@@ -398,6 +398,18 @@ def libero_long() -> RunConfig:
 
 
 @preset
+def libero_object_image() -> RunConfig:
+    """LIBERO-Object in the paper's regime: images (128 x 128, agentview and eye-in-hand, the two
+    cameras LIBERO's, TAIL's and DMPEL's image policies read; the paper names the static one),
+    proprio, AdamW 1e-4, batch 32, 10 epochs per task, evaluated every 2, 20 episodes, 3 seeds.
+    Sized for a GPU machine: on 2 CPU cores its image pre-training alone takes days."""
+    cfg = _libero("libero-object-image", "libero_object")
+    cfg.policy = dataclasses.replace(cfg.policy, obs_mode="image")
+    cfg.learners["limode"].replay_epochs = 10
+    return cfg
+
+
+@preset
 def libero_quick() -> RunConfig:
     """A short LIBERO-Object run on 2 CPU cores: 6 LIBERO-90 pick-and-place tasks for
     pre-training, the first 3 LIBERO-Object tasks, 20 demos per task, 5 evaluation episodes, a
