@@ -69,7 +69,8 @@ class RunConfig(Typed):
         """The policy config of a backbone: "dymoes" puts this run's DyMoES section into it (the
         one home of those settings; a checkpoint then carries them), "dense" and "scratch" have no MoE."""
         check_choice("backbone", backbone, ("dense", "dymoes", "scratch"))
-        return dataclasses.replace(self.policy, moe=self.dymoes if backbone == "dymoes" else None)
+        # frozen_vision is a stage-2 setting (the lifelong stage applies the run's own)
+        return dataclasses.replace(self.policy, moe=self.dymoes if backbone == "dymoes" else None, frozen_vision=False)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

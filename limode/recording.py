@@ -117,12 +117,20 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
     todo = [t for t, p in paths.items() if count_demos(p) < n]
     if user and todo and not writable:
         folder = Path(data_dir)
-        what = ("it holds no hdf5 demo files and is not a LeRobot dataset (no meta/info.json)"
-                if not folder.is_dir() or not any(folder.rglob("*.hdf5")) else
-                f"it lacks {n} demos of {', '.join(todo)}")
-        raise ValueError(f"--data-dir {folder}: {what}; a --data-dir is read, never written into: record demos with "
-                         f"`limode demos --benchmark {benchmark_name} --tasks {','.join(todo)} --out DIR`, or drop "
-                         f"--data-dir to use limode's cache")
+        hint = (f"; a --data-dir is read, never written into: record demos with `limode demos --out DIR` and this "
+                f"run's --preset, --obs-mode and --set data.* settings, or drop --data-dir to use limode's cache")
+        if not folder.is_dir() or not any(folder.rglob("*.hdf5")):
+            raise ValueError(f"--data-dir {folder}: it holds no hdf5 demo files and is not a LeRobot dataset "
+                             f"(no meta/info.json){hint}")
+        absent = [t for t in todo if not paths[t].exists()]
+        if strict or len(absent) < len(todo):  # a file with too few demos is never just skipped
+            raise ValueError(f"--data-dir {folder}: it lacks {n} demos of {', '.join(todo)}{hint}")
+        for t in absent:  # pre-training leaves out, and names, the base tasks the folder has no demos of
+            paths.pop(t)
+            if progress is not None:
+                progress({"task": t, "kept": 0, "attempts": 0, "success_rate": 0.0, "steps": 0,
+                          "error": f"no demos of it in --data-dir {folder}"})
+        todo = []
     if user:  # files limode did not write are never replaced
         for t in todo:
             p = paths[t]

@@ -151,7 +151,8 @@ def resumed_config(out: Path, command: str):
 def check_resumed(out: Path, command: str, config: dict) -> None:
     """A resumed run must have the configuration it started with, and no live process on it."""
     stored, _ = read_run(out, command)
-    if json.loads(json.dumps(config)) != stored:
+    config, stored = without_later_defaults(json.loads(json.dumps(config))), without_later_defaults(stored)
+    if config != stored:
         diff = sorted(k for k in set(stored) | set(config) if json.loads(json.dumps(config.get(k))) != stored.get(k))
         raise ValueError(f"{Path(out) / RUN_FILE}: the run was started with other settings ({', '.join(diff)} "
                          f"differ), or by another limode version that wrote them differently; resume it with its "
@@ -250,17 +251,24 @@ def checkpoint_identity(directory: Path) -> str:
 LATER_FIELDS = {("policy", "frozen_vision"): False}
 
 
+def without_later_defaults(config: dict) -> dict:
+    """A config dict less the LATER_FIELDS at their defaults: so a run made before such a field
+    existed compares (and fingerprints) equal to the same run made now."""
+    out = dict(config)
+    for (section, name), default in LATER_FIELDS.items():
+        if isinstance(out.get(section), dict) and out[section].get(name, default) == default:
+            out[section] = {k: v for k, v in out[section].items() if k != name}
+    return out
+
+
 def job_fingerprint(config: dict, method: str, seed: int, tasks, pretrained) -> str:
     """What a job's saved state and record depend on: the run's settings (less those that do not
     change results: the method list, processes, threads), method, seed,
     tasks and the backbone's contents."""
     import hashlib
 
-    keep = {k: v for k, v in config.items() if k not in ("methods", "jobs", "threads", "name")}
+    keep = {k: v for k, v in without_later_defaults(config).items() if k not in ("methods", "jobs", "threads", "name")}
     keep["eval"] = {k: v for k, v in keep.get("eval", {}).items() if k != "workers"}
-    for (section, name), default in LATER_FIELDS.items():  # so runs made before such a field still resume
-        if isinstance(keep.get(section), dict) and keep[section].get(name, default) == default:
-            keep[section] = {k: v for k, v in keep[section].items() if k != name}
     blob = json.dumps({"config": keep, "method": method, "seed": seed, "tasks": list(tasks),
                        "pretrained": checkpoint_identity(pretrained) if pretrained is not None else None},
                       sort_keys=True, default=str)

@@ -172,6 +172,10 @@ def pretrain_settings(cfg: RunConfig, seed: int) -> dict:
             "extra_steps": cfg.data.extra_steps, "rdr_weight": cfg.dymoes.rdr_weight}
 
 
+# policy settings that only the lifelong stage reads: a backbone is reusable whatever they were
+STAGE2_POLICY_FIELDS = ("frozen_vision",)
+
+
 def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: list[str] | None,
                       root: Path) -> Path | None:
     """root/pretrain/<backbone>-seed<seed> if it holds a checkpoint of these settings, None if absent;
@@ -191,6 +195,8 @@ def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: li
     want = {"policy": dataclasses.asdict(pcfg), "benchmark": bench.name, "tasks": list(tasks), "backbone": backbone,
             **pretrain_settings(cfg, seed)}
     want = json.loads(json.dumps(want))  # tuples as lists, as in the file
+    spec = {**spec, "policy": {k: v for k, v in (spec.get("policy") or {}).items() if k not in STAGE2_POLICY_FIELDS}}
+    want["policy"] = {k: v for k, v in want["policy"].items() if k not in STAGE2_POLICY_FIELDS}
     for key, value in want.items():
         if key not in spec:
             raise ValueError(f"{ckpt / 'config.json'} records no {key!r}, so it cannot be checked against this "

@@ -193,12 +193,13 @@ def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: fl
 # ------------------------------------------------------------------------------ worker processes
 def _pool_init(parent: int, mujoco_log: str | None, fn, args) -> None:
     """Every pool worker: die with the parent (Linux: the kernel sends SIGKILL when it dies, even
-    by SIGKILL, so no worker outlives it), leave Ctrl-C to the parent (which stops the pool), send
+    by SIGKILL, so no worker outlives it), leave Ctrl-C and SIGTERM to the parent (which stops the pool), send
     MuJoCo's warnings where the parent's go, then the pool's own initializer."""
     import signal
     import sys
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a process group's SIGTERM: the parent stops the pool
     if sys.platform.startswith("linux"):
         import ctypes
 

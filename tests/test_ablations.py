@@ -37,6 +37,18 @@ def test_run_reuses_pretrained_checkpoints_of_the_same_settings(tmp_path, capsys
     assert main(common + ["--pretrained", str(tmp_path / "a"), "--set", "pretrain.lr=0.5",
                           "--out", str(tmp_path / "c")]) == 2
     assert "not reused" in capsys.readouterr().err
+    # a run and a backbone made before `policy.frozen_vision` existed (their files lack it) resume and are reused
+    def strip(f, policy_of):
+        d = json.loads(f.read_text())
+        del policy_of(d)["frozen_vision"]
+        f.write_text(json.dumps(d))
+
+    strip(tmp_path / "a" / "run.json", lambda d: d["config"]["policy"])
+    assert main(["run", "--resume", str(tmp_path / "a")]) == 0
+    strip(tmp_path / "a" / "pretrain" / "dymoes-seed0" / "config.json", lambda d: d["policy"])
+    assert main(common + ["--pretrained", str(tmp_path / "a"), "--out", str(tmp_path / "e")]) == 0
+    assert not (tmp_path / "e" / "pretrain").exists()
+    capsys.readouterr()
     # --pretrained must name a run directory holding every backbone the methods need
     empty = tmp_path / "empty"
     empty.mkdir()

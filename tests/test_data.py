@@ -114,6 +114,21 @@ def test_a_data_dir_is_read_never_written_into(tmp_path, capsys):
     write_demos(folder / "reach-v3.hdf5", _demos(2), "metaworld", {"action_noise": 0.1})
     before = sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*"))
     assert main(["pretrain", "--preset", "smoke", "--data-dir", str(folder), "--out", str(tmp_path / "run2")]) == 2
-    assert "lacks 10 demos of reach-v3, drawer-close-v3" in capsys.readouterr().err
+    assert "lacks 10 demos of reach-v3, drawer-close-v3" in capsys.readouterr().err  # reach-v3 has too few
     assert sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*")) == before
     assert not os.path.exists(tmp_path / "run2" / "pretrain")
+    # enough of one task: `limode pretrain` still wants every task it names; a run's pre-training
+    # (strict=False) uses the one and leaves out, by name, the task the folder has no file of
+    from limode.recording import ensure_demos
+
+    (folder / "reach-v3.hdf5").unlink()
+    write_demos(folder / "reach-v3.hdf5", _demos(10), "metaworld", {"action_noise": 0.1})
+    before = sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*"))
+    assert main(["pretrain", "--preset", "smoke", "--data-dir", str(folder), "--out", str(tmp_path / "run3")]) == 2
+    assert "lacks 10 demos of drawer-close-v3;" in capsys.readouterr().err
+    told = []
+    paths = ensure_demos("metaworld", ["reach-v3", "drawer-close-v3"], 10, data_dir=folder, strict=False,
+                         progress=told.append)
+    assert list(paths) == ["reach-v3"] and [r["task"] for r in told] == ["drawer-close-v3"]
+    assert "no demos of it in --data-dir" in told[0]["error"]
+    assert sorted((str(p), p.stat().st_mtime_ns) for p in folder.rglob("*")) == before

@@ -92,7 +92,7 @@ def test_an_image_run_with_frozen_vision_end_to_end(tmp_path, capsys):
     # ER's memory holds the tower's features of its windows (64 keypoint coordinates a frame), not frames
     n = 64  # smoke's er.memories_per_task (each task has more windows)
     feat, frame = 64 * 4, 16 * 16 * 3  # per stored step: 64 float32 features against a 16 x 16 frame
-    assert all(n * 4 * feat <= b < n * 4 * (feat + frame) for b in er["replay_bytes_per_task"])
+    assert all(n * 4 * feat <= b < n * 4 * frame for b in er["replay_bytes_per_task"])  # frames alone exceed it
     for m in ("limode", "er"):
         pol, spec = load_checkpoint(out / m / "seed0")  # adapters rebuilt where the run placed them
         assert pol.cfg.frozen_vision and len(res["methods"][m]["success_matrix"]) == 2

@@ -276,7 +276,7 @@ def test_sigterm_stops_a_run_as_ctrl_c_does(tmp_path):
     """SIGTERM to `limode run` (a scheduler, `kill`): the same message and resume command as Ctrl-C,
     exit 143, and no worker left behind."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "limode.cli", *ARGS, "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "limode.cli", *ARGS, "--out", str(out)], start_new_session=True,
                             env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
     while not ((out / "log.jsonl").exists() and '"epoch"' in (out / "log.jsonl").read_text()):
@@ -284,7 +284,9 @@ def test_sigterm_stops_a_run_as_ctrl_c_does(tmp_path):
         time.sleep(0.05)
     workers = _descendants(proc.pid)
     assert workers
-    proc.terminate()
+    import signal
+
+    os.killpg(proc.pid, signal.SIGTERM)  # to the whole process group, as a scheduler sends it: workers included
     err = proc.communicate(timeout=60)[1].decode()
     assert proc.returncode == 143, err[-2000:]
     assert f"terminated (SIGTERM); continue with `limode run --resume {out}`" in err and "Traceback" not in err

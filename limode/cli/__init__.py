@@ -41,7 +41,7 @@ def _resume_hint(args) -> str | None:
     return args.resume_hint if laid_out else None
 
 
-class Terminated(Exception):
+class Terminated(BaseException):
     """SIGTERM (a scheduler, `kill`, a container stopping) in a command that does work: stopped
     as Ctrl-C stops it, workers and all, with the same message and resume command."""
 
@@ -59,8 +59,9 @@ def main(argv=None) -> int:
         print(f"limode {args.cmd}: error: only `limode pretrain` runs data-parallel under torchrun; run "
               f"`limode {args.cmd}` as one process", file=sys.stderr)
         return 2
-    if args.cmd != "serve":  # the server closes its connections on SIGTERM itself
-        signal.signal(signal.SIGTERM, _on_sigterm)
+    # a BaseException, so no `except Exception` on the way mistakes it for a bad file; the server
+    # closes its connections on SIGTERM itself
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if args.cmd != "serve" else None
     try:
         from limode.utils import route_mujoco_log
 
@@ -84,6 +85,9 @@ def main(argv=None) -> int:
         print(f"limode {args.cmd}: " + ("terminated (SIGTERM)" if isinstance(e, Terminated) else "interrupted")
               + (f"; continue with `{hint}`" if hint else ""), file=sys.stderr)
         return 143 if isinstance(e, Terminated) else 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return 0
 
 

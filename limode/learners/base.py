@@ -98,8 +98,9 @@ class Learner:
         return state.keys() == snap.keys() and all(torch.equal(state[n], snap[n]) for n in state)
 
     def trainable_params(self) -> int:
-        """Parameters trained during the lifelong stage (all tasks together)."""
-        return sum(p.numel() for p in self.policy.parameters())
+        """Parameters trained during the lifelong stage (all tasks together; a frozen image tower not)."""
+        frozen = sum(p.numel() for m in self.policy.frozen_towers() for p in m.parameters())
+        return sum(p.numel() for p in self.policy.parameters()) - frozen
 
     def total_params(self) -> int:
         return sum(p.numel() for p in self.policy.parameters())

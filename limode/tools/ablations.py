@@ -28,9 +28,8 @@ import time
 from pathlib import Path
 
 from limode.config import RunConfig, apply_set
-from limode.eval.report import aggregate
+from limode.eval.report import aggregate, load_results
 from limode.trainer import _job_init, _lifelong_job, reusable_pretrain
-from limode.rundir import read_results
 from limode.utils import read_json, worker_pool, write_json_atomic
 
 # row -> (pre-trained backbone, --set assignments)
@@ -67,7 +66,7 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
 
         res, cfg = {"config": get_preset(preset).to_dict(), "methods": {}}, get_preset(preset)
     elif res_path.exists():
-        res = read_results(res_path)
+        res = load_results(res_path)
         try:
             cfg = RunConfig.from_dict(res["config"])
         except (KeyError, TypeError, ValueError) as e:

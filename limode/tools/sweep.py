@@ -112,7 +112,7 @@ def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, add
     import ray
 
     from limode.eval.html import write_report
-    from limode.rundir import read_results
+    from limode.eval.report import load_results
     from limode.rundir import read_run
     from limode.utils import write_json_atomic
 
@@ -158,7 +158,7 @@ def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, add
                 ray.shutdown()
     rows = []
     for n, (cell, cfg) in cfgs.items():
-        res = read_results(out / n / "results.json")
+        res = load_results(out / n / "results.json")
         for m, rec in res["methods"].items():
             rows.append({"cell": n, "sets": cell, "method": m, "metrics": rec["metrics"],
                          "metrics_std": rec.get("metrics_std"),
