@@ -120,9 +120,11 @@ def table(res: dict) -> str:
     from limode.eval.report import TOLD_ORDER
     from limode.learners import get_learner
 
-    rows = ["| method | told at evaluation | FWT | NBT (lower is better) | NBT vs selected | final | AUC | replay drop "
-            "| AUC per seed | final row per task (mean over seeds) | curve max per task (mean) | trainable params |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    from limode.eval.metrics import COLUMNS
+
+    rows = ["| method | told at evaluation | " + " | ".join(t for _, t in COLUMNS)
+            + " | AUC per seed | final row per task (mean over seeds) | curve max per task (mean) | trainable params |",
+            "|---" * (len(COLUMNS) + 6) + "|"]
     told = {m: get_learner(res.get("sources", {}).get(m, {}).get("method", m)).told for m in res["methods"]}
     for m, rec in sorted(res["methods"].items(), key=lambda kv: TOLD_ORDER.index(told[kv[0]])):
         mt, sd = rec["metrics"], rec.get("metrics_std") or {k: 0.0 for k in rec["metrics"]}
@@ -130,8 +132,7 @@ def table(res: dict) -> str:
         peak = [max(c) for c in rec["curves"]] if len(rec["per_seed"]) == 1 else \
             [sum(max(p["curves"][k]) for p in rec["per_seed"]) / len(rec["per_seed"]) for k in range(len(last))]
         rows.append(f"| {m} | {told[m]} | "
-                    + " | ".join(f"{mt[k]:.3f} ± {sd[k]:.3f}" for k in ("fwt", "nbt", "nbt_selected", "final", "auc",
-                                                                      "replay_drop")) + " | "
+                    + " | ".join(f"{mt[k]:.3f} ± {sd[k]:.3f}" for k, _ in COLUMNS) + " | "
                     + " / ".join(f"{p['metrics']['auc']:.3f}" for p in rec["per_seed"])
                     + " | " + " / ".join(f"{v:.2f}" for v in last) + " | " + " / ".join(f"{v:.2f}" for v in peak)
                     + f" | {rec['trainable_params']:,} |")

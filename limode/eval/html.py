@@ -17,12 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from limode.eval import plots
+from limode.eval.metrics import COLUMNS as METRIC_COLUMNS  # the table's metric columns (± population std)
 from limode.utils import atomic_write
 
-
-# the metric columns of the page's table (limode.eval.metrics; ± is the population std over seeds)
-METRIC_COLUMNS = (("fwt", "FWT"), ("nbt", "NBT"), ("nbt_selected", "NBT vs selected"), ("final", "final row"),
-                  ("auc", "AUC"), ("replay_drop", "replay drop"))
 
 def _load(run_dir: Path) -> dict:
     path = Path(run_dir) / "results.json"

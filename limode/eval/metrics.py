@@ -23,6 +23,9 @@ from __future__ import annotations
 import numpy as np
 
 METRICS = ("fwt", "nbt", "auc", "final", "nbt_selected", "replay_drop")
+# the order and names tables print them in (the report's and merge_results' columns)
+COLUMNS = (("fwt", "FWT"), ("nbt", "NBT"), ("nbt_selected", "NBT vs selected"), ("final", "final row"),
+           ("auc", "AUC"), ("replay_drop", "replay drop"))
 
 
 def held_curve(curve) -> np.ndarray:
