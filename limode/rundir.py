@@ -99,6 +99,11 @@ def start_run(out: Path, command: str, config: dict, options: dict) -> None:
     log_event(out, "start", command=command)
 
 
+def is_checkpoint(directory: Path) -> bool:
+    """Whether `directory` holds a saved policy (config.json and its weights)."""
+    return (Path(directory) / "config.json").exists() and (Path(directory) / "model.safetensors").exists()
+
+
 def check_pretrained(root: Path, needed: list[tuple[str, int]]) -> None:
     """`--pretrained ROOT` must be a run directory whose pretrain/ holds a checkpoint of every
     (backbone, seed) in `needed`; otherwise an error that says what was found there."""
@@ -106,11 +111,10 @@ def check_pretrained(root: Path, needed: list[tuple[str, int]]) -> None:
     if not root.is_dir():
         raise ValueError(f"--pretrained {root}: no such directory (give the directory of an earlier run, the one "
                          f"holding pretrain/)")
-    if (root / "config.json").exists() and (root / "model.safetensors").exists():
+    if is_checkpoint(root):
         raise ValueError(f"--pretrained {root}: that is a checkpoint directory; give the run directory that holds "
                          f"pretrain/<backbone>-seed<s> (e.g. {root.parent.parent if root.parent.name == 'pretrain' else 'RUN'})")
-    have = sorted(p.name for p in (root / "pretrain").glob("*-seed*")
-                  if (p / "config.json").exists() and (p / "model.safetensors").exists())
+    have = sorted(p.name for p in (root / "pretrain").glob("*-seed*") if is_checkpoint(p))
     missing = [f"{b}-seed{s}" for b, s in needed if f"{b}-seed{s}" not in have]
     if missing:
         found = f"it holds {', '.join(have)}" if have else "it holds no pre-trained checkpoint"
@@ -153,7 +157,7 @@ def check_resumed(out: Path, command: str, config: dict) -> None:
     stored, _ = read_run(out, command)
     config, stored = without_later_defaults(json.loads(json.dumps(config))), without_later_defaults(stored)
     if config != stored:
-        diff = sorted(k for k in set(stored) | set(config) if json.loads(json.dumps(config.get(k))) != stored.get(k))
+        diff = sorted(k for k in set(stored) | set(config) if config.get(k) != stored.get(k))
         raise ValueError(f"{Path(out) / RUN_FILE}: the run was started with other settings ({', '.join(diff)} "
                          f"differ), or by another limode version that wrote them differently; resume it with its "
                          f"own settings (`limode {command} --resume {out}`) at the limode commit that started it")

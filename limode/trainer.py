@@ -186,7 +186,7 @@ def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: li
     from limode.checkpoint import read_spec
 
     ckpt = Path(root) / "pretrain" / f"{backbone}-seed{seed}"
-    if not (ckpt / "config.json").exists() or not (ckpt / "model.safetensors").exists():
+    if not rundir.is_checkpoint(ckpt):
         return None
     spec = read_spec(ckpt)
     pcfg = cfg.backbone_policy(backbone)

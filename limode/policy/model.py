@@ -84,10 +84,11 @@ class Policy(nn.Module):
     def frozen_towers(self) -> list[nn.Module]:
         """With `cfg.frozen_vision`: the conv image encoders' towers, which stage 2 neither trains nor
         adapts (every learner); empty otherwise."""
-        if not self.cfg.frozen_vision:
-            return []
-        return [m for k in self.visual_keys if isinstance(self.encoders[k], ConvEncoder)
-                for m in self.encoders[k].tower()]
+        return [m for k in self._frozen_keys() for m in self.encoders[k].tower()]
+
+    def _frozen_keys(self) -> list[str]:
+        """The visual keys whose conv tower `cfg.frozen_vision` freezes in stage 2."""
+        return [k for k in self.visual_keys if self.cfg.frozen_vision and isinstance(self.encoders[k], ConvEncoder)]
 
     def freeze_vision(self) -> None:
         for m in self.frozen_towers():
@@ -95,8 +96,7 @@ class Policy(nn.Module):
 
     def feature_shapes(self) -> dict[str, tuple[int]]:
         """Per-step shape of the observation keys a batch may carry as tower features instead of images."""
-        return {k: (self.encoders[k].feature_dim,) for k in self.visual_keys
-                if self.cfg.frozen_vision and isinstance(self.encoders[k], ConvEncoder)}
+        return {k: (self.encoders[k].feature_dim,) for k in self._frozen_keys()}
 
     @torch.no_grad()
     def frame_features(self, key: str, frames: np.ndarray, lang: torch.Tensor, chunk: int = 512) -> np.ndarray:
