@@ -74,7 +74,7 @@ def test_inference_with_many_experts_computes_the_selected_ones_and_equals_the_m
     and computes each token's k experts only: equal to W_pre x + sum_j C_j(x) dE_j(x) over all
     experts, with `expert_limit` (diagnostics) and instruction routing too."""
     from limode.moe import limoeam
-    from limode.moe.limoeam import instruction_context
+    from limode.moe.routing import RoutingInputs
 
     torch.manual_seed(0)
     b = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2, context_dim=6 if variant == "context" else None)
@@ -92,12 +92,13 @@ def test_inference_with_many_experts_computes_the_selected_ones_and_equals_the_m
     b.eval()
     calls = []
     keep = b._gathered
-    b._gathered = lambda t: calls.append(1) or keep(t)
-    with torch.no_grad(), instruction_context(lang):
+    b._gathered = lambda t, routing=None: calls.append(1) or keep(t, routing)
+    routing = RoutingInputs(lang=lang)
+    with torch.no_grad():
         assert not b.grouped(30)  # small enough for the dense path's size rule
-        out = b(x)
+        out = b(x, routing)
         xf = x.reshape(-1, 16)
-        C = b.coefficients(xf)
+        C = b.coefficients(xf, None, None if lang is None else routing.instruction_rows(30))
         ref = b.base(xf) + sum(C[:, j:j + 1] * (xf @ b.expert(j)[0] @ b.expert(j)[1]) for j in range(b.n_experts))
     assert calls and (C > 0).sum(-1).max() == 2
     if variant == "expert_limit":
@@ -201,7 +202,6 @@ def test_replay_loss_gathered_from_one_memory_equals_the_per_task_loop_bit_for_b
     import numpy as np
 
     from limode.learners.limode import replay_picks
-    from limode.moe.limoeam import instruction_context
 
     top_any, context = context == "top_any", context is True
     b = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2, context_dim=6 if context else None,
@@ -228,19 +228,18 @@ def test_replay_loss_gathered_from_one_memory_equals_the_per_task_loop_bit_for_b
     cases = [None, [None] * 4, replay_picks(sizes, 16, False, rng), replay_picks(sizes, 3, True, rng),
              replay_picks(sizes, 256, True, rng), [torch.tensor([1, 1]), None, None, empty], [empty, empty, None, empty]]
     assert any(p is not None and p.numel() == 0 for p in cases[3])  # 3 rows over 4 tasks: one left out
-    with instruction_context(None):
-        for picks in cases:
-            new, old = b.replay_loss(picks, kind), _replay_loss_per_task(b, picks, kind)
-            assert torch.equal(new, old)
-            assert torch.equal(b.replay_loss(b.replay_rows(picks), kind), new)  # rows made once, as LiMoDE does
-            # (the cross-entropy replay does not read top-any's threshold: no gradient there)
-            for g_new, g_old in zip(torch.autograd.grad(new, params, allow_unused=True),
-                                    torch.autograd.grad(old, params, allow_unused=True)):
-                assert (g_new is None and g_old is None) or torch.equal(g_new, g_old)
-        store(9)  # a fifth task: the concatenated memory is rebuilt
-        assert torch.equal(b.replay_loss(None, kind), _replay_loss_per_task(b, None, kind))
-        b.memory[0] = (b.memory[0][0] * 2, b.memory[0][1], b.memory[0][2])  # an entry replaced in place: rebuilt too
-        assert torch.equal(b.replay_loss(None, kind), _replay_loss_per_task(b, None, kind))
+    for picks in cases:
+        new, old = b.replay_loss(picks, kind), _replay_loss_per_task(b, picks, kind)
+        assert torch.equal(new, old)
+        assert torch.equal(b.replay_loss(b.replay_rows(picks), kind), new)  # rows made once, as LiMoDE does
+        # (the cross-entropy replay does not read top-any's threshold: no gradient there)
+        for g_new, g_old in zip(torch.autograd.grad(new, params, allow_unused=True),
+                                torch.autograd.grad(old, params, allow_unused=True)):
+            assert (g_new is None and g_old is None) or torch.equal(g_new, g_old)
+    store(9)  # a fifth task: the concatenated memory is rebuilt
+    assert torch.equal(b.replay_loss(None, kind), _replay_loss_per_task(b, None, kind))
+    b.memory[0] = (b.memory[0][0] * 2, b.memory[0][1], b.memory[0][2])  # an entry replaced in place: rebuilt too
+    assert torch.equal(b.replay_loss(None, kind), _replay_loss_per_task(b, None, kind))
     with pytest.raises(IndexError, match="outside its task's memory"):
         b.replay_loss([torch.tensor([40]), None, None, None, None], kind)  # task 0 holds rows 0..39
     other = LiMoEAM(torch.nn.Linear(16, 8), rank=4, top_k=2)  # rows made for another memory are refused
@@ -299,13 +298,13 @@ def test_replay_memory_is_held_once_as_views_of_its_concatenated_copy():
 
 
 def test_a_copy_for_inference_leaves_the_replay_memory_out():
-    """Pickled inside inference_copy (what rollout workers receive) a LiMoEAM layer carries its
+    """Pickled inside memory_left_out (what rollout workers receive) a LiMoEAM layer carries its
     weights and computes what the original does, without the stored router inputs; outside, the
     memory travels (a run's resume state)."""
     import contextlib
     import io
 
-    from limode.moe.limoeam import inference_copy
+    from limode.moe.limoeam import memory_left_out
 
     b = bank(top_k=2)
     for _ in range(3):
@@ -319,7 +318,9 @@ def test_a_copy_for_inference_leaves_the_replay_memory_out():
             torch.save(b, buf)
         return buf.tell(), torch.load(io.BytesIO(buf.getvalue()), weights_only=False)
 
-    small, worker = saved(inference_copy())
+    before = [e for e in b.memory]
+    small, worker = saved(memory_left_out(b))
+    assert all(x is y for x, y in zip(b.memory, before)) and len(b.memory) == 3  # the same entries back
     full, resumed = saved(contextlib.nullcontext())
     assert worker.memory == [] and resumed.memory_sizes() == [500, 500, 500]
     assert full - small > 0.9 * sum(b.memory_bytes())
@@ -475,8 +476,8 @@ def test_top_any_routing_activates_experts_above_the_dynamics_threshold():
     """routing="top_any": expert j is active on a token iff sigma(q_j . x) > 1 - sigma(M), M a learned
     map of the token's dynamics; C is the softmax over the active experts; more motion (a larger
     M here) activates more experts; none active leaves the pre-trained layer; the threshold
-    learns through the straight-through sign; outside a dynamics context the layer uses top-k."""
-    from limode.moe.limoeam import dynamics_context
+    learns through the straight-through sign; called without dynamics the layer uses top-k."""
+    from limode.moe.routing import RoutingInputs
 
     torch.manual_seed(0)
     base = torch.nn.Linear(8, 6)
@@ -490,8 +491,7 @@ def test_top_any_routing_activates_experts_above_the_dynamics_threshold():
     x = torch.randn(5, 7, 8)  # (B, L, C_in)
     dyn = torch.zeros(5, 7, 4)
     dyn[..., 0] = torch.linspace(-3, 3, 35).reshape(5, 7)
-    with dynamics_context(dyn):
-        y = layer(x)
+    y = layer(x, RoutingInputs(dyn=dyn))
     logits = x.reshape(-1, 8) @ layer.router
     M = 2 * dyn.reshape(-1, 4)[:, :1]
     active = torch.sigmoid(logits) > 1 - torch.sigmoid(M)
@@ -508,9 +508,8 @@ def test_top_any_routing_activates_experts_above_the_dynamics_threshold():
     assert layer.threshold.weight.grad.abs().sum() > 0  # straight-through: the threshold learns
     with torch.no_grad():  # the fused inference path routes the same way
         layer.eval()
-        with dynamics_context(dyn):
-            torch.testing.assert_close(layer(x), y.detach(), rtol=1e-5, atol=1e-5)
-        top1 = layer(x)  # no published dynamics: top-k (k=1)
+        torch.testing.assert_close(layer(x, RoutingInputs(dyn=dyn)), y.detach(), rtol=1e-5, atol=1e-5)
+        top1 = layer(x)  # no dynamics given: top-k (k=1)
         C1 = torch.zeros_like(logits).scatter_(-1, logits.argmax(-1, keepdim=True), 1.0)
         dE1 = sum(C1[:, j:j + 1] * (x.reshape(-1, 8) @ layer.expert(j)[0] @ layer.expert(j)[1]) for j in range(4))
         torch.testing.assert_close(top1.reshape(-1, 6), base(x.reshape(-1, 8)) + dE1, rtol=1e-5, atol=1e-5)
@@ -521,7 +520,7 @@ def test_top_any_routing_activates_experts_above_the_dynamics_threshold():
 def test_top_any_gates_a_single_expert_as_its_replay_memory_records_it():
     """With one expert (the first task), top-any still gates it by the threshold, and `remember`
     stores the coefficients the layer actually used."""
-    from limode.moe.limoeam import dynamics_context
+    from limode.moe.routing import RoutingInputs
 
     torch.manual_seed(0)
     layer = LiMoEAM(torch.nn.Linear(8, 6), rank=2, routing="top_any", dyn_dim=4)
@@ -532,8 +531,8 @@ def test_top_any_gates_a_single_expert_as_its_replay_memory_records_it():
     x = torch.randn(1, 40, 8)
     dyn = torch.zeros(1, 40, 4)
     dyn[..., 0] = torch.linspace(-3, 3, 40)
-    with dynamics_context(dyn), torch.no_grad():
-        y = layer(x)
+    with torch.no_grad():
+        y = layer(x, RoutingInputs(dyn=dyn))
     C = layer.coefficients(x[0], dyn[0])  # (40, 1)
     assert 0 < C.sum() < 40  # some tokens gated off
     A, B = layer.expert(0)
@@ -747,7 +746,7 @@ def test_grouped_top_any_inference_equals_the_dense_path():
     """Top-any inference with many experts takes the grouped path from the dense coefficients
     (its gates are not a fixed k per token): equal to the all-experts path."""
     from limode.moe import limoeam
-    from limode.moe.limoeam import dynamics_context
+    from limode.moe.routing import RoutingInputs
 
     torch.manual_seed(0)
     b = LiMoEAM(torch.nn.Linear(16, 16), rank=8, routing="top_any", dyn_dim=4)
@@ -760,9 +759,9 @@ def test_grouped_top_any_inference_equals_the_dense_path():
         keep = limoeam.GROUPED_MIN_WORK
         limoeam.GROUPED_MIN_WORK = work
         try:
-            with dynamics_context(dyn), torch.no_grad():
+            with torch.no_grad():
                 assert b.grouped(8 * 64) is (work == 0)
-                outs.append(b.mix(x.reshape(-1, 16), b.base(x.reshape(-1, 16))))
+                outs.append(b.mix(x.reshape(-1, 16), b.base(x.reshape(-1, 16)), RoutingInputs(dyn=dyn)))
         finally:
             limoeam.GROUPED_MIN_WORK = keep
     torch.testing.assert_close(outs[0], outs[1], rtol=1e-5, atol=1e-5)

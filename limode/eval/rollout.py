@@ -14,7 +14,7 @@ import io
 import numpy as np
 import torch
 
-from limode.moe.limoeam import inference_copy
+from limode.moe.limoeam import memory_left_out
 from limode.utils import spawn_pool, stop_pool
 
 _ENVS: dict = {}
@@ -132,7 +132,7 @@ class Evaluator:
                                        self.obs_mode, self.image_size, max_envs)
             else:
                 buf = io.BytesIO()
-                with inference_copy():  # the workers act: training-only state stays here
+                with memory_left_out(policy):  # the workers act: training-only state stays here
                     torch.save(policy, buf)
                 blob = buf.getvalue()
                 chunks = [c.tolist() for c in np.array_split(seeds, self.workers) if len(c)]

@@ -40,7 +40,7 @@ from limode.learners import register
 from limode.learners.base import AdapterLearner
 from limode.moe import LiMoEAM
 from limode.policy.adapters import check_placement
-from limode.moe.limoeam import dynamics_rows, instruction_rows
+from limode.moe.routing import RoutingInputs
 from limode.typed import at_least, check_choice, Typed
 from limode.utils import optimizer_step
 
@@ -235,20 +235,22 @@ class LiMoDE(AdapterLearner):
         seen: set[int] = set()  # per forward, keyed by layer: forward order need not be module order
         B = 0
 
-        def keep(mod, args):
+        def keep(mod, args, kwargs):
             if id(mod) in seen:
                 raise RuntimeError("a LiMoEAM layer ran twice in one forward: its router inputs are ambiguous")
             seen.add(id(mod))
             x = args[0].reshape(-1, args[0].shape[-1])  # (B * r, C_in), window-major
             r = x.shape[0] // B
-            d = dynamics_rows(x.shape[0]) if mod.routing == "top_any" else None
-            c = instruction_rows(x.shape[0]) if mod.context_router is not None else None
+            routing = args[1] if len(args) > 1 else kwargs.get("routing")
+            routing = routing if routing is not None else RoutingInputs()
+            d = routing.dynamics_rows(x.shape[0]) if mod.routing == "top_any" else None
+            c = routing.instruction_rows(x.shape[0]) if mod.context_router is not None else None
             pick = (torch.arange(B)[:, None] * r
                     + torch.randint(0, r, (B, e.replay_tokens_per_window), generator=rng)).reshape(-1)
             rows[id(mod)].append((x[pick].clone(), None if d is None else d[pick].clone(),
                                   None if c is None else c[pick].clone()))
 
-        hooks = [b.register_forward_pre_hook(keep) for b in self.banks]
+        hooks = [b.register_forward_pre_hook(keep, with_kwargs=True) for b in self.banks]
         was_training = self.policy.training
         self.policy.eval()
         try:

@@ -2,7 +2,9 @@
 
 * `DyMoES(dim, hidden, cfg)`: replaces a transformer FFN; forward(x, dyn); cfg a `DyMoESConfig`
   (defined here; `limode.settings` re-uses it).
-* `LiMoEAM(linear, rank, top_k)`: wraps a frozen nn.Linear with lifelong experts and a router.
+* `LiMoEAM(linear, rank, top_k)`: wraps a frozen nn.Linear with lifelong experts and a router;
+  forward(x, routing) with `RoutingInputs` (dynamics for top-any routing, instructions for
+  `context_dim`); `routed(linear, x, routing)` calls a linear that may have been swapped.
 * `TaskLoRA(linear, rank)`: TAIL's per-task LoRA on the same bank.
 * `attach(module, factory, targets)`: swap the named linears under a module for banks.
 * `ADAPTERS`: the stage-2 adapter kinds by name (where they go on limode's policy, and how a
@@ -15,10 +17,11 @@ from __future__ import annotations
 import torch.nn as nn
 
 from limode.moe.dymoes import FFN, DyMoES, DyMoESConfig, lowrank_mix
-from limode.moe.limoeam import ExpertBank, LiMoEAM, TaskLoRA
+from limode.moe.limoeam import ExpertBank, LiMoEAM, TaskLoRA, memory_left_out
+from limode.moe.routing import RoutingInputs, bound_routing, routed
 
 __all__ = ["DyMoES", "DyMoESConfig", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "ADAPTERS",
-           "banks"]
+           "banks", "RoutingInputs", "routed", "bound_routing", "memory_left_out"]
 
 ADAPTERS: dict[str, type[ExpertBank]] = {"limoeam": LiMoEAM, "tasklora": TaskLoRA}
 

@@ -34,6 +34,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from limode.moe.routing import routed
 from limode.typed import at_least, check_choice, positive, Typed
 
 
@@ -137,8 +138,10 @@ class FFN(nn.Module):
         self.fc2 = nn.Linear(hidden, dim)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, dyn: torch.Tensor | None = None) -> torch.Tensor:
-        return self.drop(self.fc2(F.gelu(self.fc1(x))))
+    def forward(self, x: torch.Tensor, dyn: torch.Tensor | None = None, routing=None) -> torch.Tensor:
+        """x (..., C); `dyn` is unused (the signature of DyMoES's); `routing` (RoutingInputs) goes
+        to the linears if they were swapped for expert banks."""
+        return self.drop(routed(self.fc2, F.gelu(routed(self.fc1, x, routing)), routing))
 
 
 class DyMoES(nn.Module):
@@ -205,7 +208,8 @@ class DyMoES(nn.Module):
                            "active": mask}
 
     # ------------------------------------------------------------------ forward
-    def forward(self, x: torch.Tensor, dyn: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, dyn: torch.Tensor | None = None, routing=None) -> torch.Tensor:
+        """`routing` (RoutingInputs) goes to E_B's linears if they were swapped for expert banks."""
         Bsz, L, C = x.shape
         if dyn is None:
             dyn = torch.zeros_like(x)
@@ -215,7 +219,7 @@ class DyMoES(nn.Module):
         else:  # "Shared MoE": one combination per sequence, from the mean token
             w = self.route(x.mean(1), dyn.mean(1))  # (B, E)
             w = w.repeat_interleave(L, dim=0)  # (N, E)
-        out = lowrank_mix(xf, self.A, self.B, w, self.slice_index, add=self.base.fc2(F.gelu(self.base.fc1(xf))))
+        out = lowrank_mix(xf, self.A, self.B, w, self.slice_index, add=routed(self.base.fc2, F.gelu(routed(self.base.fc1, xf, routing)), routing))
         return self.base.drop(out).reshape(Bsz, L, C)
 
     def rdr_loss(self) -> torch.Tensor:

@@ -16,12 +16,12 @@ decide the coefficients C(x):
   head, the experts of a token are those whose sigma(W^T x) exceeds 1 - sigma(M), M = a learned
   linear map of the token's visual dynamics f_o - f_{o-T} (DyMoES's threshold, Sec. III-A), with
   the straight-through sign of DyMoES; C(x) is the softmax over the active experts (all zero
-  when none is: the pre-trained layer alone). The policy publishes the dynamics of the tokens
-  it runs through `dynamics_context`; layers outside it (the observation encoders, which encode
-  a frame before its window exists) keep top-k.
+  when none is: the pre-trained layer alone). The dynamics come with the call,
+  `layer(x, RoutingInputs(dyn=...))`; a call without them (the observation encoders, which encode
+  a frame before its window exists) routes top-k.
   `context_dim` (beyond the paper; LiMoDE+'s `router_context="instruction"`): the router also
   reads the sample's instruction embedding l, logits W^T x + V^T l, V (D, n) growing by one zero
-  column per task; the policy publishes l through `instruction_context`. A layer whose tokens of
+  column per task; l comes with the call, `RoutingInputs(lang=...)`. A layer whose tokens of
   two tasks look alike (the proprio encoder, the action-query token) can then still tell them
   apart. It is the instruction every method's policy is conditioned on, not a task id.
 * `TaskLoRA` (TAIL): one adapter per task, selected by the oracle task id `active`; only that
@@ -30,7 +30,6 @@ decide the coefficients C(x):
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import math
 from typing import NamedTuple
 
@@ -38,6 +37,7 @@ import torch
 import torch.nn as nn
 
 from limode.moe.dymoes import grouped_lowrank_mix, grouped_pairs_mix, lowrank_mix, softmax_rows
+from limode.moe.routing import RoutingInputs
 
 # From this many experts on, and where the dense path's work N n r (C_in + C_out) reaches
 # GROUPED_MIN_WORK, LiMoEAM computes each token's selected experts only (grouped_pairs_mix), so
@@ -65,79 +65,25 @@ def top_rows(logits: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     return vals, ids
 
 
-# (dyn (B, L, C), keep (Lq,) or None): the visual dynamics of the tokens the policy is running
-_DYNAMICS: contextvars.ContextVar = contextvars.ContextVar("limode_dynamics", default=None)
-
-
-# (B, D) instruction embeddings of the samples the policy is running (one row per sample)
-_INSTRUCTION: contextvars.ContextVar = contextvars.ContextVar("limode_instruction", default=None)
-
-
-# set while a policy is pickled for inference elsewhere (rollout workers)
-_INFERENCE_COPY: contextvars.ContextVar = contextvars.ContextVar("limode_inference_copy", default=False)
-
-
 @contextlib.contextmanager
-def inference_copy():
-    """Inside, a pickled LiMoEAM layer leaves out its replay memory (only training replays it):
-    a policy shipped to rollout workers carries its weights, not every stored router input."""
-    token = _INFERENCE_COPY.set(True)
+def memory_left_out(module: nn.Module):
+    """Inside, the LiMoEAM layers under `module` hold no replay memory (what is pickled then is a
+    policy for acting: rollout workers get the weights, not every stored router input); restored
+    on exit, the same objects."""
+    layers = [m for m in module.modules() if isinstance(m, LiMoEAM)]
+    saved = [(m.memory, m.memory_instruction, getattr(m, "_replay_cat", None)) for m in layers]
+    for m in layers:
+        m.memory, m.memory_instruction, m._replay_cat = [], [], None
     try:
         yield
     finally:
-        _INFERENCE_COPY.reset(token)
-
-
-@contextlib.contextmanager
-def instruction_context(lang: torch.Tensor | None):
-    """Inside, a LiMoEAM layer with `context_dim` reads its tokens' instruction from lang (B, D):
-    a layer's flattened input rows are sample-major, so each sample's rows share its row of lang."""
-    token = _INSTRUCTION.set(lang)
-    try:
-        yield
-    finally:
-        _INSTRUCTION.reset(token)
-
-
-def instruction_rows(n_rows: int) -> torch.Tensor:
-    """The published instructions as (n_rows, D) rows matching a layer's flattened input."""
-    lang = _INSTRUCTION.get()
-    if lang is None:
-        raise RuntimeError("a LiMoEAM layer routes on the instruction, but none was published (the policy runs "
-                           "its layers inside instruction_context; Policy.act_from_tokens needs lang=)")
-    B = lang.shape[0]
-    if n_rows % B:
-        raise RuntimeError(f"instruction routing: the layer has {n_rows} rows, not a multiple of the {B} samples")
-    return lang.repeat_interleave(n_rows // B, dim=0) if n_rows != B else lang
-
-
-@contextlib.contextmanager
-def dynamics_context(dyn: torch.Tensor | None, keep: torch.Tensor | None = None):
-    """Inside, a top-any LiMoEAM layer whose input is (B, L, C_in) (or (B, len(keep), C_in): the
-    tokens `keep` of L) reads its tokens' dynamics from dyn (B, L, C)."""
-    token = _DYNAMICS.set(None if dyn is None else (dyn, keep))
-    try:
-        yield
-    finally:
-        _DYNAMICS.reset(token)
-
-
-def dynamics_rows(n_rows: int) -> torch.Tensor | None:
-    """The published dynamics as (n_rows, C) rows matching a layer's flattened input, or None."""
-    ctx = _DYNAMICS.get()
-    if ctx is None:
-        return None
-    dyn, keep = ctx
-    B, L, C = dyn.shape
-    if B * L == n_rows:
-        return dyn.reshape(n_rows, C)
-    if keep is not None and B * keep.numel() == n_rows:
-        return dyn[:, keep].reshape(n_rows, C)
-    raise RuntimeError(f"top-any routing: the layer has {n_rows} tokens, the published dynamics {B} x {L}"
-                       + ("" if keep is None else f" (or {B} x {keep.numel()} kept)"))
+        for m, (mem, langs, cat) in zip(layers, saved):
+            m.memory, m.memory_instruction, m._replay_cat = mem, langs, cat
 
 
 class ExpertBank(nn.Module):
+    takes_routing = True  # forward(x, routing): see limode.moe.routing.routed
+
     def __init__(self, base: nn.Linear, rank: int = 8):
         super().__init__()
         self.base = base
@@ -214,14 +160,15 @@ class ExpertBank(nn.Module):
             idx = self._idx = torch.arange(n, device=device).repeat_interleave(self.rank)  # (n*r,)
         return idx
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
+        """x (..., C_in) -> (..., C_out); `routing`: what the router reads besides x (LiMoEAM)."""
         if self.n_experts == 0:
             return self.base(x)
         shape = x.shape
         xf = x.reshape(-1, shape[-1])  # (N, C_in)
-        return self.mix(xf, self.base(xf)).reshape(*shape[:-1], -1)
+        return self.mix(xf, self.base(xf), routing).reshape(*shape[:-1], -1)
 
-    def mix(self, xf: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    def mix(self, xf: torch.Tensor, y: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
         """y + sum_j C_j(x) dE_j(x) for x (N, C_in), y (N, C_out) the frozen layer's output."""
         if self.n_experts == 1 or getattr(self, "shared_expert", False):
             return torch.addmm(y, xf @ self.A_new, self.B_new)  # a single expert has coefficient 1
@@ -276,9 +223,6 @@ class LiMoEAM(ExpertBank):
 
     def __getstate__(self):
         state = super().__getstate__()
-        if _INFERENCE_COPY.get():
-            state["memory"], state["memory_instruction"] = [], []
-            return state
         # entries may be views of the concatenated copy; pickled as views, each would carry all of
         # that copy (a plain pickle: once per entry): as their own tensors they carry the memory once
         state["memory"] = [tuple(None if t is None else t.clone() for t in entry) for entry in self.memory]
@@ -332,14 +276,21 @@ class LiMoEAM(ExpertBank):
 
     def router_logits(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
         """(N, n) logits for router inputs x (N, C_in) and, with `context_dim`, their instructions
-        ctx (N, D) (None: the published ones, `instruction_context`)."""
+        ctx (N, D)."""
         logits = x @ self.router
         if self.context_router is None:
             return logits
-        return logits + self._ctx(x.shape[0], ctx) @ self.context_router
+        if ctx is None:
+            raise RuntimeError("a LiMoEAM layer routes on the instruction, but none was given (ctx / RoutingInputs.lang)")
+        return logits + ctx @ self.context_router
 
-    def _ctx(self, n_rows: int, ctx: torch.Tensor | None) -> torch.Tensor:
-        return instruction_rows(n_rows).to(self.context_router.dtype) if ctx is None else ctx
+    def _inputs(self, n_rows: int, routing: RoutingInputs | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(dyn (n_rows, C) or None, ctx (n_rows, D) or None): what this layer's router reads from `routing`."""
+        dyn = routing.dynamics_rows(n_rows) if routing is not None and self.routing == "top_any" else None
+        ctx = None
+        if self.context_router is not None:
+            ctx = (routing or RoutingInputs()).instruction_rows(n_rows).to(self.context_router.dtype)
+        return dyn, ctx
 
     def _topk_softmax(self, logits: torch.Tensor) -> torch.Tensor:
         k = min(self.top_k, logits.shape[1])
@@ -381,7 +332,7 @@ class LiMoEAM(ExpertBank):
     def coefficients(self, x: torch.Tensor, dyn: torch.Tensor | None = None,
                      ctx: torch.Tensor | None = None) -> torch.Tensor:
         """C(x) (N, n) for router inputs x (N, C_in), with top-any routing their dynamics dyn (N, C),
-        with `context_dim` their instructions ctx (N, D) (None: the published ones)."""
+        with `context_dim` their instructions ctx (N, D)."""
         if self.shared_expert:
             return x.new_ones(x.shape[0], 1)
         return self._coefs(self.router_logits(x, ctx), dyn)
@@ -402,19 +353,20 @@ class LiMoEAM(ExpertBank):
                 and (self.routing == "top_k" or not torch.is_grad_enabled())
                 and n_rows * n * self.rank * (self.base.in_features + self.base.out_features) >= GROUPED_MIN_WORK)
 
-    def mix(self, xf: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    def mix(self, xf: torch.Tensor, y: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
         # top-any gates even a single expert (what `remember` stores for the first task is gated too)
         top_any = self.routing == "top_any" and not self.shared_expert
         if not top_any and (self.n_experts == 1 or self.shared_expert):
             return super().mix(xf, y)
+        dyn, ctx = self._inputs(xf.shape[0], routing)
         if self.grouped(xf.shape[0]):
             # the frozen experts grouped (their weights need no gradient), the trainable one as a LoRA
             A3, B3 = self._old_grouped()
             if top_any:
-                C = self.coefficients(xf, dynamics_rows(xf.shape[0]))  # (N, n)
+                C = self.coefficients(xf, dyn, ctx)  # (N, n)
                 y, c_new = grouped_lowrank_mix(xf, A3, B3, C[:, :-1], add=y), C[:, -1:]
             else:  # top-k: the picks themselves as pairs, expert-major (a zero-weight pick adds 0)
-                ids, w = self._selected(xf)  # (N, k) each
+                ids, w = self._selected(xf, ctx)  # (N, k) each
                 old = ids < self.n_experts - 1
                 pick = old.reshape(-1).nonzero().squeeze(1)  # (M,) the frozen experts' picks, token-major
                 e = ids.reshape(-1).index_select(0, pick)
@@ -424,7 +376,7 @@ class LiMoEAM(ExpertBank):
                                       w.reshape(-1).index_select(0, pick), add=y)
                 c_new = torch.where(old, 0.0, w).sum(-1, keepdim=True)  # (N, 1) the trainable expert's
             return torch.addmm(y, (xf @ self.A_new) * c_new, self.B_new)
-        C = self.coefficients(xf, dynamics_rows(xf.shape[0]) if top_any else None)  # (N, n)
+        C = self.coefficients(xf, dyn, ctx)  # (N, n)
         A, B, idx = self._stacked()
         return lowrank_mix(xf, A, B, C, idx, add=y)
 
@@ -445,34 +397,36 @@ class LiMoEAM(ExpertBank):
             setattr(self, attr, cached)
         return cached[1], cached[2]
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
+        """x (..., C_in) -> (..., C_out); `routing` (RoutingInputs): the tokens' dynamics for top-any
+        routing, the samples' instructions with `context_dim`."""
         if (self.training or torch.is_grad_enabled() or self.n_experts < 2 or self.shared_expert
                 or self.grouped(x.numel() // x.shape[-1])):
-            return super().forward(x)
+            return super().forward(x, routing)
         if self.n_experts >= GROUPED_MIN_EXPERTS and self.routing == "top_k" and not torch.compiler.is_compiling():
-            return self._gathered(x)
+            return self._gathered(x, routing)
         # inference: W_pre, all experts' A and the router in ONE matmul (weights fused and cached),
         # so a LiMoEAM layer issues as many matmuls as a LoRA layer does
         W, b, B = self._fused()
         shape = x.shape
         n, r, d_out = self.n_experts, self.rank, self.base.out_features
         h = torch.addmm(b, x.reshape(-1, shape[-1]), W)  # (N, C_out + n r + n)
-        dyn = dynamics_rows(h.shape[0]) if self.routing == "top_any" else None
+        dyn, ctx = self._inputs(h.shape[0], routing)
         logits = h[:, d_out + n * r:]  # (N, n)
-        if self.context_router is not None:
-            logits = logits + self._ctx(h.shape[0], None) @ self.context_router
+        if ctx is not None:
+            logits = logits + ctx @ self.context_router
         C = self._coefs(logits, dyn)  # (N, n)
         z = h[:, d_out:d_out + n * r].reshape(-1, n, r) * C.unsqueeze(-1)  # (N, n, r)
         y = torch.addmm(h[:, :d_out], z.reshape(-1, n * r), B)
         return y.reshape(*shape[:-1], d_out)
 
-    def _gathered(self, x: torch.Tensor) -> torch.Tensor:
+    def _gathered(self, x: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
         """Top-k inference with many experts on a call too small for the grouped path (a control
         step): route first, then compute each token's k selected experts only, instead of every
         expert's rank slice for every token (the fused path's work grows with the experts)."""
         shape = x.shape
         xf = x.reshape(-1, shape[-1])  # (N, C_in)
-        ids, w = self._selected(xf)  # (N, k)
+        ids, w = self._selected(xf, self._inputs(xf.shape[0], routing)[1])  # (N, k)
         A3, B3 = self._all_grouped()  # (n, C_in, r), (n, r, C_out)
         z = torch.bmm(xf.unsqueeze(1).expand(-1, ids.shape[1], -1).reshape(-1, 1, xf.shape[1]),
                       A3.index_select(0, ids.reshape(-1))).reshape(ids.shape[0], -1) * w.repeat_interleave(self.rank, dim=1)  # (N, k r)
@@ -480,10 +434,11 @@ class LiMoEAM(ExpertBank):
         y = torch.baddbmm(self.base(xf).unsqueeze(1), z.unsqueeze(1), Bs).squeeze(1)
         return y.reshape(*shape[:-1], -1)
 
-    def _selected(self, xf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Top-k routing of xf (N, C_in): each token's experts (N, k) and their coefficients
-        (N, k), the non-zero entries of `_topk_softmax`'s, exactly."""
-        vals, ids = top_rows(self._limited(self.router_logits(xf)), min(self.top_k, self.n_experts))
+    def _selected(self, xf: torch.Tensor, ctx: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Top-k routing of xf (N, C_in) (with `context_dim`, their instructions ctx (N, D)): each
+        token's experts (N, k) and their coefficients (N, k), the non-zero entries of
+        `_topk_softmax`'s, exactly."""
+        vals, ids = top_rows(self._limited(self.router_logits(xf, ctx)), min(self.top_k, self.n_experts))
         return ids, softmax_rows(vals)
 
     def _all_grouped(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -706,7 +661,7 @@ class TaskLoRA(ExpertBank):
         super().__init__(base, rank)
         self.active = 0
 
-    def mix(self, xf: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    def mix(self, xf: torch.Tensor, y: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
         if not 0 <= self.active < self.n_experts:
             raise IndexError(f"TaskLoRA: task id {self.active} has no adapter ({self.n_experts} learned)")
         A, B = self.expert(self.active)

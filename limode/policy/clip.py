@@ -18,6 +18,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from limode.moe.routing import RoutingInputs, bound_routing, routed
 from limode.policy.encoders import FiLM
 
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
@@ -66,12 +67,13 @@ class CLIPEncoder(nn.Module):
         self.film = FiLM(lang_dim, dim)
         self.out = nn.Linear(dim, dim)
 
-    def forward(self, img: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
+    def forward(self, img: torch.Tensor, lang: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
         x = img.permute(0, 3, 1, 2).float() / 255.0  # (N, 3, H, W)
         if x.shape[-1] != self.image_size or x.shape[-2] != self.image_size:
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
-        emb = self.vision(pixel_values=(x - self.mean) / self.std).image_embeds  # (N, projection_dim)
-        return self.out(F.gelu(self.film(self.proj(emb), lang)))
+        with bound_routing(self.vision, routing):  # transformers' layers call their linears with x alone
+            emb = self.vision(pixel_values=(x - self.mean) / self.std).image_embeds  # (N, projection_dim)
+        return routed(self.out, F.gelu(self.film(routed(self.proj, emb, routing), lang, routing)), routing)
 
     def adapted_layers(self, n_blocks: int) -> list[nn.Module]:
         """The last `n_blocks` CLIP encoder layers: where TAIL (and LiMoEAM here) put adapters."""

@@ -5,6 +5,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from limode.moe.routing import RoutingInputs, routed
+
 
 class FiLM(nn.Module):
     """Feature-wise affine modulation: x * (1 + gamma(l)) + beta(l)."""
@@ -15,9 +17,9 @@ class FiLM(nn.Module):
         nn.init.zeros_(self.proj.weight)  # start as the identity map
         nn.init.zeros_(self.proj.bias)
 
-    def forward(self, x: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, lang: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
         """x (N, ch, ...) channels-first, lang (N, D)."""
-        gamma, beta = self.proj(lang).chunk(2, dim=-1)  # (N, ch) each
+        gamma, beta = routed(self.proj, lang, routing).chunk(2, dim=-1)  # (N, ch) each
         view = gamma.shape + (1,) * (x.dim() - 2)
         return x * (1 + gamma.view(view)) + beta.view(view)
 
@@ -31,11 +33,13 @@ class StateEncoder(nn.Module):
         self.film = FiLM(lang_dim, hidden) if lang_dim else None
         self.fc2 = nn.Linear(hidden, dim)
 
-    def forward(self, x: torch.Tensor, lang: torch.Tensor | None = None) -> torch.Tensor:
-        h = self.fc1(x)  # (N, hidden)
+    def forward(self, x: torch.Tensor, lang: torch.Tensor | None = None,
+                routing: RoutingInputs | None = None) -> torch.Tensor:
+        """x (N, in_dim) -> (N, dim); `routing` goes to adapted linears (LiMoEAM)."""
+        h = routed(self.fc1, x, routing)  # (N, hidden)
         if self.film is not None:
-            h = self.film(h, lang)
-        return self.fc2(F.gelu(h))  # (N, dim)
+            h = self.film(h, lang, routing)
+        return routed(self.fc2, F.gelu(h), routing)  # (N, dim)
 
 
 class ConvEncoder(nn.Module):
@@ -57,10 +61,11 @@ class ConvEncoder(nn.Module):
         """Everything in front of the projection `out`: the convs, their FiLM layers, the keypoints."""
         return [self.convs, self.films, self.kp]
 
-    def forward(self, img: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
+    def forward(self, img: torch.Tensor, lang: torch.Tensor, routing: RoutingInputs | None = None) -> torch.Tensor:
         """img (N, H, W, 3) uint8 (robomimic/LIBERO layout), or the tower's features of those frames
-        (N, feature_dim) float as `features` gives them -> (N, dim)."""
-        return self.out(img if img.dim() == 2 else self.features(img, lang))
+        (N, feature_dim) float as `features` gives them -> (N, dim). `routing` goes to the adapted
+        projection (the tower has no adapters)."""
+        return routed(self.out, img if img.dim() == 2 else self.features(img, lang), routing)
 
     def features(self, img: torch.Tensor, lang: torch.Tensor) -> torch.Tensor:
         """The tower alone: img (N, H, W, 3) uint8, lang (N, D) -> keypoints (N, feature_dim)."""

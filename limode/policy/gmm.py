@@ -7,6 +7,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from limode.moe.routing import RoutingInputs, routed
+
 
 class GMMHead(nn.Module):
     """Maps a token (.., C) to a mixture of `modes` diagonal Gaussians over actions (.., A)."""
@@ -19,13 +21,16 @@ class GMMHead(nn.Module):
         self.scale = nn.Linear(hidden, modes * action_dim)
         self.logit = nn.Linear(hidden, modes)
 
-    def forward(self, h: torch.Tensor):
-        """Returns means, stds (.., M, A) and mixture logits (.., M)."""
-        z = self.net(h)
+    def forward(self, h: torch.Tensor, routing: RoutingInputs | None = None):
+        """Returns means, stds (.., M, A) and mixture logits (.., M); `routing` goes to adapted
+        linears (LiMoEAM)."""
+        z = h
+        for layer in self.net:  # (Linear, ReLU) x 2, each linear perhaps adapted
+            z = routed(layer, z, routing)
         shape = h.shape[:-1] + (self.modes, self.action_dim)
-        means = torch.tanh(self.mean(z)).reshape(shape)
-        stds = (F.softplus(self.scale(z)) + self.min_std).reshape(shape)
-        return means, stds, self.logit(z)
+        means = torch.tanh(routed(self.mean, z, routing)).reshape(shape)
+        stds = (F.softplus(routed(self.scale, z, routing)) + self.min_std).reshape(shape)
+        return means, stds, routed(self.logit, z, routing)
 
     @staticmethod
     def log_prob(means, stds, logits, a: torch.Tensor) -> torch.Tensor:

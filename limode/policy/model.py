@@ -18,14 +18,12 @@ Batch contract (what `limode.data` yields and what rollouts build):
 """
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 import torch
 import torch.nn as nn
 
 from limode.settings import PolicyConfig
-from limode.moe.limoeam import dynamics_context, instruction_context
+from limode.moe.routing import RoutingInputs
 from limode.policy.encoders import ConvEncoder, StateEncoder
 from limode.policy.gmm import GMMHead
 from limode.policy.transformer import TemporalTransformer
@@ -124,22 +122,18 @@ class Policy(nn.Module):
 
         A frame's tokens depend on that frame and the instruction only, so a rollout encodes each
         new frame once and keeps the window's earlier tokens (`act_from_tokens`)."""
+        routing = RoutingInputs(lang=lang)  # for adapted linears that route on the instruction
+
         def run(k):
             x = obs[k]
             if len(self.obs_shapes[k]) == 1:
                 x = (x.float() - getattr(self, f"mean_{k}")) / getattr(self, f"std_{k}")
-            return self.encoders[k](x, lang)  # (N, C)
+            return self.encoders[k](x, lang, routing)  # (N, C)
 
-        # published only where a layer routes on it: setting a context variable breaks a compiled graph
-        with instruction_context(lang) if self.routes_on_instruction() else contextlib.nullcontext():
-            visual = torch.stack([run(k) for k in self.visual_keys], dim=1)  # (N, V, C)
-            proprio = run(PROPRIO).unsqueeze(1)  # (N, 1, C)
+        visual = torch.stack([run(k) for k in self.visual_keys], dim=1)  # (N, V, C)
+        proprio = run(PROPRIO).unsqueeze(1)  # (N, 1, C)
         N, _, C = visual.shape
         return torch.cat([self.action_query.expand(N, 1, C), visual, proprio], dim=1)
-
-    def routes_on_instruction(self) -> bool:
-        """Whether adapters attached to this policy read the instruction (LiMoEAM's context_dim)."""
-        return bool((getattr(self, "_adapter_spec", None) or {}).get("context_dim"))
 
     @staticmethod
     def dynamics(tokens: torch.Tensor) -> torch.Tensor:
@@ -163,21 +157,15 @@ class Policy(nn.Module):
         """The GMM of every timestep (B, T, ...) or of the newest (B, 1, ...). The transformer
         computes only the action-query outputs the head reads, unless `all_tokens` (every token
         through every block: for hooks and routing statistics that look at all tokens). `lang`
-        (B, D) is published to layers that route on the instruction."""
-        if lang is None or not self.routes_on_instruction():
-            return self._transform(tokens, dyn, last_only, all_tokens)
-        with instruction_context(lang):
-            return self._transform(tokens, dyn, last_only, all_tokens)
-
-    def _transform(self, tokens, dyn, last_only: bool, all_tokens: bool):
+        (B, D) goes to layers that route on the instruction."""
         if all_tokens:
-            h = self.transformer(tokens, dyn)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
+            h = self.transformer(tokens, dyn, lang=lang)[:, :, 0]  # (B, T, C) outputs at the action-query tokens
             h = h[:, -1:] if last_only else h
         else:
-            h = self.transformer(tokens, dyn, "last" if last_only else "actions")  # (B, T or 1, C)
+            h = self.transformer(tokens, dyn, "last" if last_only else "actions", lang=lang)  # (B, T or 1, C)
         keep = torch.tensor([dyn.shape[1] - 1], device=dyn.device) if last_only else None
-        with dynamics_context(dyn, keep):  # the head's top-any LiMoEAM layers route on these steps' dynamics
-            return self.head(h)
+        # the head's top-any LiMoEAM layers route on these steps' dynamics
+        return self.head(h, RoutingInputs(dyn, keep, lang))
 
     def forward(self, batch: dict, all_tokens: bool = False, valid_total=None) -> tuple[torch.Tensor, dict]:
         """Behaviour-cloning NLL over valid timesteps -> (loss, info). `valid_total` replaces the

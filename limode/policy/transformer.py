@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 from limode.settings import DyMoESConfig
 from limode.moe.dymoes import FFN, DyMoES
-from limode.moe.limoeam import dynamics_context
+from limode.moe.routing import RoutingInputs, routed
 
 
 class Attention(nn.Module):
@@ -22,18 +22,20 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, keep: torch.Tensor | None = None,
+                routing: RoutingInputs | None = None) -> torch.Tensor:
         """x (B, L, C), mask (L, L) -> (B, L, C); with `keep` (Lq,) token indices, only those tokens'
-        outputs (B, Lq, C): keys and values still come from every token."""
+        outputs (B, Lq, C): keys and values still come from every token. `routing` goes to
+        adapted linears (LiMoEAM)."""
         B, L, C = x.shape
-        q, k, v = self.qkv(x).split(C, dim=-1)  # (B, L, C) each
+        q, k, v = routed(self.qkv, x, routing).split(C, dim=-1)  # (B, L, C) each
         if keep is not None:
             q, mask = q[:, keep], mask[keep]
         Lq = q.shape[1]
         q = q.reshape(B, Lq, self.n_heads, C // self.n_heads).transpose(1, 2)  # (B, nh, Lq, hs)
         k, v = (t.view(B, L, self.n_heads, C // self.n_heads).transpose(1, 2) for t in (k, v))  # (B, nh, L, hs)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0)
-        return self.proj(y.transpose(1, 2).reshape(B, Lq, C))
+        return routed(self.proj, y.transpose(1, 2).reshape(B, Lq, C), routing)
 
 
 class Block(nn.Module):
@@ -44,13 +46,13 @@ class Block(nn.Module):
         self.ffn = DyMoES(dim, 4 * dim, moe, dropout) if moe is not None else FFN(dim, 4 * dim, dropout)
         self.drop = nn.Dropout(dropout)
 
-    def forward(self, x, mask, dyn, keep=None):
+    def forward(self, x, mask, dyn, keep=None, routing: RoutingInputs | None = None):
         """With `keep` (token indices), only those tokens' outputs: (B, len(keep), C)."""
-        h = self.drop(self.attn(self.ln1(x), mask, keep))
+        h = self.drop(self.attn(self.ln1(x), mask, keep, routing))
         if keep is not None:
             x, dyn = x[:, keep], (None if dyn is None else dyn[:, keep])
         x = x + h
-        return x + self.ffn(self.ln2(x), dyn)
+        return x + self.ffn(self.ln2(x), dyn, routing)
 
 
 class TemporalTransformer(nn.Module):
@@ -66,8 +68,10 @@ class TemporalTransformer(nn.Module):
             Block(dim, n_heads, dropout, moe if (moe is not None and i % 2 == 1) else None) for i in range(n_layers))
         self.ln = nn.LayerNorm(dim)
 
-    def forward(self, tokens: torch.Tensor, dyn: torch.Tensor | None = None, outputs: str = "all") -> torch.Tensor:
-        """tokens (B, T, n_tok, C), dyn (B, T, C) per-timestep visual dynamics ->
+    def forward(self, tokens: torch.Tensor, dyn: torch.Tensor | None = None, outputs: str = "all",
+                lang: torch.Tensor | None = None) -> torch.Tensor:
+        """tokens (B, T, n_tok, C), dyn (B, T, C) per-timestep visual dynamics, lang (B, D) the
+        instructions (for adapted linears that route on them) ->
             outputs="all":     (B, T, n_tok, C), every token
             outputs="actions": (B, T, C), the action-query token (the first) of every timestep
             outputs="last":    (B, 1, C), the action-query token of the newest timestep
@@ -91,8 +95,8 @@ class TemporalTransformer(nn.Module):
         # a sequence-level router ("Shared MoE" ablation) averages every token: no subset there
         subset = keep if not (isinstance(ffn, DyMoES) and not ffn.cfg.token_wise) else None
         for i, blk in enumerate(self.blocks):
-            with dynamics_context(d, subset if i == last else None):  # for top-any LiMoEAM layers
-                x = blk(x, mask, d, subset if i == last else None)
+            keep_i = subset if i == last else None
+            x = blk(x, mask, d, keep_i, RoutingInputs(d, keep_i, lang))  # routing: for adapted linears
         if keep is not None and subset is None:
             x = x[:, keep]
         return self.ln(x).reshape(B, T, n, C) if keep is None else self.ln(x)
