@@ -6,7 +6,7 @@ import json
 import pytest
 
 from limode.cli import main
-from limode.tools.sweep import cell_name, parse_grid
+from limode.tools.sweep import ONE_AT_A_TIME, cell_config, cell_name, parse_grid, resolve_cells
 
 
 def test_grid_cells_are_the_product_of_the_axes():
@@ -16,6 +16,26 @@ def test_grid_cells_are_the_product_of_the_axes():
     assert len({cell_name(c) for c in cells}) == 4
     with pytest.raises(ValueError, match="section.field"):
         parse_grid(["limode.top_k"])
+
+
+def test_a_one_at_a_time_table_is_the_defaults_then_each_change_alone():
+    """`--table dymoes-choices`: the preset's DyMoES, then each of the paper's Tab. 5(b) choices on
+    its own (not their product); crossed with a grid axis when one is given too."""
+    cells = resolve_cells([], ("dymoes-choices",))
+    assert cells == [[]] + [[a] for a in ONE_AT_A_TIME["dymoes-choices"]]
+    assert {cell_name(c) for c in cells} >= {"default", "dymoes.token_wise=false", "dymoes.rdr_weight=0"}
+    cfgs = [cell_config("smoke", c, None, None) for c in cells]
+    assert [c.dymoes.token_wise for c in cfgs].count(False) == 1 and cfgs[0].dymoes == cfg_default_dymoes()
+    crossed = resolve_cells(["limode.top_k=1,2"], ("dymoes-choices",))
+    assert len(crossed) == 2 * len(cells) and crossed[1] == ["limode.top_k=1", ONE_AT_A_TIME["dymoes-choices"][0]]
+    with pytest.raises(ValueError, match="unknown; available"):
+        resolve_cells([], ("no-such-table",))
+
+
+def cfg_default_dymoes():
+    from limode.config import get_preset
+
+    return get_preset("smoke").dymoes
 
 
 def test_sweep_runs_cells_on_ray_and_skips_finished_ones(tmp_path, capsys):

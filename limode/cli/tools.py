@@ -18,13 +18,14 @@ def cmd_ablate(args) -> None:
 
 
 def cmd_sweep(args) -> None:
-    from limode.tools.sweep import format_sweep, resolve_axes, sweep
+    from limode.tools.sweep import format_sweep, resolve_axes, resolve_cells, sweep
 
-    axes = resolve_axes(args.grid, csv(args.table) if args.table else ())
+    tables = csv(args.table) if args.table else ()
+    axes, cells = resolve_axes(args.grid, tables), resolve_cells(args.grid, tables)
     out = Path(args.out or f"runs/sweep-{args.preset or 'quick'}")
     res = sweep(args.preset or "quick", axes, out, ints(args.seeds) if args.seeds else None,
                 csv(args.methods) if args.methods else None, args.address, args.cpus,
-                progress=lambda m: print(m, flush=True), common=args.set)
+                progress=lambda m: print(m, flush=True), common=args.set, cells=cells)
     print(format_sweep(res))
     print(f"written {out / 'sweep.json'} and {out / 'report' / 'report.html'}")
 
@@ -78,7 +79,7 @@ def cmd_bench(args) -> None:
 
 def register(sub, methods: list[str]) -> None:
     from limode.tools.ablations import PAPER_ROWS, REPLAY_ROWS, ROWS
-    from limode.tools.sweep import GRIDS
+    from limode.tools.sweep import GRIDS, ONE_AT_A_TIME
 
     p = sub.add_parser("ablate", help="the paper's stage-2 ablations: LiMoDE re-run with one switch changed per "
                        "row, from a finished run's pre-trained checkpoints and settings")
@@ -96,7 +97,8 @@ def register(sub, methods: list[str]) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), help="preset every cell starts from (default: quick)")
     p.add_argument("--grid", action="append", default=[], metavar="SECTION.FIELD=V1,V2",
                    help="an axis of the grid (repeat for more; cells are their product)")
-    p.add_argument("--table", help=f"named grids, comma-separated: {', '.join(GRIDS)}")
+    p.add_argument("--table", help=f"named grids, comma-separated: {', '.join(GRIDS)}; or one change at a time: "
+                   f"{', '.join(ONE_AT_A_TIME)} (the preset's settings, then each change alone)")
     p.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
     p.add_argument("--methods", help=f"comma-separated methods, of: {', '.join(methods)} (default: the preset's)")
     p.add_argument("--address", help="an existing Ray cluster (default: start a local one)")

@@ -29,6 +29,13 @@ GRIDS: dict[str, list[str]] = {
     "limoeam-routing": ["limode.routing=top_k,top_any"],
 }
 
+# tables of one change at a time: the preset's own settings, then each assignment alone (the
+# paper's Tab. 5(b) DyMoES rows; the Shared MoE row is dymoes.token_wise=false)
+ONE_AT_A_TIME: dict[str, list[str]] = {
+    "dymoes-choices": ["dymoes.routing=top_k", "dymoes.routing=gumbel", "dymoes.threshold=shared",
+                       "dymoes.ranks=[8,8,8,8]", "dymoes.token_wise=false", "dymoes.rdr_weight=0"],
+}
+
 
 def _split_values(raw: str) -> list[str]:
     """`a,b,c` -> values; commas inside [...] stay (list-valued fields: `[8,8],[4,4]`)."""
@@ -46,15 +53,29 @@ def _split_values(raw: str) -> list[str]:
 
 
 def resolve_axes(grid: list[str], tables: tuple[str, ...] = ()) -> list[str]:
-    """The axes of a sweep: `grid` (SECTION.FIELD=V1,V2 each) and the axes of the named `tables`."""
+    """The axes of a sweep: `grid` (SECTION.FIELD=V1,V2 each) and the axes of the named `tables`
+    (grids; a one-at-a-time table adds no axis, see `resolve_cells`)."""
     axes = list(grid)
     for name in tables:
-        if name not in GRIDS:
-            raise ValueError(f"--table {name}: unknown; available: {', '.join(GRIDS)}")
-        axes += GRIDS[name]
-    if not axes:
+        if name not in GRIDS and name not in ONE_AT_A_TIME:
+            raise ValueError(f"--table {name}: unknown; available: {', '.join([*GRIDS, *ONE_AT_A_TIME])}")
+        axes += GRIDS.get(name, [])
+    if not axes and not any(n in ONE_AT_A_TIME for n in tables):
         raise ValueError("nothing to sweep: give --grid section.field=v1,v2 or --table NAME")
     return axes
+
+
+def resolve_cells(grid: list[str], tables: tuple[str, ...] = ()) -> list[list[str]]:
+    """The cells of a sweep: the product of its axes (`resolve_axes`), each crossed with the
+    one-at-a-time tables' rows (the preset's settings, then each of the table's changes alone)."""
+    axes = resolve_axes(grid, tables)
+    cells = parse_grid(axes) if axes else [[]]
+    for name in tables:
+        if name in ONE_AT_A_TIME:
+            rows = [[]] + [[a] for a in ONE_AT_A_TIME[name]]
+            parse_grid([a for a in ONE_AT_A_TIME[name]])  # each row checked as an assignment
+            cells = [c + r for c in cells for r in rows]
+    return cells
 
 
 def parse_grid(axes: list[str]) -> list[list[str]]:
@@ -107,8 +128,9 @@ def _run_cell(cfg_dict: dict, out: str) -> dict:
 
 
 def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, address: str | None = None,
-          num_cpus: int | None = None, progress=print, common=()) -> dict:
-    """Run every cell of the grid `axes` (with the assignments `common` applied to all) into out/<cell>/."""
+          num_cpus: int | None = None, progress=print, common=(), cells: list[list[str]] | None = None) -> dict:
+    """Run every cell of the grid `axes` (or the given `cells`, lists of assignments; with the
+    assignments `common` applied to all) into out/<cell>/."""
     import ray
 
     from limode.eval.html import write_report
@@ -117,7 +139,7 @@ def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, add
     from limode.utils import write_json_atomic
 
     out = Path(out).resolve()  # Ray workers (on other nodes too) get an absolute path
-    cells = parse_grid(axes)
+    cells = parse_grid(axes) if cells is None else cells
     cfgs = {cell_name(c): (c, cell_config(preset, c, seeds, methods, common)) for c in cells}  # all checked before work
     if len(cfgs) < len(cells):
         raise ValueError(f"two cells of the grid map to one directory name: {[cell_name(c) for c in cells]}")
