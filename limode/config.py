@@ -189,17 +189,31 @@ def reject_stage1_settings(assignments) -> None:
 SCRIPTED_MIN_STD = 0.05
 
 PRESETS: dict[str, Callable[[], RunConfig]] = {}
+# each preset's benchmark, known without building the preset (a LIBERO one reads LIBERO's task files)
+PRESET_BENCHMARKS: dict[str, str] = {}
 
 
-def preset(fn: Callable[[], RunConfig]) -> Callable[[], RunConfig]:
-    PRESETS[fn.__name__.replace("_", "-")] = fn
-    return fn
+def preset(fn: Callable[[], RunConfig] | None = None, *, benchmark: str = "metaworld"):
+    """`@preset` (a Meta-World preset) or `@preset(benchmark="libero")`: registered under its
+    function's name with dashes."""
+    def register(fn: Callable[[], RunConfig]) -> Callable[[], RunConfig]:
+        PRESETS[fn.__name__.replace("_", "-")] = fn
+        PRESET_BENCHMARKS[fn.__name__.replace("_", "-")] = benchmark
+        return fn
+    return register(fn) if fn is not None else register
 
 
 def get_preset(name: str) -> RunConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
     return PRESETS[name]()
+
+
+def preset_benchmark(name: str) -> str:
+    """The benchmark of preset `name`, without building it."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
+    return PRESET_BENCHMARKS[name]
 
 
 @preset
@@ -378,27 +392,27 @@ def _libero(name: str, suite: str) -> RunConfig:
     )
 
 
-@preset
+@preset(benchmark="libero")
 def libero_object() -> RunConfig:
     return _libero("libero-object", "libero_object")
 
 
-@preset
+@preset(benchmark="libero")
 def libero_spatial() -> RunConfig:
     return _libero("libero-spatial", "libero_spatial")
 
 
-@preset
+@preset(benchmark="libero")
 def libero_goal() -> RunConfig:
     return _libero("libero-goal", "libero_goal")
 
 
-@preset
+@preset(benchmark="libero")
 def libero_long() -> RunConfig:
     return _libero("libero-long", "libero_10")
 
 
-@preset
+@preset(benchmark="libero")
 def libero_object_image() -> RunConfig:
     """LIBERO-Object in the paper's regime: images (128 x 128, agentview and eye-in-hand, the two
     cameras LIBERO's, TAIL's and DMPEL's image policies read; the paper names the static one),
@@ -410,7 +424,7 @@ def libero_object_image() -> RunConfig:
     return cfg
 
 
-@preset
+@preset(benchmark="libero")
 def libero_quick() -> RunConfig:
     """A short LIBERO-Object run on 2 CPU cores: 6 LIBERO-90 pick-and-place tasks for
     pre-training, the first 3 LIBERO-Object tasks, 20 demos per task, 5 evaluation episodes, a

@@ -10,11 +10,22 @@ from pathlib import Path
 import numpy as np
 
 
-def eval_tasks(cfg, described: dict, tasks, where: str):
+def check_benchmark(have: str | None, where: str, want: str, benchmark_from: str | None) -> None:
+    """A benchmark asked for (`want`, chosen by the options `benchmark_from`, e.g. "--preset
+    libero-quick") must be the one a checkpoint or server names (`have`, from `where`)."""
+    if benchmark_from and have is not None and have != want:
+        raise ValueError(f"benchmark mismatch: {where} says {have!r}, but {benchmark_from} is for {want!r}; "
+                         f"give a {have} preset, or leave {benchmark_from.split()[0]} out (then {have} is used)")
+
+
+def eval_tasks(cfg, described: dict, tasks, where: str, benchmark_from: str | None = None):
     """The benchmark and tasks to evaluate: `tasks`, else those a checkpoint spec or a server's
-    metadata (`described`) names; every one checked against the benchmark."""
+    metadata (`described`) names; every one checked against the benchmark. With `benchmark_from`
+    (the options that chose `cfg.benchmark`), a checkpoint or server of another benchmark is an
+    error, before any environment is made."""
     from limode.benchmarks import get_benchmark
 
+    check_benchmark(described.get("benchmark"), where, cfg.benchmark, benchmark_from)
     bench = get_benchmark(described.get("benchmark", cfg.benchmark))
     tasks = tuple(tasks) if tasks else tuple(described.get("tasks", ()))
     if not tasks:
@@ -24,9 +35,11 @@ def eval_tasks(cfg, described: dict, tasks, where: str):
     return bench, tasks
 
 
-def evaluate_checkpoint(cfg, checkpoint: Path, tasks=None, max_steps: int | None = None, progress=None) -> dict:
+def evaluate_checkpoint(cfg, checkpoint: Path, tasks=None, max_steps: int | None = None, progress=None,
+                        benchmark_from: str | None = None) -> dict:
     """Roll out `checkpoint` on `tasks` (default: the tasks it learned); a checkpoint that picks
-    its weights by task id (TAIL, PackNet) runs each task with that task's weights."""
+    its weights by task id (TAIL, PackNet) runs each task with that task's weights. With
+    `benchmark_from`, a checkpoint of another benchmark than `cfg.benchmark` is refused."""
     import torch
 
     from limode.checkpoint import checkpoint_learner, load_checkpoint
@@ -35,7 +48,7 @@ def evaluate_checkpoint(cfg, checkpoint: Path, tasks=None, max_steps: int | None
 
     torch.set_num_threads(cfg.threads)
     policy, spec = load_checkpoint(Path(checkpoint))
-    bench, tasks = eval_tasks(cfg, spec, tasks, "the checkpoint's config.json")
+    bench, tasks = eval_tasks(cfg, spec, tasks, str(Path(checkpoint) / "config.json"), benchmark_from)
     lang = task_embeddings(bench, tasks, policy.cfg.language)
     learner = checkpoint_learner(spec)
     by_id = learner.needs_task_id()  # the oracle task id: the task's position in the checkpoint's sequence
@@ -56,7 +69,7 @@ def evaluate_checkpoint(cfg, checkpoint: Path, tasks=None, max_steps: int | None
 
 
 def evaluate_server(cfg, url: str, tasks=None, max_steps: int | None = None, api_key: str | None = None,
-                    progress=None) -> tuple[dict, dict]:
+                    progress=None, benchmark_from: str | None = None) -> tuple[dict, dict]:
     """The same episodes as `evaluate_checkpoint`, each action from the server at `url` ->
     (rows, the server's metadata)."""
     import torch
@@ -70,7 +83,7 @@ def evaluate_server(cfg, url: str, tasks=None, max_steps: int | None = None, api
             meta = c.metadata
     except (OSError, ServerError) as e:
         raise ValueError(f"--server {url}: cannot connect ({e})") from None
-    bench, tasks = eval_tasks(cfg, meta, tasks, "the server's metadata")
+    bench, tasks = eval_tasks(cfg, meta, tasks, "the server's metadata", benchmark_from)
     obs_mode = "image" if any(len(v["shape"]) == 3 for v in meta["obs"].values()) else "state"
     image = [v["shape"][0] for v in meta["obs"].values() if len(v["shape"]) == 3]
     ev = Evaluator.from_config(bench, cfg, obs_mode, image[0] if image else None, max_steps)
@@ -84,15 +97,16 @@ def evaluate_server(cfg, url: str, tasks=None, max_steps: int | None = None, api
 
 
 def evaluate(cfg, checkpoint: Path | None = None, server: str | None = None, tasks=None,
-             max_steps: int | None = None, api_key: str | None = None, progress=None) -> dict:
+             max_steps: int | None = None, api_key: str | None = None, progress=None,
+             benchmark_from: str | None = None) -> dict:
     """`limode eval`: a checkpoint's or a server's success per task -> {source..., "success": rows}."""
     if server:
-        rows, meta = evaluate_server(cfg, server, tasks, max_steps, api_key, progress)
+        rows, meta = evaluate_server(cfg, server, tasks, max_steps, api_key, progress, benchmark_from)
         return {"server": server, "checkpoint": meta.get("checkpoint"), "success": rows}
     if checkpoint:
         return {"checkpoint": str(checkpoint), "success": evaluate_checkpoint(cfg, Path(checkpoint), tasks, max_steps,
-                                                                              progress)}
+                                                                              progress, benchmark_from)}
     raise ValueError("--checkpoint is required (or --server URL to evaluate a served policy)")
 
 
-__all__ = ["eval_tasks", "evaluate", "evaluate_checkpoint", "evaluate_server"]
+__all__ = ["check_benchmark", "eval_tasks", "evaluate", "evaluate_checkpoint", "evaluate_server"]

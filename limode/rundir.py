@@ -57,8 +57,13 @@ def lock(out: Path) -> bool:
         os.close(fd)
         raise ValueError(f"{out} is in use by a running limode process (pid {pid}); wait for it to end, or stop "
                          f"it and then resume") from None
-    os.ftruncate(fd, 0)
-    os.write(fd, str(os.getpid()).encode())
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+    except OSError as e:  # a full disk: no empty lock left behind, and the error names the lock file
+        path.unlink(missing_ok=True)  # still held (flock): no other process is inside this lock
+        os.close(fd)
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from None
     _HELD[key] = fd
     return created
 
@@ -77,7 +82,19 @@ def start_run(out: Path, command: str, config: dict, options: dict) -> None:
     out = Path(out)
     _check_out(out)
     existed = out.exists()
-    created = lock(out)  # before the checks: two processes started at once cannot both pass them
+
+    def leave_as_found() -> None:
+        if not existed:
+            try:
+                out.rmdir()
+            except OSError:  # another process wrote into it meanwhile: leave it
+                pass
+
+    try:
+        created = lock(out)  # before the checks: two processes started at once cannot both pass them
+    except OSError:  # a full disk (lock removes its file): no empty directory left either
+        leave_as_found()
+        raise
     try:
         spec_path = out / RUN_FILE
         if spec_path.exists():
@@ -89,11 +106,7 @@ def start_run(out: Path, command: str, config: dict, options: dict) -> None:
                              f"directory (nothing in it is overwritten)")
     except ValueError:
         unlock(out, remove=created)  # leave a refused directory as it was
-        if not existed:
-            try:
-                out.rmdir()
-            except OSError:  # another process wrote into it meanwhile: leave it
-                pass
+        leave_as_found()
         raise
     write_json_atomic(spec_path, {"command": command, "options": options, "config": config})
     log_event(out, "start", command=command)
@@ -252,7 +265,7 @@ def checkpoint_identity(directory: Path) -> str:
 
 # settings added after runs were made, with their default (the behaviour those runs had): at that
 # default they are left out of a job's fingerprint
-LATER_FIELDS = {("policy", "frozen_vision"): False}
+LATER_FIELDS = {("policy", "frozen_vision"): False, ("data", "heldout_demos"): 0}
 
 
 def without_later_defaults(config: dict) -> dict:

@@ -20,14 +20,15 @@ ATEN_CPU_CAPABILITY, ONEDNN_MAX_CPU_ISA, DNNL_MAX_CPU_ISA) it was run under.
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
+import sys
 import time
 
 import numpy as np
-import torch
+
+from _cli import BadInput, Parser, fail, output_file
 
 ENV_VARS = ("MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA")
 
@@ -40,6 +41,8 @@ def _digest(arrays) -> str:
 
 
 def train_hash() -> str:
+    import torch
+
     from limode.learners.limode import replay_picks
     from limode.tools import bench as B
 
@@ -90,10 +93,17 @@ def env_hash(task: str = "push-wall-v3", steps: int = 150) -> str:
         env.close()
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--json", help="also write the result to this file")
-    args = ap.parse_args()
+def main(argv: list[str]) -> int:
+    ap = Parser(__file__, __doc__)
+    ap.add_argument("--json", metavar="FILE", help="also write the result to this file (a new file, or this "
+                    "script's earlier output)")
+    args = ap.parse_args(argv)
+    try:  # before the work: a path that cannot be written is one line, not a traceback at the end
+        out = output_file(args.json, "--json", ("train", "env")) if args.json else None
+    except BadInput as e:
+        return fail(ap.prog, e)
+    import torch
+
     torch.set_num_threads(1)  # the presets' setting (another thread count splits sums otherwise)
     from limode.utils import provenance
 
@@ -107,11 +117,12 @@ def main() -> None:
            "env_vars": {k: os.environ.get(k) for k in ENV_VARS}, "train": train_hash(), "env": env_hash()}
     res["seconds"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(res, indent=1))
-    if args.json:
+    if out:
         from limode.utils import write_json_atomic
 
-        write_json_atomic(args.json, res)
+        write_json_atomic(out, res)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

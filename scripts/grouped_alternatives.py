@@ -3,14 +3,15 @@ and backward, in five formulations (today's grouped path first), checked equal t
 of 6 interleaved rounds in one process, one thread; docs/speed.md).
 
     python scripts/grouped_alternatives.py
+
+Takes no arguments (a fixed, seeded measurement); prints one line per layer shape and routing.
 """
 import statistics as st
+import sys
 import time
 
-import torch
-from limode.moe.dymoes import grouped_pairs_mix, lowrank_mix
-torch.set_num_threads(1)
-torch.manual_seed(0)
+from _cli import Parser
+
 N, n, k, r = 960, 100, 2, 8
 
 def routing(conc):
@@ -55,23 +56,36 @@ def hybrid(x, A3, B3, ids, w):  # dense A side, grouped-free gathered B side
     Bs = B3.index_select(0, ids.reshape(-1)).view(N, k * r, -1)
     return torch.bmm(z.view(N, 1, k * r), Bs).squeeze(1)
 
-FORMS = dict(current=current, gather_bmm=gather_bmm, gather_mul=gather_mul, hybrid=hybrid, dense=dense)
-for cin, cout in ((64, 64), (64, 256), (256, 64)):
-    for conc in (False, True):
-        A3 = torch.randn(n - 1, cin, r) / cin ** 0.5
-        B3 = torch.randn(n - 1, r, cout) / r ** 0.5
-        ids = routing(conc)
-        x0 = torch.randn(N, cin); w0 = torch.rand(N, k); g = torch.randn(N, cout)
-        ref = None; times = {f: [] for f in FORMS}
-        for rnd in range(7):
-            for name, f in FORMS.items():
-                x = x0.clone().requires_grad_(); w = w0.clone().requires_grad_()
-                t = time.perf_counter()
-                y = f(x, A3, B3, ids, w); y.backward(g)
-                times[name].append(time.perf_counter() - t)
-                if rnd == 0:
-                    if ref is None: ref = (y.detach(), x.grad, w.grad)
-                    else:
-                        ok = all(torch.allclose(a, b, atol=1e-4, rtol=1e-4) for a, b in zip(ref, (y.detach(), x.grad, w.grad)))
-                        assert ok, name
-        print(f"{cin}x{cout} {'conc' if conc else 'bal '}: " + "  ".join(f"{nm} {st.median(v[1:])*1e3:.2f}" for nm, v in times.items()), flush=True)
+def main(argv: list[str]) -> int:
+    global torch, grouped_pairs_mix, lowrank_mix  # the formulations' modules, imported after the arguments
+    Parser(__file__, __doc__).parse_args(argv)
+    import torch
+    from limode.moe.dymoes import grouped_pairs_mix, lowrank_mix
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    forms = dict(current=current, gather_bmm=gather_bmm, gather_mul=gather_mul, hybrid=hybrid, dense=dense)
+    for cin, cout in ((64, 64), (64, 256), (256, 64)):
+        for conc in (False, True):
+            A3 = torch.randn(n - 1, cin, r) / cin ** 0.5
+            B3 = torch.randn(n - 1, r, cout) / r ** 0.5
+            ids = routing(conc)
+            x0 = torch.randn(N, cin); w0 = torch.rand(N, k); g = torch.randn(N, cout)
+            ref = None; times = {f: [] for f in forms}
+            for rnd in range(7):
+                for name, f in forms.items():
+                    x = x0.clone().requires_grad_(); w = w0.clone().requires_grad_()
+                    t = time.perf_counter()
+                    y = f(x, A3, B3, ids, w); y.backward(g)
+                    times[name].append(time.perf_counter() - t)
+                    if rnd == 0:
+                        if ref is None: ref = (y.detach(), x.grad, w.grad)
+                        else:
+                            ok = all(torch.allclose(a, b, atol=1e-4, rtol=1e-4) for a, b in zip(ref, (y.detach(), x.grad, w.grad)))
+                            assert ok, name
+            print(f"{cin}x{cout} {'conc' if conc else 'bal '}: " + "  ".join(f"{nm} {st.median(v[1:])*1e3:.2f}" for nm, v in times.items()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -14,12 +14,11 @@ Medians over interleaved rounds; a ratio is taken in each round against the stat
 """
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import sys
 import time
-from pathlib import Path
+
+from _cli import BadInput, Parser, fail, output_file
 
 
 def _time(fn, n: int) -> float:
@@ -31,14 +30,15 @@ def _time(fn, n: int) -> float:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = Parser(__file__, __doc__)
     ap.add_argument("--sizes", default="32,48,64", help="image sides to time (comma-separated)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as a job of a run)")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (medians reported)")
     ap.add_argument("--steps", type=int, default=5, help="timed training steps per row and round")
     ap.add_argument("--env-steps", type=int, default=100, help="timed env steps per row and round")
     ap.add_argument("--no-env", action="store_true", help="skip the env rows")
-    ap.add_argument("--json", help="also write the results to this JSON file")
+    ap.add_argument("--json", metavar="FILE", help="also write the results to this JSON file (a new file, or this "
+                    "script's earlier output)")
     args = ap.parse_args(argv)
     try:
         sizes = [int(s) for s in args.sizes.split(",")]
@@ -49,11 +49,14 @@ def main(argv=None) -> int:
     for name in ("threads", "rounds", "steps", "env_steps"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1")
+    try:  # before the work: a path that cannot be written is one line, not a traceback at the end
+        out_json = output_file(args.json, "--json", ("rows", "provenance")) if args.json else None
+    except BadInput as e:
+        return fail(ap.prog, e)
 
     import numpy as np
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
     from limode.benchmarks import get_benchmark
     from limode.config import get_preset
     from limode.policy.model import Policy
@@ -117,12 +120,12 @@ def main(argv=None) -> int:
                           "x_state": statistics.median(t / b for t, b in zip(ts, base))}
     for k, r in out["rows"].items():
         print(f"{k:<18} {r['ms']:9.2f} ms   {r['x_state']:6.2f}x state")
-    if args.json:
+    if out_json:
         from limode.utils import write_json_atomic
 
-        write_json_atomic(Path(args.json), out)
+        write_json_atomic(out_json, out)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))

@@ -157,10 +157,9 @@ def _check_out(out: Path, inputs: list[Path]) -> None:
 
 
 def main(argv: list[str]) -> int:
-    import argparse
+    from _cli import Parser  # a usage error in one line, as every script's
 
-    ap = argparse.ArgumentParser(prog="merge_results.py", description=__doc__.split("\n\n")[0],
-                                 epilog=__doc__.split("\n\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = Parser(__file__, __doc__)
     ap.add_argument("out", type=Path, help="the merged file to write (new, or an earlier merge's output)")
     ap.add_argument("inputs", nargs="+", metavar="RESULTS.json[:METHOD=NAME]",
                     help="results.json files of runs (or merges) of one protocol")

@@ -5,24 +5,38 @@ of it (which concatenates the memory). Prints the memory's own size (`memory_byt
 the process grew storing it and at the first L_RS, and how far its peak rose during that L_RS.
 
     python scripts/replay_memory_rss.py [--tasks 99] [--rows 1000]
-"""
-import argparse
-import os
 
-import torch
+Linux only (it reads /proc/PID/status).
+"""
+import os
+import sys
+
+from _cli import BadInput, Parser, fail, int_at_least
 
 
 def rss_mb(field: str = "VmRSS") -> float:
     """VmRSS (resident now) or VmHWM (the peak so far) of this process, MB."""
-    with open(f"/proc/{os.getpid()}/status") as f:
+    try:
+        f = open(f"/proc/{os.getpid()}/status")
+    except OSError as e:
+        raise BadInput(f"/proc/{os.getpid()}/status cannot be read ({e.strerror}): this script reads the resident "
+                       f"set from Linux's /proc") from None
+    with f:
         return int(next(line for line in f if line.startswith(field)).split()[1]) / 1024
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--tasks", type=int, default=99)
-    ap.add_argument("--rows", type=int, default=1000)
-    args = ap.parse_args()
+def main(argv: list[str]) -> int:
+    ap = Parser(__file__, __doc__)
+    ap.add_argument("--tasks", type=int_at_least(1), default=99, help="earlier tasks stored (default 99)")
+    ap.add_argument("--rows", type=int_at_least(1), default=1000, help="router inputs stored per task and layer "
+                    "(default 1000)")
+    args = ap.parse_args(argv)
+    try:
+        rss_mb()  # a first read: no /proc (not Linux) is one line before the work
+    except BadInput as e:
+        return fail(ap.prog, e)
+    import torch
+
     torch.set_num_threads(1)
     from limode.tools import bench as B
 
@@ -42,7 +56,8 @@ def main() -> None:
     print(f"replay memory {logical:.0f} MB ({args.tasks} tasks x {args.rows} rows x {len(banks)} layers); "
           f"the process grew {stored - start:.0f} MB storing it and {replayed - stored:.0f} MB more at the first L_RS "
           f"(its peak rose {max(0.0, replayed_peak - stored_peak):.0f} MB there)")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

@@ -9,39 +9,67 @@ drawn from the task's demonstrations with a fixed seed. (The README's "Measured"
 """
 from __future__ import annotations
 
-import argparse
-import json
-from pathlib import Path
+import sys
 
-import numpy as np
-import torch
-
-from limode.benchmarks import get_benchmark
-from limode.checkpoint import load_checkpoint
-from limode.config import RunConfig
-from limode.data import WindowDataset
-from limode.moe import LiMoEAM, banks
-from limode.policy.language import task_embeddings
-from limode.trainer import prepare_demos
+from _cli import BadInput, Parser, directory, fail, int_at_least, json_object
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run_dir")
-    ap.add_argument("--windows", type=int, default=128)
-    args = ap.parse_args()
+def _inputs(run_dir: str):
+    """The run's config and its LiMoDE checkpoints, checked before any demo is prepared."""
+    run = directory(run_dir, "a finished `limode run` directory")
+    path = run / "results.json"
+    res = json_object(path, "a finished run's results.json", ("config",))
+    if not isinstance(res["config"], dict):
+        raise BadInput(f"{path}: 'config' is a JSON {type(res['config']).__name__}, expected the run's config "
+                       f"(an object)")
+    from limode.config import RunConfig  # after the cheap checks: it loads torch
+    from limode.rundir import is_checkpoint
+
+    try:
+        cfg = RunConfig.from_dict(res["config"])
+    except (TypeError, ValueError, AttributeError) as e:
+        raise BadInput(f"{path}: bad 'config' ({e})") from None
+    cks = {s: run / "limode" / f"seed{s}" for s in cfg.seeds}
+    missing = [str(ck) for ck in cks.values() if not is_checkpoint(ck)]
+    if missing:
+        raise BadInput(f"no LiMoDE checkpoint (config.json and model.safetensors) in {', '.join(missing)}: the run "
+                       f"must have finished `limode` for seeds {list(cfg.seeds)}")
+    return cfg, cks
+
+
+def main(argv: list[str]) -> int:
+    ap = Parser(__file__, __doc__)
+    ap.add_argument("run_dir", metavar="RUN_DIR", help="a finished run with the limode method")
+    ap.add_argument("--windows", type=int_at_least(1), default=128, help="demo windows per task (default 128)")
+    args = ap.parse_args(argv)
+    try:
+        cfg, cks = _inputs(args.run_dir)
+    except BadInput as e:
+        return fail(ap.prog, e)
+    import numpy as np
+    import torch
+
+    from limode.benchmarks import get_benchmark
+    from limode.checkpoint import load_checkpoint
+    from limode.data import WindowDataset
+    from limode.moe import LiMoEAM, banks
+    from limode.policy.language import task_embeddings
+    from limode.trainer import prepare_demos
+
     torch.set_num_threads(1)
-    run = Path(args.run_dir)
-    res = json.loads((run / "results.json").read_text())
-    cfg = RunConfig.from_dict(res["config"])
     bench = get_benchmark(cfg.benchmark)
     tasks = list(cfg.lifelong_tasks)
     demos = prepare_demos(cfg, bench, tasks)
     lang = task_embeddings(bench, tasks, cfg.policy.language)
     for seed in cfg.seeds:
-        pol, _ = load_checkpoint(run / "limode" / f"seed{seed}")
+        try:
+            pol, _ = load_checkpoint(cks[seed])
+        except ValueError as e:  # a damaged or diverged checkpoint: named by the loader
+            return fail(ap.prog, e)
         pol.eval()
         layers = banks(pol, LiMoEAM)
+        if not layers:
+            return fail(ap.prog, BadInput(f"{cks[seed]}: no LiMoEAM layers (not a LiMoDE checkpoint)"))
         cells = []
         for j, task in enumerate(tasks):
             data = WindowDataset([demos[task]], lang[j:j + 1], cfg.policy.history, list(pol.obs_shapes))
@@ -61,7 +89,8 @@ def main() -> None:
             cells.append(f"{task}: own in top-k {in_topk:.2f}, top-1 {top1:.2f}, "
                          f"coefficient {np.mean(coef):.2f} (smallest layer {np.min(coef):.2f})")
         print(f"seed {seed}:\n  " + "\n  ".join(cells))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main(sys.argv[1:]))

@@ -77,6 +77,46 @@ def test_eval_names_an_unknown_task_on_a_one_hot_checkpoint(tmp_path, capsys):
     assert "unknown Meta-World task 'hammer-v2'" in err and "hammer-v3" in err
 
 
+def test_eval_refuses_a_preset_of_another_benchmark(tmp_path, capsys):
+    """`limode eval --preset libero-quick` on a Meta-World checkpoint: one line naming both
+    benchmarks, exit 2, before anything of LIBERO is imported (here LIBERO cannot be: a `libero`
+    package that raises on import shadows it); without --preset the checkpoint's own is used."""
+    import os
+    import subprocess
+    import sys
+
+    from limode.benchmarks import get_benchmark
+    from limode.trainer import make_policy
+
+    cfg = get_preset("smoke")
+    ck = save_checkpoint(make_policy(cfg, get_benchmark("metaworld"), "dense"), tmp_path / "ck",
+                         benchmark="metaworld", tasks=list(cfg.lifelong_tasks[:1]))
+    (tmp_path / "shadow" / "libero").mkdir(parents=True)
+    (tmp_path / "shadow" / "libero" / "__init__.py").write_text("raise ImportError('LIBERO is hidden by this test')\n")
+    env = {**os.environ, "MUJOCO_GL": "egl",
+           "PYTHONPATH": os.pathsep.join([str(tmp_path / "shadow"), os.environ.get("PYTHONPATH", "")])}
+    before = {p.name: p.read_bytes() for p in ck.iterdir()}
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-W", "ignore", "-m", "limode", "eval", "--checkpoint", str(ck),
+                               "--episodes", "1", "--max-steps", "2", *args], capture_output=True, text=True,
+                              env=env, timeout=300)
+
+    def mismatch(flag: str) -> str:
+        return (f"limode eval: error: benchmark mismatch: {ck / 'config.json'} says 'metaworld', but {flag} is for "
+                f"'libero'; give a metaworld preset, or leave {flag.split()[0]} out (then metaworld is used)")
+
+    r = run("--preset", "libero-quick")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    assert r.stderr.strip().splitlines() == [mismatch("--preset libero-quick")], r.stderr
+    r = run()  # the checkpoint's benchmark, Meta-World (LIBERO still hidden)
+    assert r.returncode == 0 and "mean success" in r.stdout, r.stderr[-2000:]
+    # the benchmark set by hand: the same check (in process, to save a start)
+    assert main(["eval", "--checkpoint", str(ck), "--set", "benchmark=libero", "--episodes", "1"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [mismatch("--set benchmark=libero")]
+    assert {p.name: p.read_bytes() for p in ck.iterdir()} == before
+
+
 def test_cli_rejects_bad_names(tmp_path, capsys):
     assert main(["run", "--preset", "smoke", "--methods", "limode,nope", "--out", str(tmp_path / "r")]) == 2
     assert "unknown method 'nope'" in capsys.readouterr().err

@@ -10,9 +10,12 @@ from limode.config import PRESETS, RunConfig, apply_set, get_preset
 
 
 def test_every_preset_round_trips_through_its_dict():
+    from limode.config import preset_benchmark
+
     for name in PRESETS:
         cfg = get_preset(name)
         assert RunConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg, name
+        assert preset_benchmark(name) == cfg.benchmark, name  # what `limode eval` checks before building it
 
 
 def test_set_converts_text_to_the_fields_types():

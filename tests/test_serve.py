@@ -333,6 +333,30 @@ def test_an_abrupt_disconnect_is_one_info_line(server, caplog):
     assert sum("disconnected" in r.getMessage() for r in caplog.records) >= 1
 
 
+def test_the_log_lines_of_an_abrupt_disconnect_are_those_the_docs_name(server, caplog):
+    """docs/usage.md: websockets' `connection open` / `connection closed` INFO lines for every
+    connection, and one `limode.serve` INFO line for each client gone without a close frame."""
+    import logging
+    import re
+    import time
+
+    from websockets.sync.client import connect
+
+    with caplog.at_level(logging.INFO):
+        for _ in range(3):
+            ws = connect(server.url)
+            unpackb(ws.recv())  # the metadata; no request in flight
+            ws.socket.close()  # no close frame
+        time.sleep(1.0)
+    lines = [(r.name, r.levelname, r.getMessage()) for r in caplog.records]
+    assert lines.count(("websockets.server", "INFO", "connection open")) == 3, lines
+    assert lines.count(("websockets.server", "INFO", "connection closed")) == 3, lines
+    ours = [m for name, _, m in lines if name == "limode.serve"]
+    assert len(ours) == 3 and all(re.fullmatch(r"client 127\.0\.0\.1:\d+ disconnected \(no close frame received or "
+                                               r"sent\)", m) for m in ours), ours
+    assert all(level == "INFO" for _, level, _ in lines) and not any(r.exc_info for r in caplog.records), lines
+
+
 def test_sigterm_stops_the_server_like_ctrl_c(checkpoint):
     """A real `limode serve` process: on SIGTERM the client gets a close frame, the process says
     it stopped and exits 0."""

@@ -71,12 +71,22 @@ def cmd_lifelong(args) -> None:
 def cmd_eval(args) -> None:
     import numpy as np
 
-    from limode.evaluate import evaluate
+    from limode.evaluate import check_benchmark, evaluate
     from limode.settings import api_key_from_env
 
+    # a benchmark asked for (a preset, --set benchmark=...) must be the checkpoint's; by default its own is used
+    if args.preset and args.checkpoint and not args.server:  # before the preset is built (LIBERO's reads LIBERO)
+        from limode.checkpoint import read_spec
+        from limode.config import preset_benchmark
+
+        check_benchmark(read_spec(Path(args.checkpoint)).get("benchmark"), str(Path(args.checkpoint) / "config.json"),
+                        preset_benchmark(args.preset), f"--preset {args.preset}")
     cfg = build_config(args)
+    chosen = ([f"--preset {args.preset}"] if args.preset else []) + \
+        [f"--set {s}" for s in args.set if s.split("=", 1)[0].strip() == "benchmark"]
     res = evaluate(cfg, args.checkpoint, args.server, csv(args.tasks) if args.tasks else None, args.max_steps,
-                   api_key_from_env(args.api_key), lambda t, r: print(f"{t:<28} success {r:.2f}"))
+                   api_key_from_env(args.api_key), lambda t, r: print(f"{t:<28} success {r:.2f}"),
+                   ", ".join(chosen) or None)
     rows = res["success"]
     print(f"mean success {np.mean(list(rows.values())):.3f} over {len(rows)} tasks, {cfg.eval.episodes} episodes each")
     if args.json:
