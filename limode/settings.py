@@ -104,20 +104,27 @@ class DataConfig(Typed):
 
     Fields:
         demos_per_task: successful scripted-expert episodes kept per task.
-        data_dir: where demo hdf5 files are cached (None: <cache>/demos/<benchmark>).
+        data_dir: folder of demo hdf5 files (or a LeRobot dataset) to read, as given; only `limode
+            demos` records into it (None: limode's cache, $LIMODE_CACHE/demos/<benchmark>).
         extra_steps: steps recorded after the first success (the policy must learn to hold).
         action_noise: std of the Gaussian noise added to the executed pose actions while
-            recording (labels stay the expert's clean actions; DART). None: the benchmark's
-            default (LIBERO 0.1, Meta-World 0).
+            recording, labels kept the expert's clean actions (DART); 0 records clean demos.
+            None: the benchmark's `demo_action_noise`, 0.1 on LIBERO and on Meta-World.
+        heldout_demos: demos per lifelong task recorded beyond `demos_per_task` (the expert's
+            next layouts) and never trained on; > 0 measures, at the end of each task, the
+            behaviour-cloning NLL of the task's policy on its training windows and on these
+            (results' `fit`: does a method underfit, or fit as well and roll out worse?).
     """
 
     demos_per_task: int = 20
     data_dir: str | None = None
     extra_steps: int = 5
     action_noise: float | None = None
+    heldout_demos: int = 0
 
     def validate(self):
         at_least(self, "demos_per_task", 1)
+        at_least(self, "heldout_demos", 0)
         at_least(self, "extra_steps", 0)
         at_least(self, "action_noise", 0, optional=True)
 
@@ -131,7 +138,7 @@ class EvalConfig(Typed):
         max_steps: step cap per episode (None: the benchmark's own cap, 500 on Meta-World).
         max_steps_factor: if set, a task's cap is this factor times its mean demo length (at most
             max_steps), like LIBERO's per-suite caps set from demo lengths.
-        workers: parallel worker processes.
+        workers: parallel rollout / demo worker processes.
     """
 
     episodes: int = 10

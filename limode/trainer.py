@@ -19,7 +19,7 @@ from limode.benchmarks import get_benchmark
 from limode.checkpoint import load_checkpoint, save_checkpoint
 from limode.config import RunConfig
 from limode.data import WindowDataset
-from limode.recording import ensure_demos, load_task_demos
+from limode.recording import demo_path, ensure_demos, load_task_demos, resolve_noise
 from limode.eval.metrics import lifelong_metrics
 from limode.eval.report import aggregate
 from limode.eval.rollout import Evaluator
@@ -40,10 +40,11 @@ def log(msg: str) -> None:
 
 
 # ------------------------------------------------------------------------------ data
-def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True) -> dict:
+def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True, lifelong: bool = False) -> dict:
     """Demos for `tasks` (generated when absent). strict=False (pre-training) leaves out, and
     names, the tasks the scripted expert cannot solve: the paper pre-trains on the LIBERO-90
-    tasks that have demonstrations."""
+    tasks that have demonstrations. `lifelong`: the tasks are learned one by one, so their files
+    also get `data.heldout_demos` more demos (`heldout_demos` reads them; training never does)."""
     for t in tasks:
         bench.check_task(t)
     p = cfg.policy
@@ -59,12 +60,51 @@ def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True) -> dict:
         if "error" in info:
             log(f"no demonstrations for {info['task']}, left out: {info['error']}")
 
-    paths = ensure_demos(bench.name, tasks, cfg.data.demos_per_task, cfg.data.data_dir, p.obs_mode, p.image_size,
+    n = cfg.data.demos_per_task + (cfg.data.heldout_demos if lifelong else 0)
+    paths = ensure_demos(bench.name, tasks, n, cfg.data.data_dir, p.obs_mode, p.image_size,
                          cfg.data.extra_steps, cfg.eval.workers, progress=done, strict=strict,
                          action_noise=cfg.data.action_noise)
     bar.update(len(tasks) - bar.n)
     bar.close()
     return load_task_demos(bench, paths, p.obs_mode, p.image_size, cfg.data.demos_per_task)
+
+
+def heldout_demos(cfg: RunConfig, bench, tasks) -> dict:
+    """The `data.heldout_demos` demos of each lifelong task after its training demos, from the
+    files `prepare_demos(..., lifelong=True)` made (empty without held-out demos)."""
+    h, n = cfg.data.heldout_demos, cfg.data.demos_per_task
+    if not h:
+        return {}
+    from limode.data.lerobot import is_lerobot
+
+    if is_lerobot(cfg.data.data_dir):
+        raise ValueError("data.heldout_demos: held-out demos are recorded ones; a LeRobot --data-dir has none")
+    p = cfg.policy
+    paths = {t: demo_path(cfg.data.data_dir, bench, t, p.obs_mode, p.image_size,
+                          resolve_noise(bench, cfg.data.action_noise)) for t in tasks}
+    out = load_task_demos(bench, paths, p.obs_mode, p.image_size, n + h)
+    for t, d in out.items():
+        if len(d.episodes) < n + h:
+            raise ValueError(f"{paths[t]}: {len(d.episodes)} demos, fewer than demos_per_task + heldout_demos = {n + h}")
+        d.episodes = d.episodes[n:]
+    return out
+
+
+@torch.no_grad()
+def bc_nll(policy, data: WindowDataset, chunk: int = 256) -> float:
+    """The behaviour-cloning NLL per valid timestep over every window of `data` (eval mode)."""
+    was = policy.training
+    policy.eval()
+    total = count = 0.0
+    try:
+        for s in range(0, len(data), chunk):
+            batch = data.batch(np.arange(s, min(s + chunk, len(data))))
+            valid = float(batch["valid"].float().sum())
+            total += float(policy(batch)[0]) * valid
+            count += valid
+    finally:
+        policy.train(was)
+    return total / max(count, 1.0)
 
 
 def _lerobot_demos(cfg: RunConfig, bench, tasks, strict: bool) -> dict:
@@ -259,6 +299,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         rows = {"S": [[None] * K for _ in range(K)], "curves": [], "selected": [], "selected_epoch": [], "drift": []}
         spent = {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
     S, curves, selected, drift = rows["S"], rows["curves"], rows["selected"], rows["drift"]
+    held = heldout_demos(cfg, bench, tasks)
     selected_epoch = rows.setdefault("selected_epoch", [])
     keys = list(learner.policy.obs_shapes)
     start = len(curves)  # tasks finished before this call
@@ -273,8 +314,20 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         task = tasks[k]
         data = training_windows(learner, k, demo_list, lang, cfg.policy.history, keys)
         tag = {"method": method, "seed": seed, "task": k + 1}
+        fit: dict = {}
+
+        def measure_fit(when: str, k=k, data=data, fit=fit):
+            """The task's BC NLL on its training windows and held-out demos (data.heldout_demos)."""
+            pol = learner.policy_for_task(k)
+            fit[f"train_nll_{when}"] = bc_nll(pol, data)
+            test = WindowDataset([held[tasks[k]]], lang[k:k + 1], cfg.policy.history, keys)
+            fit[f"heldout_nll_{when}"] = bc_nll(pol, with_features(learner, test))
+
         curve, (at, best), unchanged = learn_task(learner, k, data, tc, rng, evaluate, spent, tag, out_dir,
-                                            desc=f"{method} seed {seed}, task {k + 1}/{K} ({task})")
+                                            desc=f"{method} seed {seed}, task {k + 1}/{K} ({task})",
+                                            measure=measure_fit if held else None)
+        if held:
+            rows.setdefault("fit", []).append(fit)
         S[k][:k + 1] = evaluate_row(k, best, unchanged, evaluate)
         curves.append(curve)
         selected.append(best)  # the restored checkpoint's success, before end_task
@@ -284,7 +337,8 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         if probe is not None:
             rows.setdefault("probes", []).append(probe)
         log(f"[{method} seed {seed}] after task {k + 1}/{K} ({task}): curve {np.round(curve, 2).tolist()}, "
-            f"selected {best:.2f}, row {np.round(S[k][:k + 1], 2).tolist()}")
+            f"selected {best:.2f}, row {np.round(S[k][:k + 1], 2).tolist()}"
+            + (f", BC NLL train {fit['train_nll_selected']:.3f} held-out {fit['heldout_nll_selected']:.3f}" if held else ""))
         if spath is not None:  # everything the next task depends on, RNG states included
             spent_now = dict(spent, wall_s=spent["wall_s"] + time.time() - t0)
             rundir.save_state(spath, {"fingerprint": fp, "tasks": tasks, "next_task": k + 1, "learner": learner, "rng": rng,
@@ -304,6 +358,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "eval_epochs": tc.eval_epochs(),
         "router_drift": drift if any(d is not None for d in drift) else None,
         **({"probes": rows["probes"]} if rows.get("probes") else {}),
+        **({"fit": rows["fit"]} if rows.get("fit") else {}),
         "metrics": lifelong_metrics(S, curves),
         "trainable_params": learner.trainable_params(),
         "total_params": learner.total_params(),
@@ -322,19 +377,25 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
 def training_windows(learner, k: int, demo_list, lang, history: int, keys) -> WindowDataset:
     """The windows task k trains on (the learner's choice); with `policy.frozen_vision` their
     frames replaced by the frozen tower's features, computed once per frame."""
-    data = learner.training_data(k, demo_list, lang, history, keys)
+    return with_features(learner, learner.training_data(k, demo_list, lang, history, keys))
+
+
+def with_features(learner, data: WindowDataset) -> WindowDataset:
+    """`data` with its frames replaced by the frozen tower's features (`policy.frozen_vision`)."""
     for key in learner.policy.feature_shapes():
         data.obs[key] = learner.policy.frame_features(key, data.obs[key], data.lang[torch.from_numpy(data.task)])
     return data
 
 
 def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict, out_dir: Path | None = None,
-               desc: str = "") -> tuple[list[float], tuple[int, float], bool]:
+               desc: str = "", measure=None) -> tuple[list[float], tuple[int, float], bool]:
     """Train `learner` on task k for tc.epochs, evaluating after epochs 0, eval_every, ... and the
     last; the best checkpoint is restored (LIBERO's rule: replaced only on a strict improvement,
     so on ties the earliest), then end_task runs. Returns the success curve, (the restored
     checkpoint's index in the curve, its success) and whether end_task left its weights as they
-    were. Training time (start_task, the epochs, end_task) is added to spent["train_s"]."""
+    were. Training time (start_task, the epochs, end_task) is added to spent["train_s"].
+    `measure(when)`, if given, runs on the restored checkpoint ("selected") and after end_task
+    ("after"); it changes no weights and draws no random numbers."""
     t = time.time()
     learner.start_task(k, data)  # LiMoDE: a forward over the task's windows for its new query
     spent["train_s"] += time.time() - t
@@ -364,9 +425,13 @@ def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, tag: dict,
         bar.set_postfix(loss=f"{info['loss']:.3f}", sr=f"{curve[-1]:.2f}")
     bar.close()
     learner.restore(snap)
+    if measure is not None:
+        measure("selected")
     t = time.time()
     learner.end_task(k, data)  # memories; LiMoDE's after-task replay, PackNet's pruning and fine-tuning
     spent["train_s"] += time.time() - t
+    if measure is not None:
+        measure("after")
     return curve, (at, best), learner.same_as(snap)
 
 
@@ -401,7 +466,7 @@ def _pretrain_job(cfg_dict: dict, backbone: str, seed: int, out: str, tasks: lis
 def _lifelong_job(cfg_dict: dict, method: str, seed: int, ckpt: str, out: str) -> dict:
     cfg = RunConfig.from_dict(cfg_dict)
     bench = get_benchmark(cfg.benchmark)
-    life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+    life = prepare_demos(cfg, bench, cfg.lifelong_tasks, lifelong=True)
     cfg.eval.workers = 1  # in-process rollouts: the job is itself one of the parallel processes
     evaluator = Evaluator.from_config(bench, cfg)
     try:
@@ -494,7 +559,7 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
         if left_out:
             rundir.log_event(out, "base_tasks_left_out", tasks=left_out,
                              reason="no demonstrations: the scripted expert solved none, or the dataset has none")
-        life = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+        life = prepare_demos(cfg, bench, cfg.lifelong_tasks, lifelong=True)
         per_method: dict[str, list] = {m: [] for m in cfg.methods}
         backbones = sorted({backbone_of(m, cfg) for m in cfg.methods})
         reused = {}
@@ -581,7 +646,7 @@ def run_lifelong(cfg: RunConfig, out: Path, method: str | None = None, seed: int
         route_mujoco_log(out / "mujoco.log")
         torch.set_num_threads(cfg.threads)
         bench = get_benchmark(cfg.benchmark)
-        demos = prepare_demos(cfg, bench, cfg.lifelong_tasks)
+        demos = prepare_demos(cfg, bench, cfg.lifelong_tasks, lifelong=True)
         ev = Evaluator.from_config(bench, cfg)
         try:
             rec = lifelong(cfg, bench, method, seed, Path(opts["checkpoint"]), demos, ev, out)

@@ -306,3 +306,26 @@ def test_an_unwritable_long_out_path_is_one_line(tmp_path, capsys):
 def test_a_seed_list_with_a_hole_is_refused(capsys):
     assert main(["run", "--preset", "smoke", "--seeds", "0,,1"]) == 2
     assert "--seeds: expected comma-separated integers" in capsys.readouterr().err
+
+
+def test_heldout_demos_measure_the_fit_and_change_nothing_else(reference, tmp_path):
+    """`data.heldout_demos=2`: each task's BC NLL on its training windows and on 2 demos it never
+    trained on, on the selected checkpoint and after end_task, in the record; the success
+    matrix, curves and weights are those of the run without the measurement."""
+    import math
+
+    ck = reference / "pretrain" / "dense-seed0"
+    common = ["lifelong", "--preset", "smoke", "--method", "tail", "--checkpoint", str(ck)]
+    assert main(common + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(common + ["--out", str(tmp_path / "fit"), "--set", "data.heldout_demos=2"]) == 0
+    plain, fit = (json.loads((tmp_path / d / "results.json").read_text())["methods"]["tail"] for d in ("plain", "fit"))
+    rows = fit["per_seed"][0].pop("fit")
+    assert len(rows) == 2
+    for r in rows:
+        assert set(r) == {"train_nll_selected", "heldout_nll_selected", "train_nll_after", "heldout_nll_after"}
+        assert all(math.isfinite(v) for v in r.values())
+        assert r["train_nll_after"] == r["train_nll_selected"]  # TAIL's end_task changes nothing
+        assert r["heldout_nll_selected"] != r["train_nll_selected"]  # other demos
+    assert _strip(fit) == _strip(plain)
+    a, b = (load_file(str(tmp_path / d / "tail" / "seed0" / "model.safetensors")) for d in ("plain", "fit"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -41,7 +41,8 @@ def aggregate(per_seed: list[dict], seeds) -> dict:
     rec["eval_epochs"] = first.get("eval_epochs")
     rec["per_seed"] = [dict(seed=s, **{k: r.get(k) for k in ("success_matrix", "curves", "selected", "selected_epoch",
                                                        "router_drift", "probes",
-                                                       "metrics", "wall_s", "train_s", "eval_s")})
+                                                       "metrics", "wall_s", "train_s", "eval_s")},
+                            **({"fit": r["fit"]} if r.get("fit") else {}))  # data.heldout_demos > 0
                        for s, r in zip(seeds, per_seed)]
     return rec
 

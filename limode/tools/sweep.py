@@ -157,7 +157,7 @@ def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, add
         for _, cfg in todo.values():
             bench = get_benchmark(cfg.benchmark)
             prepare_demos(cfg, bench, cfg.base_tasks, strict=False)
-            prepare_demos(cfg, bench, cfg.lifelong_tasks)
+            prepare_demos(cfg, bench, cfg.lifelong_tasks, lifelong=True)
     for n in cfgs:
         if n not in todo:
             progress(f"cell {n}: finished, skipped")
