@@ -19,7 +19,34 @@ from limode.typed import at_least, check_choice, from_dict, Typed
 
 @dataclass
 class RunConfig(Typed):
-    """A whole experiment: pre-training, then the lifelong sequence for each method and seed."""
+    """A whole experiment: pre-training, then the lifelong sequence for each method and seed.
+
+    Fields:
+        name: the run's name (`limode run`'s default directory is runs/<name>).
+        benchmark: "metaworld" or "libero" (limode.benchmarks).
+        base_tasks: the pre-training (stage 1) tasks.
+        lifelong_tasks: the lifelong (stage 2) task sequence, in order.
+        methods: the lifelong learners to run, each from its backbone (comma-separated on the
+            command line).
+        seeds: the seeds; each pre-trains its backbones and runs every method (comma-separated
+            on the command line).
+        policy: the policy (PolicyConfig); its `moe` is set from `dymoes` for the DyMoES backbone.
+        dymoes: the DyMoES layers of LiMoDE's backbone (limode.moe.dymoes.DyMoESConfig).
+        learners: one section per learner with settings of its own, named after it (its
+            `Config`, in its file): `limode.rank`, `er.memories_per_task`.
+        data: the demonstrations (DataConfig).
+        pretrain / lifelong: optimisation of stage 1 and of each lifelong task (TrainConfig).
+        eval: the rollout evaluation (EvalConfig).
+        baseline_backbone: the backbone the baselines start from: "dense" (the paper's TAIL-style
+            comparison), "dymoes" (every method on LiMoDE's pre-trained weights; one pre-training
+            instead of two) or "scratch" (a dense policy that is not pre-trained, as LIBERO's
+            published baseline rows, which the paper's SeqFT and ER rows are; only its input
+            normalisation comes from the base tasks).
+        threads: torch threads in the main process (a job process, with jobs > 1, uses 1).
+        jobs: parallel processes for the independent (seed, backbone) pre-trainings and (seed,
+            method) lifelong runs, 1 torch thread each, each evaluating in its own process;
+            results do not depend on the number of jobs > 1.
+    """
 
     name: str = "custom"
     benchmark: str = "metaworld"
@@ -29,20 +56,13 @@ class RunConfig(Typed):
     seeds: tuple[int, ...] = (0,)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     dymoes: DyMoESConfig = field(default_factory=DyMoESConfig)
-    # one section per learner with settings of its own, named after it (its `Config`, in its file)
     learners: dict = field(default_factory=dict)
     data: DataConfig = field(default_factory=DataConfig)
     pretrain: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20, lr=1e-3, eval_every=0))
     lifelong: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
-    # backbone the baselines start from: "dense" (the paper's TAIL-style comparison), "dymoes"
-    # (every method on LiMoDE's pre-trained weights; one pre-training instead of two) or "scratch"
-    # (a dense policy that is not pre-trained, as LIBERO's published baseline rows, which the
-    # paper's SeqFT and ER rows are; only its input normalisation comes from the base tasks)
     baseline_backbone: str = "dense"
     threads: int = 2
-    # parallel processes for the independent (seed, backbone) pre-trainings and (seed, method)
-    # lifelong runs; each job uses 1 torch thread and evaluates in its own process
     jobs: int = 1
 
     def __post_init__(self):
@@ -105,6 +125,28 @@ def learner_sections(given: dict) -> dict:
         else:
             raise ValueError(f"RunConfig.learners.{name}: expected a {cls.__name__} mapping, got {v!r}")
     return out
+
+
+def field_path(cls, name: str) -> str:
+    """The `--set` path of field `name` of the config class `cls`: `field_path(LiMoDEConfig, "rank")`
+    is "limode.rank", `field_path(DyMoESConfig, "routing")` "dymoes.routing", `field_path(RunConfig,
+    "seeds")` "seeds". A typed reference for tools that name fields (a rename fails where the
+    path is made, not silently in a run): an error when `cls` has no such field, or is not one
+    section of a RunConfig (a learner's `Config`, or a RunConfig field's class; TrainConfig is
+    two, `pretrain` and `lifelong`: give those as "pretrain.<field>" yourself)."""
+    if not dataclasses.is_dataclass(cls) or name not in {f.name for f in dataclasses.fields(cls)}:
+        raise AttributeError(f"{getattr(cls, '__name__', cls)} has no config field {name!r}")
+    if cls is RunConfig:
+        return name
+    from limode.learners import LEARNERS, available
+
+    hints = typing.get_type_hints(RunConfig)
+    sections = [n for n in available() if LEARNERS[n].Config is cls] + \
+        [f.name for f in dataclasses.fields(RunConfig) if hints[f.name] is cls]
+    if len(sections) != 1:
+        raise ValueError(f"{cls.__name__} is {'no' if not sections else 'more than one'} section of a RunConfig"
+                         + (f" ({', '.join(sections)})" if sections else ""))
+    return f"{sections[0]}.{name}"
 
 
 def _migrate(d: dict) -> dict:

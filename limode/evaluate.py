@@ -43,7 +43,7 @@ def evaluate_checkpoint(cfg, checkpoint: Path, tasks=None, max_steps: int | None
     import torch
 
     from limode.checkpoint import checkpoint_learner, load_checkpoint
-    from limode.eval.rollout import Evaluator
+    from limode.eval.evaluator import Evaluator
     from limode.policy.language import task_embeddings
 
     torch.set_num_threads(cfg.threads)
@@ -74,7 +74,7 @@ def evaluate_server(cfg, url: str, tasks=None, max_steps: int | None = None, api
     (rows, the server's metadata)."""
     import torch
 
-    from limode.eval.rollout import Evaluator
+    from limode.eval.evaluator import Evaluator
     from limode.serve import Client, ServerError, remote_episodes
 
     torch.set_num_threads(cfg.threads)

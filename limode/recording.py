@@ -23,9 +23,10 @@ class ExpertFailed(RuntimeError):
 
 
 def demo_path(data_dir: str | Path | None, bench, task: str, obs_mode: str, image_size: int,
-              action_noise: float = 0.0) -> Path:
+              action_noise: float) -> Path:
     """An explicit data_dir is used as given (official datasets too); the cache splits by obs mode
-    and by the recording's action noise (demos with and without it are different datasets)."""
+    and by the recording's action noise (demos with and without it are different datasets), the
+    resolved one (`resolve_noise`)."""
     if data_dir:
         return bench.find_demo_file(Path(data_dir), task)
     sub = "state" if obs_mode == "state" else f"image{image_size}"
@@ -35,7 +36,9 @@ def demo_path(data_dir: str | Path | None, bench, task: str, obs_mode: str, imag
 
 
 def resolve_noise(bench, action_noise: float | None) -> float:
-    """None means the benchmark's own default (`demo_action_noise`)."""
+    """The action noise demos are recorded with: `data.action_noise`, or for None the benchmark's
+    `demo_action_noise` (0.1 on LIBERO and on Meta-World). The one place that default is read:
+    recording, the cache's paths and a pre-training's settings all resolve it here."""
     noise = bench.demo_action_noise if action_noise is None else float(action_noise)
     if noise < 0:
         raise ValueError(f"data.action_noise must be >= 0, got {noise}")
@@ -50,8 +53,9 @@ def record_task(benchmark_name: str, task: str, n: int, path: str, obs_mode: str
     action_noise > 0 records DART-style (Laskey et al., 2017): the env executes the expert's action
     plus Gaussian noise of that std on the pose dimensions (not the gripper), the file keeps the
     expert's clean action as the label. The closed-loop expert then corrects the perturbation, so
-    the demos show how to get back on track, which plain scripted demos never do (the README's
-    Measured section has what it changed)."""
+    the demos show how to get back on track, which plain scripted demos never do (docs/results.md
+    has what it changed). `action_noise` is the noise itself, 0 (clean) unless given: this worker
+    does not apply the benchmark's default, `ensure_demos` resolves it (`resolve_noise`)."""
     from limode.benchmarks import get_benchmark
 
     bench = get_benchmark(benchmark_name)
@@ -136,7 +140,8 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
             p = paths[t]
             if p.exists() and not recorded_by_limode(p):
                 c = count_demos(p)
-                fix = (f"ask for {c} (data.demos_per_task, or `limode demos --episodes`) to use it, or " if c else "")
+                fix = (f"ask for {c} (data.demos_per_task, or `limode demos --demos-per-task`) to use it, or "
+                       if c else "")
                 raise ValueError(f"{p} holds {c} demos, fewer than the {n} asked for, and limode did not record it, "
                                  f"so it is not replaced: {fix}give a --data-dir without it to record new demos")
     if todo:

@@ -6,8 +6,10 @@ they configure (`limode.moe.dymoes.DyMoESConfig`) without those layers importing
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import numbers
+import re
 import types
 import typing
 from typing import Any
@@ -116,6 +118,59 @@ def check_choice(name: str, value: str, choices: tuple[str, ...]):
         raise ValueError(f"{name} must be one of {choices}, got {value!r}")
 
 
+def field_docs(cls) -> dict[str, str]:
+    """{field name: its entry in the class docstring's "Fields:" section}, each entry one line;
+    a subclass's entries override, and add to, those of the classes it extends.
+
+    An entry is `name: text` (or `a / b: text` for fields that share it), continued on lines
+    indented deeper; the section ends at a blank line or where the indentation falls back."""
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        out.update(_own_field_docs(klass))
+    return out
+
+
+def _own_field_docs(cls) -> dict[str, str]:
+    lines = inspect.cleandoc(cls.__dict__.get("__doc__") or "").splitlines()
+    start = next((i for i, line in enumerate(lines) if line.strip() == "Fields:"), None)
+    if start is None:
+        return {}
+
+    def indent(line: str) -> int:
+        return len(line) - len(line.lstrip())
+
+    # a docstring's first line has lost its indentation: "Fields:" there heads what follows it
+    base, entry = indent(lines[start]) if start else -1, None
+    names: list[str] = []
+    out: dict[str, str] = {}
+    for line in lines[start + 1:]:
+        if not line.strip() or indent(line) <= base:
+            break
+        m = re.match(r"([A-Za-z_]\w*(?:\s*/\s*[A-Za-z_]\w*)*):\s(.*)$", line.strip())
+        if entry is None or indent(line) <= entry:
+            if m is None:
+                raise ValueError(f"{cls.__name__}'s docstring: {line.strip()!r} is not a `name: text` Fields entry")
+            entry, names = indent(line), [n.strip() for n in m.group(1).split("/")]
+            for n in names:
+                out[n] = m.group(2).strip()
+        else:
+            for n in names:
+                out[n] += " " + line.strip()
+    return out
+
+
+def field_doc(cls, name: str) -> str:
+    """The docstring entry of dataclass field `cls.name` (`field_docs`), without its final full
+    stop: the one text of a setting's meaning, which a command-line flag's help is made from.
+    A field that is not there, or has no entry, is an error naming it."""
+    if name not in {f.name for f in dataclasses.fields(cls)}:
+        raise ValueError(f"{cls.__name__} has no field {name!r}")
+    docs = field_docs(cls)
+    if name not in docs:
+        raise ValueError(f"{cls.__name__}.{name} has no entry in its docstring's Fields: section")
+    return docs[name].removesuffix(".")
+
+
 def from_dict(cls, d: dict[str, Any]):
     """Rebuild a (nested) config dataclass from `asdict` output, rejecting unknown keys."""
     if not isinstance(d, dict):
@@ -127,4 +182,4 @@ def from_dict(cls, d: dict[str, Any]):
     return cls(**d)  # nested sections (dicts) are converted and checked by the typed classes
 
 
-__all__ = ["Typed", "at_least", "positive", "check_choice", "from_dict", "range_text"]
+__all__ = ["Typed", "at_least", "positive", "check_choice", "field_doc", "field_docs", "from_dict", "range_text"]

@@ -54,7 +54,7 @@ def main(argv: list[str]) -> int:
     from limode.data import WindowDataset
     from limode.moe import LiMoEAM, banks
     from limode.policy.language import task_embeddings
-    from limode.trainer import prepare_demos
+    from limode.engine.demos import prepare_demos
 
     torch.set_num_threads(1)
     bench = get_benchmark(cfg.benchmark)

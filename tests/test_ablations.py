@@ -64,3 +64,38 @@ def test_run_reuses_pretrained_checkpoints_of_the_same_settings(tmp_path, capsys
     # `ablate` on the run made with --pretrained finds the backbone where its run.json says
     assert main(["ablate", str(tmp_path / "b"), "--rows", "top1", "--tasks", "1"]) == 0
     assert (tmp_path / "b" / "ablations.json").exists()
+
+
+def test_every_row_names_real_fields_and_applies_to_every_preset():
+    """The rows' assignments come from typed field references (`field_path`): each resolves to a
+    field of the config it is applied to, on every preset a run (and so `limode ablate`) starts from."""
+    import copy
+
+    import pytest
+
+    from limode.config import PRESETS, apply_set, field_path, get_preset, RunConfig
+    from limode.learners.limode import LiMoDEConfig
+    from limode.settings import DyMoESConfig, TrainConfig
+    from limode.tools.ablations import PAPER_ROWS, REPLAY_ROWS, ROWS
+
+    assert set(PAPER_ROWS) <= set(ROWS) and set(REPLAY_ROWS) <= set(ROWS)
+    for name in PRESETS:
+        cfg = get_preset(name)
+        for row, (backbone, sets) in ROWS.items():
+            assert backbone in ("dymoes", "dense"), row
+            c = copy.deepcopy(cfg)
+            for a in sets:
+                apply_set(c, a)
+                path, raw = a.split("=", 1)
+                section, field = path.split(".")
+                try:
+                    want = json.loads(raw)
+                except json.JSONDecodeError:
+                    want = raw
+                assert getattr(c.learners[section], field) == want, (name, row, a)
+    assert field_path(LiMoDEConfig, "rank") == "limode.rank" and field_path(RunConfig, "seeds") == "seeds"
+    assert field_path(DyMoESConfig, "routing") == "dymoes.routing"
+    with pytest.raises(AttributeError, match="no config field 'rnak'"):
+        field_path(LiMoDEConfig, "rnak")
+    with pytest.raises(ValueError, match="more than one section"):
+        field_path(TrainConfig, "lr")

@@ -57,7 +57,7 @@ def test_analyze_a_dymoes_backbone_and_refuse_a_dense_one(run, tmp_path, capsys)
     from limode.benchmarks import get_benchmark
     from limode.checkpoint import save_checkpoint
     from limode.config import get_preset
-    from limode.trainer import make_policy
+    from limode.engine.pretrain import make_policy
 
     save_checkpoint(make_policy(get_preset("smoke"), get_benchmark("metaworld"), "dense"), tmp_path / "dense",
                     benchmark="metaworld", tasks=["reach-v3"])

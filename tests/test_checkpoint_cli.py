@@ -53,7 +53,7 @@ def test_checkpoint_from_another_config_is_refused(tmp_path):
 
 def test_a_checkpoint_with_non_finite_weights_is_refused(tmp_path, capsys):
     from limode.benchmarks import get_benchmark
-    from limode.trainer import make_policy
+    from limode.engine.pretrain import make_policy
 
     cfg = get_preset("smoke")
     pol = make_policy(cfg, get_benchmark("metaworld"), "dense")
@@ -68,7 +68,7 @@ def test_a_checkpoint_with_non_finite_weights_is_refused(tmp_path, capsys):
 
 def test_eval_names_an_unknown_task_on_a_one_hot_checkpoint(tmp_path, capsys):
     from limode.benchmarks import get_benchmark
-    from limode.trainer import make_policy
+    from limode.engine.pretrain import make_policy
 
     cfg = get_preset("smoke")  # language="onehot"
     save_checkpoint(make_policy(cfg, get_benchmark("metaworld"), "dense"), tmp_path / "ck", benchmark="metaworld")
@@ -86,7 +86,7 @@ def test_eval_refuses_a_preset_of_another_benchmark(tmp_path, capsys):
     import sys
 
     from limode.benchmarks import get_benchmark
-    from limode.trainer import make_policy
+    from limode.engine.pretrain import make_policy
 
     cfg = get_preset("smoke")
     ck = save_checkpoint(make_policy(cfg, get_benchmark("metaworld"), "dense"), tmp_path / "ck",
@@ -222,10 +222,12 @@ def test_a_learner_whose_end_task_changes_the_weights_gets_its_diagonal_re_measu
     """The diagonal S[k][k] reuses the selected checkpoint's success only when end_task left the
     weights as they were; otherwise it is measured again, on the changed policy."""
     from limode.benchmarks import get_benchmark
-    from limode.eval.rollout import Evaluator
+    from limode.eval.evaluator import Evaluator
     from limode.learners import LEARNERS, register
     from limode.learners.seqft import SeqFT
-    from limode.trainer import lifelong, make_policy, prepare_demos
+    from limode.engine.demos import prepare_demos
+    from limode.engine.pretrain import make_policy
+    from limode.engine.run import lifelong
 
     calls = []
 
@@ -263,7 +265,7 @@ def test_baselines_from_scratch_start_from_untrained_weights(tmp_path):
     """baseline_backbone=scratch (LIBERO's published baseline rows): the baselines' backbone is the
     seeded initial policy, not trained on the base tasks; LiMoDE keeps its pre-trained DyMoES."""
     from limode.benchmarks import get_benchmark
-    from limode.trainer import make_policy
+    from limode.engine.pretrain import make_policy
     from limode.utils import seed_everything
 
     out = tmp_path / "r"

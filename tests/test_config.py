@@ -163,3 +163,93 @@ def test_arguments_that_would_change_an_experiment_are_refused_before_anything_i
             main(argv)
         assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_field_docs_read_the_fields_section_by_name():
+    from dataclasses import dataclass
+
+    from limode.typed import field_doc, field_docs
+
+    @dataclass
+    class Base:
+        """A section.
+
+        Fields:
+            a: the first, on
+                two lines.
+            b / c: shared by two.
+
+        Not an entry: ignored.
+        """
+        a: int = 1
+        b: int = 2
+        c: int = 3
+        d: int = 4
+
+    @dataclass
+    class Child(Base):
+        """Fields:
+            c: its own.
+        """
+
+    assert field_docs(Base) == {"a": "the first, on two lines.", "b": "shared by two.", "c": "shared by two."}
+    assert field_doc(Base, "a") == "the first, on two lines" and field_doc(Child, "c") == "its own"
+    assert field_doc(Child, "b") == "shared by two"  # inherited
+    with pytest.raises(ValueError, match="Base.d has no entry"):
+        field_doc(Base, "d")
+    with pytest.raises(ValueError, match="no field 'e'"):
+        field_doc(Base, "e")
+
+
+def test_every_field_flag_help_is_its_fields_docstring_entry():
+    """A flag that sets one config field is documented once, in the field's docstring entry."""
+    from limode.cli import parser
+    from limode.cli.options import FIELD_FLAGS
+    from limode.learners import available
+    from limode.typed import field_doc
+
+    commands = parser().parse_args(["run"]).commands
+    seen = set()
+    for cmd in ("run", "demos", "pretrain", "lifelong", "eval", "sweep"):
+        for action in commands[cmd]._actions:
+            for flag in set(action.option_strings) & set(FIELD_FLAGS):
+                if (cmd, flag) == ("demos", "--episodes"):  # the deprecated name of --demos-per-task
+                    assert action.dest == "n" and "deprecated" in action.help
+                    continue
+                cls, name = FIELD_FLAGS[flag]
+                assert getattr(action, "config_field", None) == (cls, name), (cmd, flag)
+                suffix = f"; of: {', '.join(available())}" if flag == "--methods" else ""
+                assert action.help % {} == field_doc(cls, name) + suffix, (cmd, flag)
+                seen.add(flag)
+    assert seen == set(FIELD_FLAGS)
+
+
+def test_demos_takes_demos_per_task_and_episodes_as_a_deprecated_name(capsys):
+    from limode.cli import parser
+
+    assert parser().parse_args(["demos"]).n == 20  # the default it always had
+    assert parser().parse_args(["demos", "--demos-per-task", "3"]).n == 3
+    assert capsys.readouterr().err == ""
+    assert parser().parse_args(["demos", "--episodes", "4"]).n == 4
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "deprecated" in err[0] and "--demos-per-task" in err[0]
+    assert parser().parse_args(["run", "--episodes", "4"]).episodes == 4  # evaluation episodes, no note
+    assert capsys.readouterr().err == ""
+
+
+def test_action_noise_default_is_the_benchmarks_and_documented_as_it_is():
+    """data.action_noise None (every preset) records with the benchmark's demo_action_noise, read
+    through resolve_noise only; its docstring (and so `limode demos --action-noise`'s help) says which."""
+    from limode.benchmarks import get_benchmark
+    from limode.recording import resolve_noise
+    from limode.settings import DataConfig
+    from limode.typed import field_doc
+
+    noise = {b: get_benchmark(b).demo_action_noise for b in ("metaworld", "libero")}
+    assert noise["metaworld"] == noise["libero"] == 0.1
+    assert f"{noise['libero']:g} on LIBERO and on Meta-World" in field_doc(DataConfig, "action_noise")
+    for name in ("quick", "evidence"):
+        cfg = get_preset(name)
+        assert cfg.data.action_noise is None
+        assert resolve_noise(get_benchmark(cfg.benchmark), cfg.data.action_noise) == 0.1
+    assert resolve_noise(get_benchmark("metaworld"), 0) == 0.0

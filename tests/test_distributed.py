@@ -22,7 +22,7 @@ def _pretrain(cmd_prefix, out, data_dir):
 def test_torchrun_two_ranks_match_one_process(tmp_path):
     data = tmp_path / "demos"  # recorded once, read by both (a --data-dir is never written into)
     r = subprocess.run([sys.executable, "-m", "limode", "demos", "--preset", "smoke", "--tasks", "reach-v3,drawer-close-v3",
-                        "--episodes", "10", "--out", str(data)], env={**os.environ, "MUJOCO_GL": "egl"},
+                        "--demos-per-task", "10", "--out", str(data)], env={**os.environ, "MUJOCO_GL": "egl"},
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     one, _ = _pretrain([sys.executable, "-m", "limode"], tmp_path / "one", data)

@@ -2,7 +2,7 @@ import pytest
 import torch
 import torch.distributions as D
 
-from limode.metrics import lifelong_metrics
+from limode.eval.metrics import lifelong_metrics
 from limode.policy import GMMHead
 
 

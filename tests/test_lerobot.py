@@ -28,7 +28,8 @@ def recorded(tmp_path_factory):
     old = os.environ.get("LIMODE_CACHE")
     os.environ["LIMODE_CACHE"] = str(cache)
     try:
-        assert main(["demos", "--tasks", ",".join(TASKS), "--episodes", "3", "--format", "lerobot", "--out", str(out)]) == 0
+        assert main(["demos", "--tasks", ",".join(TASKS), "--demos-per-task", "3", "--format", "lerobot",
+                     "--out", str(out)]) == 0
     finally:
         if old is None:
             os.environ.pop("LIMODE_CACHE")

@@ -105,7 +105,7 @@ def test_evaluator_runs_a_policy_on_libero(bench):
     import torch
 
     from limode.config import PolicyConfig
-    from limode.eval.rollout import Evaluator
+    from limode.eval.evaluator import Evaluator
     from limode.policy.model import Policy
 
     torch.manual_seed(0)

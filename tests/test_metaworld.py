@@ -201,7 +201,7 @@ def test_rollout_workers_return_the_in_process_results(bench):
     import torch
 
     from limode.config import PolicyConfig
-    from limode.eval.rollout import Evaluator
+    from limode.eval.evaluator import Evaluator
     from limode.moe import LiMoEAM, attach
     from limode.policy import Policy
 

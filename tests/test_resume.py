@@ -172,8 +172,9 @@ def test_a_saved_job_with_other_settings_is_refused(reference, tmp_path):
     job with the same settings: other tasks, say, are an error instead of stale results."""
     from limode.benchmarks import get_benchmark
     from limode.config import get_preset
-    from limode.eval.rollout import Evaluator
-    from limode.trainer import lifelong, prepare_demos
+    from limode.eval.evaluator import Evaluator
+    from limode.engine.demos import prepare_demos
+    from limode.engine.run import lifelong
 
     cfg = get_preset("smoke")
     cfg.lifelong.epochs, cfg.eval.workers, cfg.eval.episodes, cfg.eval.max_steps = 1, 1, 1, 5

@@ -58,3 +58,20 @@ def test_sweep_runs_cells_on_ray_and_skips_finished_ones(tmp_path, capsys):
     assert main(args) == 0  # a rerun: both cells finished, nothing redone
     assert "finished, skipped" in capsys.readouterr().out
     assert (out / "limode.top_k=1" / "results.json").stat().st_mtime_ns == stamp
+
+
+def test_every_named_table_applies_to_the_presets_it_is_for():
+    """Each assignment of GRIDS and ONE_AT_A_TIME names a real config field and value: a renamed
+    field fails here, not in the middle of a sweep."""
+    from limode.tools.sweep import GRIDS
+
+    for name in [*GRIDS, *ONE_AT_A_TIME]:
+        for cell in resolve_cells([], (name,)):
+            for preset in ("quick", "evidence"):
+                cfg = cell_config(preset, cell, None, None)  # an unknown field or bad value raises
+                for a in cell:
+                    section, field = a.split("=", 1)[0].split(".")
+                    where = getattr(cfg, section) if hasattr(cfg, section) else cfg.learners[section]
+                    assert hasattr(where, field), (name, a)
+    with pytest.raises(ValueError):
+        cell_config("quick", ["dymoes.no_such_field=1"], None, None)

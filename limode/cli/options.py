@@ -8,7 +8,22 @@ import typing
 from pathlib import Path
 
 from limode.config import PRESETS, RunConfig, apply_set, get_preset
-from limode.typed import range_text
+from limode.settings import DataConfig, EvalConfig, PolicyConfig
+from limode.typed import field_doc, range_text
+
+# the flags that set one config field each, whatever the command: their help is the field's
+# docstring entry (`add_field_flag`), so a setting's meaning is written once, next to the field
+FIELD_FLAGS = {
+    "--data-dir": (DataConfig, "data_dir"),
+    "--obs-mode": (PolicyConfig, "obs_mode"),
+    "--episodes": (EvalConfig, "episodes"),
+    "--workers": (EvalConfig, "workers"),
+    "--threads": (RunConfig, "threads"),
+    "--jobs": (RunConfig, "jobs"),
+    "--seeds": (RunConfig, "seeds"),
+    "--methods": (RunConfig, "methods"),
+    "--action-noise": (DataConfig, "action_noise"),
+}
 
 
 def csv(s: str) -> tuple[str, ...]:
@@ -38,6 +53,15 @@ def int_in(low: int, high: int | None = None):
     return parse
 
 
+def add_field_flag(p: argparse.ArgumentParser, flag: str, extra: str = "", **kw) -> argparse.Action:
+    """Add `flag` (one of FIELD_FLAGS) with its field's docstring entry as its help (`extra`
+    appended, e.g. the registered method names); the action records its field in `config_field`."""
+    cls, name = FIELD_FLAGS[flag]
+    action = p.add_argument(flag, help=(field_doc(cls, name) + extra).replace("%", "%%"), **kw)
+    action.config_field = (cls, name)
+    return action
+
+
 def add_config_flags(p: argparse.ArgumentParser, cls) -> None:
     """One flag per field of the dataclass `cls`, whose fields carry their help and integer range
     in `metadata` (e.g. `limode.serve.ServeConfig`): the config stays the one home of each default."""
@@ -55,13 +79,16 @@ def config_from_flags(args, cls, **given):
 
 
 def add_common(p: argparse.ArgumentParser, eval_episodes: bool = True) -> None:
+    """The flags of every command that builds a RunConfig: a preset, then fields of it (default:
+    the preset's); `eval_episodes=False` for `limode demos`, which evaluates nothing."""
+    p.epilog = "A setting not given takes the preset's value; --set reaches every other field."
     p.add_argument("--preset", choices=sorted(PRESETS), help="named configuration to start from (default: quick)")
-    p.add_argument("--data-dir", help="folder of demo hdf5 files (default: $LIMODE_CACHE/demos/<benchmark>)")
-    p.add_argument("--obs-mode", choices=("state", "image"), help="observations: state vectors or camera images")
+    add_field_flag(p, "--data-dir")
+    add_field_flag(p, "--obs-mode", choices=("state", "image"))
     if eval_episodes:
-        p.add_argument("--episodes", type=int, help="evaluation episodes per task")
-    p.add_argument("--workers", type=int, help="parallel rollout / demo worker processes")
-    p.add_argument("--threads", type=int, help="torch threads in the main process")
+        add_field_flag(p, "--episodes", type=int)
+    add_field_flag(p, "--workers", type=int)
+    add_field_flag(p, "--threads", type=int)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override any config field, e.g. dymoes.routing=top_k, lifelong.epochs=4")
 
@@ -72,7 +99,7 @@ def build_config(args) -> RunConfig:
         cfg.data.data_dir = args.data_dir
     if getattr(args, "obs_mode", None):
         cfg.policy.obs_mode = args.obs_mode
-    if getattr(args, "episodes", None) is not None and args.cmd != "demos":
+    if getattr(args, "episodes", None) is not None:  # `limode demos` has none (--demos-per-task is its own)
         cfg.eval.episodes = args.episodes
     if getattr(args, "workers", None) is not None:
         cfg.eval.workers = args.workers

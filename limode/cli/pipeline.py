@@ -1,18 +1,19 @@
 """The pipeline's commands: `run`, `demos`, `pretrain`, `lifelong`, `eval`, `serve`. Each parses
-its flags and calls one engine function (`limode.trainer`, `limode.recording`, `limode.evaluate`,
+its flags and calls one engine function (`limode.engine`, `limode.recording`, `limode.evaluate`,
 `limode.serve`), the same one the Python API and the tests call."""
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
-from limode.cli.options import (add_common, add_config_flags, build_config, config_from_flags, csv, int_in,
-                                resumed)
+from limode.cli.options import (add_common, add_config_flags, add_field_flag, build_config, config_from_flags, csv,
+                                int_in, resumed)
 
 
 def cmd_run(args) -> None:
     from limode.eval.report import format_table
-    from limode.trainer import run
+    from limode.engine.run import run
 
     if args.resume:
         cfg, options = resumed(args)
@@ -38,7 +39,7 @@ def cmd_demos(args) -> None:
 
 
 def cmd_pretrain(args) -> None:
-    from limode.trainer import run_pretrain
+    from limode.engine.pretrain import run_pretrain
 
     cfg = build_config(args)
     if args.tasks:
@@ -49,7 +50,7 @@ def cmd_pretrain(args) -> None:
 def cmd_lifelong(args) -> None:
     from limode.config import reject_stage1_settings
     from limode.eval.report import format_table
-    from limode.trainer import run_lifelong
+    from limode.engine.run import run_lifelong
 
     if args.resume:
         cfg, opts = resumed(args)
@@ -112,17 +113,26 @@ def cmd_serve(args) -> None:
     print("limode serve: stopped", file=sys.stderr)
 
 
+class _DeprecatedEpisodes(argparse.Action):
+    """`limode demos --episodes N`: the old name of --demos-per-task, kept for one release with a
+    one-line note on stderr."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print("limode demos: --episodes is deprecated here, use --demos-per-task (elsewhere --episodes counts "
+              "evaluation episodes)", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
 def register(sub, methods: list[str]) -> None:
-    from limode.settings import ServeConfig  # not limode.serve: building the parser needs no websockets
+    from limode.settings import DataConfig, ServeConfig  # not limode.serve: building the parser needs no websockets
 
     p = sub.add_parser("run", help="the whole pipeline: demos, pre-training, lifelong learning for every method, "
                        "metrics table, results.json and heatmaps")
     add_common(p)
     p.add_argument("--out", help="run directory (default: runs/<preset>)")
-    p.add_argument("--methods", help=f"comma-separated methods, of: {', '.join(methods)} (default: the preset's)")
-    p.add_argument("--seeds", help="comma-separated seeds")
-    p.add_argument("--jobs", type=int, help="parallel processes for the (seed, method) runs, 1 torch thread each "
-                   "(default 1; results do not depend on the number of jobs > 1)")
+    add_field_flag(p, "--methods", f"; of: {', '.join(methods)}")
+    add_field_flag(p, "--seeds")
+    add_field_flag(p, "--jobs", type=int)
     p.add_argument("--pretrained", metavar="RUN_DIR", help="use RUN_DIR/pretrain/<backbone>-seed<s> (made with the "
                    "same settings) instead of pre-training again; RUN_DIR must hold every backbone the methods and "
                    "seeds need")
@@ -137,12 +147,17 @@ def register(sub, methods: list[str]) -> None:
     p.add_argument("--split", "--suite", dest="split", help="task split: cw10 (default), base or mt50 on metaworld; "
                    "libero_object (default), libero_spatial, libero_goal, libero_10 or libero_90 on libero")
     p.add_argument("--image-size", type=int_in(1), help="camera image size in image mode (LIBERO default 128)")
-    p.add_argument("--episodes", type=int_in(1), default=20, dest="n", help="successful demos per task (default 20)")
+    # before --demos-per-task: its default (SUPPRESS) leaves --demos-per-task's in place
+    p.add_argument("--episodes", type=int_in(1), default=argparse.SUPPRESS, dest="n", metavar="N",
+                   action=_DeprecatedEpisodes, help="deprecated name of --demos-per-task, removed in the next "
+                   "release (--episodes counts evaluation episodes in every other command)")
+    p.add_argument("--demos-per-task", type=int_in(1), default=DataConfig.demos_per_task, dest="n", metavar="N",
+                   help=f"successful scripted-expert demos recorded per task (default {DataConfig.demos_per_task}, "
+                   "whatever the preset's data.demos_per_task)")
     p.add_argument("--out", help="output folder (default: the cache or --data-dir)")
     p.add_argument("--format", choices=("hdf5", "lerobot"), default="hdf5",
                    help="hdf5 (one file per task, LIBERO layout) or lerobot (a LeRobotDataset v3.0 folder at --out)")
-    p.add_argument("--action-noise", type=float, help="std of the noise on executed pose actions, labels kept clean "
-                   "(default: the benchmark's, LIBERO 0.1, Meta-World 0)")
+    add_field_flag(p, "--action-noise", type=float)
     p.set_defaults(fn=cmd_demos)
 
     p = sub.add_parser("pretrain", help="stage 1: multi-task pre-training on the base tasks")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from limode.cli.options import csv, int_in, ints
+from limode.cli.options import add_field_flag, csv, int_in, ints
 from limode.config import PRESETS
 
 
@@ -99,8 +99,8 @@ def register(sub, methods: list[str]) -> None:
                    help="an axis of the grid (repeat for more; cells are their product)")
     p.add_argument("--table", help=f"named grids, comma-separated: {', '.join(GRIDS)}; or one change at a time: "
                    f"{', '.join(ONE_AT_A_TIME)} (the preset's settings, then each change alone)")
-    p.add_argument("--seeds", help="comma-separated seeds (default: the preset's)")
-    p.add_argument("--methods", help=f"comma-separated methods, of: {', '.join(methods)} (default: the preset's)")
+    add_field_flag(p, "--seeds")
+    add_field_flag(p, "--methods", f"; of: {', '.join(methods)}")
     p.add_argument("--address", help="an existing Ray cluster (default: start a local one)")
     p.add_argument("--cpus", type=int_in(1), help="CPUs of the local Ray instance, one cell each (default 2)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",

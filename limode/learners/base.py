@@ -1,6 +1,6 @@
 """The learner protocol (LIBERO's lifelong loop): start_task / observe / end_task.
 
-A learner owns a policy and its optimiser. The shared trainer (`limode.trainer`) calls:
+A learner owns a policy and its optimiser. LIBERO's loop (`limode.engine.lifelong`) calls:
     data = learner.training_data(k, demos, lang, ...)   which demonstrations task k trains on
     learner.start_task(k, data)                           grow/freeze parameters, new optimiser
     learner.start_epoch(e)                                before each training epoch e = 1, 2, ...

@@ -27,27 +27,36 @@ import copy
 import time
 from pathlib import Path
 
-from limode.config import RunConfig, apply_set
+from limode.config import apply_set, field_path, RunConfig
 from limode.eval.report import aggregate, load_results
-from limode.trainer import _job_init, _lifelong_job, reusable_pretrain
+from limode.learners.limode import LiMoDEConfig
+from limode.engine.pretrain import reusable_pretrain
+from limode.engine.run import _job_init, _lifelong_job
 from limode.utils import read_json, worker_pool, write_json_atomic
+
+
+def _limode(name: str, value) -> str:
+    """The `--set` assignment of LiMoDE's field `name`: the field is checked to exist when this
+    module is imported (`field_path`), so a renamed field fails loudly, not in a run."""
+    return f"{field_path(LiMoDEConfig, name)}={value}"
+
 
 # row -> (pre-trained backbone, --set assignments)
 ROWS: dict[str, tuple[str, tuple[str, ...]]] = {
     "default": ("dymoes", ()),
     "dense": ("dense", ()),
-    "no-replay": ("dymoes", ("limode.replay=false",)),
-    "lrs-only": ("dymoes", ("limode.post_replay_epochs=0",)),
-    "post-only": ("dymoes", ("limode.replay_epochs=0",)),
-    "replay-1": ("dymoes", ("limode.post_replay_epochs=1",)),
-    "memory-small": ("dymoes", ("limode.replay_tokens=256",)),
-    "top1": ("dymoes", ("limode.top_k=1",)),
-    "top3": ("dymoes", ("limode.top_k=3",)),
-    "rank16": ("dymoes", ("limode.rank=16",)),
-    "rank32": ("dymoes", ("limode.rank=32",)),
-    "random-init": ("dymoes", ("limode.query_init=random",)),
-    "frozen-router": ("dymoes", ("limode.frozen_router=true",)),
-    "top-any": ("dymoes", ("limode.routing=top_any",)),  # beyond the paper: stage-2 dynamics threshold
+    "no-replay": ("dymoes", (_limode("replay", "false"),)),
+    "lrs-only": ("dymoes", (_limode("post_replay_epochs", 0),)),
+    "post-only": ("dymoes", (_limode("replay_epochs", 0),)),
+    "replay-1": ("dymoes", (_limode("post_replay_epochs", 1),)),
+    "memory-small": ("dymoes", (_limode("replay_tokens", 256),)),
+    "top1": ("dymoes", (_limode("top_k", 1),)),
+    "top3": ("dymoes", (_limode("top_k", 3),)),
+    "rank16": ("dymoes", (_limode("rank", 16),)),
+    "rank32": ("dymoes", (_limode("rank", 32),)),
+    "random-init": ("dymoes", (_limode("query_init", "random"),)),
+    "frozen-router": ("dymoes", (_limode("frozen_router", "true"),)),
+    "top-any": ("dymoes", (_limode("routing", "top_any"),)),  # beyond the paper: stage-2 dynamics threshold
 }
 # the rows of the paper's Tab. 4a / 5 that our switches reach (the default of `limode ablate`)
 PAPER_ROWS = ("default", "dense", "no-replay", "top1", "rank32", "random-init", "top3", "rank16")

@@ -59,7 +59,7 @@ class _Recorder:
 @torch.no_grad()
 def record_episode(policy, bench, task: str, seed: int, lang: np.ndarray, max_steps: int) -> dict:
     """One episode; per step the newest timestep's routing (lists over steps)."""
-    from limode.eval.rollout import cached_envs
+    from limode.eval.evaluator import cached_envs
 
     policy.eval()
     env = cached_envs(bench, task, 1, policy.cfg.obs_mode, policy.cfg.image_size, keep_other_tasks=bench.light_envs)[0]

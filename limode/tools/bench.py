@@ -268,7 +268,7 @@ def data_loader_throughput(s: BenchSetup, train_step_s: float, batch_size: int =
 def eval_throughput(pol: Policy, workers=(1, 2, 4), episodes: int = 8, max_steps: int = 100) -> dict:
     """Meta-World evaluation episodes per second with 1, 2, 4 rollout workers (pool start excluded)."""
     from limode.benchmarks import get_benchmark
-    from limode.eval.rollout import Evaluator
+    from limode.eval.evaluator import Evaluator
 
     bench = get_benchmark("metaworld")
     lang = np.zeros(MINILM_DIM, np.float32)

@@ -118,10 +118,11 @@ def _run_cell(cfg_dict: dict, out: str) -> dict:
     import torch
 
     from limode.config import RunConfig
-    from limode.trainer import _BARS, run
+    from limode.engine.progress import BARS
+    from limode.engine.run import run
 
     warnings.filterwarnings("ignore")
-    _BARS["disable"] = True
+    BARS["disable"] = True
     torch.set_num_threads(1)
     out_p = Path(out)
     return run(RunConfig.from_dict(cfg_dict), out_p, resume=(out_p / "run.json").exists())
@@ -152,7 +153,7 @@ def sweep(preset: str, axes: list[str], out: Path, seeds=None, methods=None, add
     todo = {n: v for n, v in cfgs.items() if not (out / n / "results.json").exists()}
     if todo:  # demos recorded once, here, rather than by cells racing for the same files
         from limode.benchmarks import get_benchmark
-        from limode.trainer import prepare_demos
+        from limode.engine.demos import prepare_demos
 
         for _, cfg in todo.values():
             bench = get_benchmark(cfg.benchmark)
