@@ -5,7 +5,9 @@
     DIR/log.jsonl                       one JSON line per epoch, evaluation, task and job
     DIR/mujoco.log                      the simulator's warnings (not MUJOCO_LOG.TXT in the cwd)
     DIR/pretrain/<backbone>-seed<s>/    stage-1 checkpoints (config.json written last: complete ones are reused)
-    DIR/state/<method>-seed<s>.pt       a lifelong job's state after its last finished task
+    DIR/state/<method>-seed<s>/         a lifelong job's state after its last finished task: state.json
+                                        ("schema": 1) and tensors.safetensors, no pickle (`save_state`;
+                                        an old run's state/<method>-seed<s>.pt pickle is still read)
     DIR/records/<method>-seed<s>.json   a finished job's record (its state file is then removed)
     DIR/<method>/seed<s>/               final checkpoints;  DIR/results.json, DIR/heatmap_*.png
 
@@ -22,7 +24,8 @@ from pathlib import Path
 
 import torch
 
-from limode.utils import atomic_write, read_json, write_json_atomic
+from limode.utils import (_umask, atomic_write, generator_state, legacy_numpy_state, pack, python_random_state, read_json,
+                          unpack, write_json_atomic)
 
 RUN_FILE = "run.json"
 
@@ -175,8 +178,13 @@ def check_resumed(out: Path, command: str, config: dict) -> None:
                          f"differ), or by another limode version that wrote them differently; resume it with its "
                          f"own settings (`limode {command} --resume {out}`) at the limode commit that started it")
     lock(out)  # before the temporaries below are deleted: a live run may own them
-    for tmp in Path(out).rglob(".*.tmp"):  # a killed session's half-written temporaries (atomic_write)
-        tmp.unlink()
+    import shutil
+
+    for tmp in sorted(Path(out).rglob(".*.tmp"), key=lambda p: -len(p.parts)):  # a killed session's
+        if tmp.is_dir():  # half-written temporaries (atomic_write; save_state's directories)
+            shutil.rmtree(tmp)
+        elif tmp.exists():
+            tmp.unlink()
     log_event(out, "resume", command=command)
 
 
@@ -220,28 +228,116 @@ def job_name(method: str, seed: int) -> str:
     return f"{method}-seed{seed}"
 
 
+STATE_SCHEMA = 1  # the layout of a job's state directory (state.json "schema")
+STATE_JSON, STATE_TENSORS = "state.json", "tensors.safetensors"
+
+
 def state_path(out: Path, method: str, seed: int) -> Path:
-    return Path(out) / "state" / f"{job_name(method, seed)}.pt"
+    """The job's state directory: state.json (schema, the JSON part) and tensors.safetensors."""
+    return Path(out) / "state" / job_name(method, seed)
 
 
 def record_path(out: Path, method: str, seed: int) -> Path:
     return Path(out) / "records" / f"{job_name(method, seed)}.json"
 
 
+def legacy_state_path(out: Path, method: str, seed: int) -> Path:
+    """Where runs made before the schema-1 state kept a job's state: one pickle (still read)."""
+    return Path(out) / "state" / f"{job_name(method, seed)}.pt"
+
+
+def _old_dir(path: Path) -> Path:
+    return path.parent / f".{path.name}.old"
+
+
+def find_state(out: Path, method: str, seed: int) -> Path | None:
+    """The job's saved state, if any: its state directory; else the one a kill between the two
+    renames of `save_state` left aside (complete, one task older); else an old run's pickle."""
+    path = state_path(out, method, seed)
+    for p in (path, _old_dir(path)):
+        if (p / STATE_JSON).exists():
+            return p
+    legacy = legacy_state_path(out, method, seed)
+    return legacy if legacy.exists() else None
+
+
 def save_state(path: Path, state: dict) -> None:
-    """torch.save(state) to a temporary sibling, then renamed over `path`."""
-    with atomic_write(path) as tmp:
-        torch.save(state, tmp)
+    """A job's state as the directory `path`: its tensors (a flat name -> tensor dict, nested
+    values packed by `limode.utils.pack`) in tensors.safetensors, the rest in state.json with
+    "schema": STATE_SCHEMA; no pickled object. Written whole into a temporary sibling, then
+    renamed into place (the previous state set aside first, then removed), so a kill at any
+    moment leaves a complete state (`find_state`). An old run's pickle of the job goes with it."""
+    import shutil
+    import tempfile
+
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors: dict = {}
+    doc = {"schema": STATE_SCHEMA, **{k: pack(v, k, tensors) for k, v in state.items()}}
+    blob = json.dumps(doc)  # before anything is written: a value JSON cannot hold fails here
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp's is 0700
+        with atomic_write(tmp / STATE_TENSORS) as f:
+            save_file(tensors, str(f), metadata={"schema": str(STATE_SCHEMA)})
+        with atomic_write(tmp / STATE_JSON) as f:
+            f.write_text(blob)
+        old = _old_dir(path)
+        if path.exists():
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(path, old)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)  # the renames themselves
+    finally:
+        os.close(fd)
+    shutil.rmtree(_old_dir(path), ignore_errors=True)
+    legacy = path.parent / f"{path.name}.pt"
+    if legacy.exists():
+        legacy.unlink()
 
 
 def load_state(path: Path) -> dict:
-    """A state file this run wrote (a pickle: the learner with its policy, memories and
-    optimiser, the RNG states and the rows so far). Only this run's own files are loaded."""
+    """The state `save_state` wrote in the directory `path`, as it was given (tensors exact); or
+    from an old run's pickle (`legacy_state_path`: the learner object, its RNG objects), the same
+    values: the learner as its `state_dict()`, the RNG states as JSON."""
+    path = Path(path)
+    hint = "; delete it to redo that job from its first task"
+    if path.suffix == ".pt":
+        return _legacy_state(path, hint)
+    from safetensors.torch import load_file
+
+    doc = read_json(path / STATE_JSON, hint)
+    if not isinstance(doc, dict) or doc.get("schema") != STATE_SCHEMA:
+        got = doc.get("schema") if isinstance(doc, dict) else None
+        raise ValueError(f"{path / STATE_JSON}: resume state of schema {got!r}, this limode reads schema "
+                         f"{STATE_SCHEMA} (resume it with the limode version that wrote it{hint})")
     try:
-        return torch.load(path, weights_only=False)
+        tensors = load_file(str(path / STATE_TENSORS))
+    except Exception as e:  # safetensors raises its own error types
+        raise ValueError(f"{path / STATE_TENSORS}: unreadable resume state ({type(e).__name__}: {e}){hint}") from None
+    try:
+        return {k: unpack(v, tensors) for k, v in doc.items() if k != "schema"}
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path}: damaged resume state ({type(e).__name__}: {e}){hint}") from None
+
+
+def _legacy_state(path: Path, hint: str) -> dict:
+    """An old run's pickled state (torch.save of the learner object and RNG objects) as the values
+    `save_state` takes. Only a run directory's own file is loaded (a pickle runs code)."""
+    try:
+        st = torch.load(path, weights_only=False)
+        return {**st, "learner": st["learner"].state_dict(), "rng": generator_state(st["rng"]),
+                "numpy_rng": legacy_numpy_state(st["numpy_rng"]), "python_rng": python_random_state(st["python_rng"])}
     except Exception as e:  # a pickle error names no file
-        raise ValueError(f"{path}: unreadable resume state ({type(e).__name__}: {e}); delete it to redo that "
-                         f"job from its first task") from None
+        raise ValueError(f"{path}: unreadable resume state ({type(e).__name__}: {e}){hint}") from None
 
 
 _IDENTITY: dict = {}  # (path, size, mtime) -> content hash of a checkpoint's files
@@ -355,6 +451,9 @@ def read_record(out: Path, method: str, seed: int, fingerprint: str | None = Non
 
 def write_record(out: Path, method: str, seed: int, record: dict, fingerprint: str | None = None) -> None:
     write_json_atomic(record_path(out, method, seed), {**record, "fingerprint": fingerprint})
-    state = state_path(out, method, seed)
-    if state.exists():
-        state.unlink()
+    import shutil
+
+    for state in (state_path(out, method, seed), _old_dir(state_path(out, method, seed))):
+        if state.exists():
+            shutil.rmtree(state)
+    legacy_state_path(out, method, seed).unlink(missing_ok=True)

@@ -278,3 +278,80 @@ def route_mujoco_log(path: str | Path | None) -> None:
             f.write(f"{msg}\n")
 
     mujoco.set_mju_user_warning(warn)
+
+
+# ------------------------------------------------------------------------------ state as tensors + JSON
+# A resumable state (a learner's, a job's) as data, no pickled object: `pack(value, name, tensors)`
+# turns nested values holding tensors into JSON, each tensor put into the flat dict `tensors` (saved
+# as safetensors) under a name derived from `name`; `unpack` inverts it, dtypes and values exact.
+# Packed: None, bool, int, float, str, tensors, lists, tuples (kept tuples), dicts with string keys.
+def pack(value, name: str, tensors: dict[str, torch.Tensor]):
+    """`value` as JSON, its tensors moved into `tensors` (each its own contiguous CPU copy)."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if isinstance(value, np.generic):  # a numpy scalar (np.int64, np.float32, np.bool_)
+        return value.item()
+    if isinstance(value, torch.Tensor):
+        if name in tensors:
+            raise ValueError(f"state: two tensors named {name!r}")
+        tensors[name] = value.detach().cpu().contiguous().clone()
+        return {"tensor": name}
+    if isinstance(value, tuple):
+        return {"tuple": [pack(v, f"{name}.{i}", tensors) for i, v in enumerate(value)]}
+    if isinstance(value, list):
+        return [pack(v, f"{name}.{i}", tensors) for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        if not all(isinstance(k, str) for k in value):
+            raise TypeError(f"state {name!r}: dict keys must be strings, got {sorted(map(repr, value))[:3]}")
+        return {"dict": {k: pack(v, f"{name}.{k}", tensors) for k, v in value.items()}}
+    raise TypeError(f"state {name!r}: cannot store a {type(value).__name__} (only tensors, numbers, "
+                    f"strings, lists, tuples and dicts)")
+
+
+def unpack(value, tensors: dict[str, torch.Tensor]):
+    """The inverse of `pack`."""
+    if isinstance(value, list):
+        return [unpack(v, tensors) for v in value]
+    if isinstance(value, dict):
+        if "tensor" in value:
+            if value["tensor"] not in tensors:
+                raise ValueError(f"state: tensor {value['tensor']!r} is missing")
+            return tensors[value["tensor"]]
+        if "tuple" in value:
+            return tuple(unpack(v, tensors) for v in value["tuple"])
+        return {k: unpack(v, tensors) for k, v in value["dict"].items()}
+    return value
+
+
+# ------------------------------------------------------------------------------ RNG states as JSON
+def generator_state(rng: np.random.Generator) -> dict:
+    """A numpy Generator's state as JSON (its bit generator's name and state dict)."""
+    return rng.bit_generator.state
+
+
+def generator_from(state: dict) -> np.random.Generator:
+    bits = getattr(np.random, state["bit_generator"])()
+    bits.state = state
+    return np.random.Generator(bits)
+
+
+def legacy_numpy_state(state) -> list:
+    """np.random.get_state() as JSON."""
+    kind, keys, pos, has_gauss, cached = state
+    return [kind, np.asarray(keys).tolist(), int(pos), int(has_gauss), float(cached)]
+
+
+def legacy_numpy_from(state: list) -> tuple:
+    kind, keys, pos, has_gauss, cached = state
+    return kind, np.asarray(keys, dtype=np.uint32), pos, has_gauss, cached
+
+
+def python_random_state(state) -> list:
+    """random.getstate() as JSON."""
+    version, internal, gauss = state
+    return [version, list(internal), gauss]
+
+
+def python_random_from(state: list) -> tuple:
+    version, internal, gauss = state
+    return version, tuple(internal), gauss

@@ -64,6 +64,27 @@ def _run_and_kill(out: Path, when, timeout: float = 300) -> None:
     assert not [p for p in workers if _alive(p)], "workers outlived their SIGKILLed parent"
 
 
+def _pickles(root: Path) -> list[Path]:
+    """Files under `root` that are pickles: a pickle's protocol byte \\x80 first, or torch.save's zip
+    holding one (a data.pkl member), or named as one."""
+    import zipfile
+
+    found = []
+    for f in root.rglob("*"):
+        if not f.is_file():
+            continue
+        head = f.read_bytes()[:4]
+        zipped = head.startswith(b"PK") and zipfile.is_zipfile(f) and any(
+            n.endswith(".pkl") for n in zipfile.ZipFile(f).namelist())
+        if head[:1] == b"\x80" or zipped or f.suffix in (".pt", ".pth", ".pkl", ".pickle"):
+            found.append(f)
+    return found
+
+
+def test_no_file_of_a_run_directory_is_a_pickle(reference):
+    assert (reference / "results.json").exists() and not _pickles(reference)
+
+
 def _strip(obj):
     if isinstance(obj, dict):
         return {k: _strip(v) for k, v in obj.items() if k not in TIMING}
@@ -81,7 +102,7 @@ def reference(tmp_path_factory):
 
 KILL_POINTS = {
     "during pre-training": lambda out: (out / "log.jsonl").exists() and "pretrain_epoch" in (out / "log.jsonl").read_text(),
-    "after a task, mid-job": lambda out: (out / "state" / "limode-seed0.pt").exists(),
+    "after a task, mid-job": lambda out: (out / "state" / "limode-seed0" / "state.json").exists(),
     "after a finished job": lambda out: (out / "records" / "er-seed0.json").exists(),
 }
 
@@ -104,7 +125,8 @@ def test_killed_run_resumes_to_the_uninterrupted_results(reference, tmp_path, po
     assert got["config"] == want["config"]
     events = [json.loads(line)["event"] for line in (out / "log.jsonl").read_text().splitlines()]
     assert events[0] == "start" and "resume" in events and events[-1] == "done"
-    assert not list(out.rglob(".*.tmp")) and not list(out.glob("state/*.pt"))
+    assert not list(out.rglob(".*.tmp")) and not list(out.glob("state/*"))
+    assert not _pickles(out)
 
 
 def test_run_directory_rules(reference, tmp_path, capsys):
@@ -146,22 +168,25 @@ def test_lifelong_command_resumes_from_its_saved_state(reference, tmp_path):
     shutil.rmtree(cut)
     import limode.rundir as rd
 
-    saved = {}
+    first = tmp_path / "first-state"
     real = rd.save_state
 
     def keep_first(path, state):
         real(path, state)
-        if not saved:
-            saved["bytes"] = Path(path).read_bytes()
+        if not first.exists():
+            shutil.copytree(path, first)
 
     rd.save_state = keep_first
     try:
         assert main(common + ["--out", str(cut)]) == 0
     finally:
         rd.save_state = real
+    # the saved state is data: a JSON document of schema 1 and one safetensors file, no pickle
+    assert sorted(f.name for f in first.iterdir()) == ["state.json", "tensors.safetensors"]
+    assert json.loads((first / "state.json").read_text())["schema"] == 1 and not _pickles(first)
     for p in ("records", "results.json", "limode"):
         shutil.rmtree(cut / p) if (cut / p).is_dir() else (cut / p).unlink()
-    rd.state_path(cut, "limode", 0).write_bytes(saved["bytes"])
+    shutil.copytree(first, rd.state_path(cut, "limode", 0))
     assert main(["lifelong", "--resume", str(cut)]) == 0
     got, want = (json.loads((d / "results.json").read_text()) for d in (cut, full))
     assert _strip(got["methods"]) == _strip(want["methods"])
@@ -330,3 +355,30 @@ def test_heldout_demos_measure_the_fit_and_change_nothing_else(reference, tmp_pa
     assert _strip(fit) == _strip(plain)
     a, b = (load_file(str(tmp_path / d / "tail" / "seed0" / "model.safetensors")) for d in ("plain", "fit"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+OLD_RUN = Path(__file__).parent / "golden" / "_old_run"
+
+
+def test_an_old_run_directory_with_a_pickled_state_still_resumes(tmp_path):
+    """tests/golden/_old_run: `limode run --preset smoke --methods seqft --jobs 1`, made by the code
+    before the schema-1 state (be2db52: the job state one pickle, state/seqft-seed0.pt), copied as
+    it stood once that pickle was written (after the job's first task; .lock and mujoco.log left
+    out), with expected.json the uninterrupted run's record (tasks, success_matrix, curves,
+    selected). `--resume` continues from that pickle (the backbone reused, task 1 not redone),
+    writes only the new format and finishes with the old code's results (2.3 MB: the pickle holds
+    the weights and AdamW moments)."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(OLD_RUN, run, ignore=shutil.ignore_patterns("expected.json"))
+    assert (run / "state" / "seqft-seed0.pt").exists() and not (run / "results.json").exists()
+    assert main(["run", "--resume", str(run)]) == 0
+    events = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    later = events[[e["event"] for e in events].index("resume"):]
+    assert any(e["event"] == "job_resumed" and e["next_task"] == 2 for e in later)
+    assert not any(e["event"] in ("pretrain_epoch", "pretrain_done") for e in later)
+    assert (run / "results.json").exists() and not _pickles(run) and not list(run.glob("state/*"))
+    want = json.loads((OLD_RUN / "expected.json").read_text())
+    got = json.loads((run / "records" / "seqft-seed0.json").read_text())
+    assert {k: got[k] for k in want} == want

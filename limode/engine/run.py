@@ -30,7 +30,9 @@ from limode.eval.report import aggregate
 from limode.eval.evaluator import Evaluator
 from limode.learners import get_learner, make_learner
 from limode.policy.language import lang_dim, task_embeddings
-from limode.utils import NonFiniteLoss, provenance, route_mujoco_log, seed_everything, spawn_pool, stop_pool, write_json_atomic
+from limode.utils import (NonFiniteLoss, generator_from, generator_state, legacy_numpy_from, legacy_numpy_state,
+                          provenance, python_random_from, python_random_state, route_mujoco_log, seed_everything,
+                          spawn_pool, stop_pool, write_json_atomic)
 
 
 def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, demos: dict, evaluator: Evaluator,
@@ -52,19 +54,9 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     K = len(tasks)
     caps = episode_caps(cfg, demo_list)
     spath = rundir.state_path(out_dir, method, seed) if out_dir is not None else None
-    if spath is not None and spath.exists():
-        st = rundir.load_state(spath)
-        rundir.check_fingerprint(spath, st.get("fingerprint"), fp)
-        learner, rng, rows = st["learner"], st["rng"], st["rows"]
-        torch.set_rng_state(st["torch_rng"])
-        np.random.set_state(st["numpy_rng"])
-        random.setstate(st["python_rng"])
-        spent = st["spent"]
-        log(f"[{method} seed {seed}] resumed after task {st['next_task']}/{K} from {spath}")
-        rundir.log_event(out_dir, "job_resumed", method=method, seed=seed, next_task=st["next_task"] + 1)
-    else:
-        seed_everything(seed)
-        p = cfg.policy
+    p = cfg.policy
+
+    def new_learner():
         policy, _ = load_checkpoint(pretrained, expect={  # refuse a checkpoint made for other observations
             "obs_shapes": bench.obs_shapes(p.obs_mode, p.image_size), "action_dim": bench.action_dim,
             "lang_dim": lang_dim(p.language, bench)})
@@ -72,7 +64,27 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         # checkpoint then carries it, so a rebuild places adapters as this run did)
         policy.cfg = dataclasses.replace(policy.cfg, frozen_vision=p.frozen_vision)
         policy.freeze_vision()
-        learner = make_learner(method, policy, cfg)
+        return make_learner(method, policy, cfg)
+
+    found = rundir.find_state(out_dir, method, seed) if out_dir is not None else None
+    st = rundir.load_state(found) if found is not None else None
+    if st is not None:
+        rundir.check_fingerprint(found, st.get("fingerprint"), fp)
+    seed_everything(seed)
+    learner = new_learner()  # resumed: made as the job made it, then given its saved state
+    if st is not None:  # the job as it stood after its last saved task
+        try:
+            learner.load_state_dict(st["learner"])
+        except (KeyError, ValueError, RuntimeError) as e:
+            raise ValueError(f"{found}: the saved learner state does not fit {method} ({type(e).__name__}: {e}); "
+                             f"delete it to redo that job from its first task") from None
+        rng, rows, spent = generator_from(st["rng"]), st["rows"], st["spent"]
+        torch.set_rng_state(st["torch_rng"])
+        np.random.set_state(legacy_numpy_from(st["numpy_rng"]))
+        random.setstate(python_random_from(st["python_rng"]))
+        log(f"[{method} seed {seed}] resumed after task {st['next_task']}/{K} from {found}")
+        rundir.log_event(out_dir, "job_resumed", method=method, seed=seed, next_task=st["next_task"] + 1)
+    else:
         rng = np.random.default_rng(seed)
         rows = new_rows(K)
         spent = {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
@@ -108,10 +120,11 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
                    if fit else ""))
             if spath is not None:  # everything the next task depends on, RNG states included
                 spent_now = dict(spent, wall_s=spent["wall_s"] + time.time() - t0)
-                rundir.save_state(spath, {"fingerprint": fp, "tasks": tasks, "next_task": k + 1, "learner": learner,
-                                          "rng": rng, "rows": rows, "spent": spent_now,
-                                          "torch_rng": torch.get_rng_state(), "numpy_rng": np.random.get_state(),
-                                          "python_rng": random.getstate()})
+                rundir.save_state(spath, {"fingerprint": fp, "tasks": tasks, "next_task": k + 1,
+                                          "learner": learner.state_dict(), "rng": generator_state(rng),
+                                          "rows": rows, "spent": spent_now, "torch_rng": torch.get_rng_state(),
+                                          "numpy_rng": legacy_numpy_state(np.random.get_state()),
+                                          "python_rng": python_random_state(random.getstate())})
                 rundir.log_event(out_dir, "task", method=method, seed=seed, task=k + 1, name=tasks[k], curve=curve,
                                  selected=best, row=S[k][:k + 1], wall_s=round(spent_now["wall_s"], 1))
     except NonFiniteLoss as e:

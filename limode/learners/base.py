@@ -7,6 +7,7 @@ A learner owns a policy and its optimiser. LIBERO's loop (`limode.engine.lifelon
     learner.observe(batch)                                one optimisation step
     learner.end_task(k, data)                             memories, replay
     learner.policy_for_task(j)                            the policy to evaluate on task j
+    learner.state_dict() / load_state_dict(state)         between tasks: a saved job's state (resume)
 A checkpoint written by a learner is rebuilt and run by the learner's class, without an instance
 (`limode eval`, `limode serve`): `rebuild(policy, spec)` re-attaches its adapters or structures,
 `select_task(policy, j)` gives the network task j runs, `needs_task_id()` / `per_instruction`
@@ -123,6 +124,41 @@ class Learner:
 
         return adapter_spec(self.policy)
 
+    # ---------------------------------------------------------------- state (resume)
+    def state_dict(self) -> dict:
+        """Everything the next task depends on, taken between tasks (after end_task: start_task
+        makes the optimiser anew, so it is not part of it), as nested values: tensors, numbers,
+        strings, lists, tuples, dicts (`limode.utils.pack` stores them as safetensors + JSON, no
+        pickled object). "adapters" is the checkpoint's adapter spec (the structure to rebuild
+        before the weights load), "policy" the policy's state dict (PackNet's masks, L2M's keys
+        and every expert included); a learner holding more (memories, Fisher, RNGs) extends it."""
+        root = self.policy.training
+        return {"task": self.task, "adapters": self.adapter_spec(), "training": root,
+                "other_mode": [n for n, m in self.policy.named_modules() if m.training != root],
+                "policy": dict(self.policy.state_dict())}
+
+    def load_state_dict(self, state: dict) -> None:
+        """`state_dict()`'s state into a learner made as the job made it (the same pre-trained
+        policy and config): the structure first (`grow` to the saved adapter spec, the path a
+        checkpoint is rebuilt by), then the weights, then the learner's own state."""
+        import json
+
+        self.task = state["task"]
+        self.grow(state["adapters"])
+        have, want = (json.loads(json.dumps(s)) for s in (self.adapter_spec(), state["adapters"]))
+        if have != want:
+            raise ValueError(f"{self.name}: the saved state's adapters {want} do not match this learner's {have} "
+                             f"(made with other settings?)")
+        self.policy.load_state_dict(state["policy"])
+        self.policy.train(state["training"])
+        modules = dict(self.policy.named_modules())
+        for n in state["other_mode"]:
+            modules[n].training = not state["training"]
+
+    def grow(self, spec: dict | None) -> None:
+        """Give the policy the structure `spec` (an `adapter_spec()`) describes, weights still to
+        load: nothing for a learner whose structure does not change with the tasks."""
+
     # ---------------------------------------------------------------- checkpoints (no instance)
     @classmethod
     def needs_task_id(cls) -> bool:
@@ -162,6 +198,22 @@ class AdapterLearner(Learner):
     def adapter_options(self, policy) -> dict:
         """Options of the adapter layers beyond their rank."""
         return {}
+
+    def grow(self, spec):
+        """Each bank's experts up to the spec's number (as `rebuild_adapters` does for a checkpoint)."""
+        if spec is not None:
+            for b in self.banks:
+                for _ in range(spec["n_experts"] - b.n_experts):
+                    b.add_expert()
+
+    def state_dict(self):
+        return {**super().state_dict(), "active": [getattr(b, "active", None) for b in self.banks]}
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        for b, a in zip(self.banks, state["active"]):
+            if a is not None:
+                b.active = a  # TaskLoRA's selected task
 
     def trainable_params(self):
         """Every task's adapter (one expert per task and adapted layer)."""

@@ -9,6 +9,7 @@ import torch
 from limode.learners import register
 from limode.learners.base import Learner
 from limode.typed import at_least, check_choice, Typed
+from limode.utils import generator_from, generator_state
 
 
 @dataclass
@@ -77,3 +78,13 @@ class ER(Learner):
 
     def replay_bytes_per_task(self):
         return list(self.bytes_per_task)
+
+    def state_dict(self):
+        return {**super().state_dict(), "memory": self.memory, "bytes_per_task": list(self.bytes_per_task),
+                "rng": generator_state(self.rng)}
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self.memory = state["memory"]
+        self.bytes_per_task = list(state["bytes_per_task"])
+        self.rng = generator_from(state["rng"])

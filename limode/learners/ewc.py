@@ -90,3 +90,10 @@ class EWC(Learner):
         g = self.config.gamma
         self.fisher = {n: (g * self.fisher[n] + f) if n in self.fisher else f for n, f in new.items()}
         self.anchor = {n: p.detach().clone() for n, p in self.policy.named_parameters() if n in self.fisher}
+
+    def state_dict(self):
+        return {**super().state_dict(), "fisher": dict(self.fisher), "anchor": dict(self.anchor)}
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self.fisher, self.anchor = dict(state["fisher"]), dict(state["anchor"])

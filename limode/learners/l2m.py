@@ -164,6 +164,18 @@ class L2M(AdapterLearner):
     def same_as(self, snap) -> bool:
         return super().same_as(snap["policy"]) and torch.equal(self.key.detach(), snap["key"])
 
+    def state_dict(self):
+        """AdapterLearner's (the keys table is a buffer of the policy), the keys of the finished
+        tasks and the current one, and the selector's forced modulator."""
+        return {**super().state_dict(), "old_keys": self.old_keys,
+                "key": None if self.key is None else self.key.detach(), "force": self.selector.force}
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self.old_keys = state["old_keys"].clone()
+        self.key = None if state["key"] is None else torch.nn.Parameter(state["key"].clone())
+        self.selector.force = state["force"]
+
     def trainable_params(self):
         """Every task's modulator and key."""
         return super().trainable_params() + self.policy.lang_dim * self.banks[0].n_experts

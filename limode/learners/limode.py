@@ -42,7 +42,7 @@ from limode.moe import LiMoEAM
 from limode.policy.adapters import check_placement
 from limode.moe.routing import RoutingInputs
 from limode.typed import at_least, check_choice, Typed
-from limode.utils import optimizer_step
+from limode.utils import generator_from, generator_state, optimizer_step
 
 
 @dataclass
@@ -404,6 +404,29 @@ class LiMoDE(AdapterLearner):
         routers = sum(p.numel() for b in self.banks for p in (b.router, b.context_router) if p is not None)
         thresholds = sum(p.numel() for b in self.banks if b.threshold is not None for p in b.threshold.parameters())
         return super().trainable_params() + routers + thresholds
+
+    def state_dict(self):
+        """AdapterLearner's, the replay memory of every layer (fp16 as stored), its RNG, the
+        after-task replay losses and (probe_forgetting) the routers after each task."""
+        return {**super().state_dict(), "epoch": self.epoch, "rng": generator_state(self.rng),
+                "post_replay_losses": [list(v) for v in self.post_replay_losses],
+                "router_states": [[list(s) for s in per_bank] for per_bank in self.router_states],
+                "memory": [[tuple(entry) for entry in b.memory] for b in self.banks],
+                "memory_instruction": [list(b.memory_instruction) for b in self.banks]}
+
+    def load_state_dict(self, state):
+        super().load_state_dict(state)
+        self.epoch = state["epoch"]
+        self.rng = generator_from(state["rng"])
+        self.post_replay_losses = [list(v) for v in state["post_replay_losses"]]
+        self.router_states = [[list(s) for s in per_bank] for per_bank in state["router_states"]]
+        if len(state["memory"]) != len(self.banks):
+            raise ValueError(f"limode: the saved state holds the memory of {len(state['memory'])} layers, "
+                             f"this policy has {len(self.banks)}")
+        for b, memory, langs in zip(self.banks, state["memory"], state["memory_instruction"]):
+            b.memory = [tuple(entry) for entry in memory]
+            b.memory_instruction = list(langs)
+            b._replay_cat = None
 
     def replay_bytes_per_task(self):
         per_layer = [b.memory_bytes() for b in self.banks]
