@@ -176,7 +176,7 @@ def test_rollouts_of_one_policy_and_seeds_are_identical(bench):
     import torch
 
     from limode.config import PolicyConfig
-    from limode.eval import rollout
+    from limode.eval import evaluator
     from limode.policy import Policy
 
     torch.manual_seed(0)
@@ -187,8 +187,8 @@ def test_rollouts_of_one_policy_and_seeds_are_identical(bench):
     seeds = [bench.eval_seed("push-v3", i) for i in range(3)]
     finals = []
     for _ in range(2):
-        rollout.run_episodes(pol, "metaworld", "push-v3", seeds, lang, 30)
-        envs = rollout._ENVS[("metaworld", "push-v3", "state", 64)]
+        evaluator.run_episodes(pol, "metaworld", "push-v3", seeds, lang, 30)
+        envs = evaluator._ENVS[("metaworld", "push-v3", "state", 64)]
         finals.append(np.stack([e.raw for e in envs[:3]]))
     start = np.stack([bench.make_env("push-v3").reset(s)["proprio"][:3] for s in seeds])
     assert np.linalg.norm(finals[0][:, :3] - start, axis=1).min() > 0.05  # the policy moved every hand
