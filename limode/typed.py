@@ -5,6 +5,7 @@ they configure (`limode.moe.dymoes.DyMoESConfig`) without those layers importing
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import inspect
 import math
@@ -183,3 +184,16 @@ def from_dict(cls, d: dict[str, Any]):
 
 
 __all__ = ["Typed", "at_least", "positive", "check_choice", "field_doc", "field_docs", "from_dict", "range_text"]
+
+
+def int_in(low: int, high: int | None = None):
+    """An argparse type: an integer in [low, high]; anything else is a usage error naming the flag."""
+    def parse(raw: str) -> int:
+        try:
+            v = int(raw)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {raw!r}") from None
+        if v < low or (high is not None and v > high):
+            raise argparse.ArgumentTypeError(f"must be {range_text(low, high)}, got {v}")
+        return v
+    return parse

@@ -40,19 +40,6 @@ def fail(prog: str, e: BaseException) -> int:
     return 2
 
 
-def int_at_least(low: int):
-    """An argparse type: an integer >= low."""
-    def parse(raw: str) -> int:
-        try:
-            v = int(raw)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {raw!r}") from None
-        if v < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {v}")
-        return v
-    return parse
-
-
 def directory(path, what: str) -> Path:
     """`path` as an existing directory, else BadInput naming it and what was expected."""
     path = Path(path)

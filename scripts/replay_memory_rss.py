@@ -11,7 +11,8 @@ Linux only (it reads /proc/PID/status).
 import os
 import sys
 
-from _cli import BadInput, Parser, fail, int_at_least
+from limode.typed import int_in
+from _cli import BadInput, Parser, fail
 
 
 def rss_mb(field: str = "VmRSS") -> float:
@@ -27,8 +28,8 @@ def rss_mb(field: str = "VmRSS") -> float:
 
 def main(argv: list[str]) -> int:
     ap = Parser(__file__, __doc__)
-    ap.add_argument("--tasks", type=int_at_least(1), default=99, help="earlier tasks stored (default 99)")
-    ap.add_argument("--rows", type=int_at_least(1), default=1000, help="router inputs stored per task and layer "
+    ap.add_argument("--tasks", type=int_in(1), default=99, help="earlier tasks stored (default 99)")
+    ap.add_argument("--rows", type=int_in(1), default=1000, help="router inputs stored per task and layer "
                     "(default 1000)")
     args = ap.parse_args(argv)
     try:

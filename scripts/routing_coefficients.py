@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import sys
 
-from _cli import BadInput, Parser, directory, fail, int_at_least, json_object
+from limode.typed import int_in
+from _cli import BadInput, Parser, directory, fail, json_object
 
 
 def _inputs(run_dir: str):
@@ -40,7 +41,7 @@ def _inputs(run_dir: str):
 def main(argv: list[str]) -> int:
     ap = Parser(__file__, __doc__)
     ap.add_argument("run_dir", metavar="RUN_DIR", help="a finished run with the limode method")
-    ap.add_argument("--windows", type=int_at_least(1), default=128, help="demo windows per task (default 128)")
+    ap.add_argument("--windows", type=int_in(1), default=128, help="demo windows per task (default 128)")
     args = ap.parse_args(argv)
     try:
         cfg, cks = _inputs(args.run_dir)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from limode.config import PRESETS, RunConfig, apply_set, get_preset
 from limode.settings import DataConfig, EvalConfig, PolicyConfig
-from limode.typed import field_doc, range_text
+from limode.typed import field_doc, int_in
 
 # the flags that set one config field each, whatever the command: their help is the field's
 # docstring entry (`add_field_flag`), so a setting's meaning is written once, next to the field
@@ -38,19 +38,6 @@ def ints(s: str) -> tuple[int, ...]:
         return tuple(int(x) for x in parts)
     except ValueError:
         raise ValueError(f"--seeds: expected comma-separated integers, got {s!r}") from None
-
-
-def int_in(low: int, high: int | None = None):
-    """An argparse type: an integer in [low, high]; anything else is a usage error naming the flag."""
-    def parse(raw: str) -> int:
-        try:
-            v = int(raw)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {raw!r}") from None
-        if v < low or (high is not None and v > high):
-            raise argparse.ArgumentTypeError(f"must be {range_text(low, high)}, got {v}")
-        return v
-    return parse
 
 
 def add_field_flag(p: argparse.ArgumentParser, flag: str, extra: str = "", **kw) -> argparse.Action:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from limode.cli.options import add_field_flag, csv, int_in, ints
+from limode.cli.options import add_field_flag, csv, ints
+from limode.typed import int_in
 from limode.config import PRESETS
 
 
