@@ -83,6 +83,7 @@ def memory_left_out(module: nn.Module):
 
 class ExpertBank(nn.Module):
     takes_routing = True  # forward(x, routing): see limode.moe.routing.routed
+    reads_routing = False  # whether its router reads them (LiMoEAM: top-any dynamics, instructions)
 
     def __init__(self, base: nn.Linear, rank: int = 8):
         super().__init__()
@@ -220,6 +221,10 @@ class LiMoEAM(ExpertBank):
             v = self.base.weight.new_zeros(self.context_dim, 1)  # the instruction starts with no say
             V = v if self.context_router is None else torch.cat([self.context_router.detach(), v], dim=1)
             self.context_router = nn.Parameter(V, requires_grad=not self.frozen_router)
+
+    @property
+    def reads_routing(self) -> bool:
+        return (self.routing == "top_any" and not self.shared_expert) or self.context_router is not None
 
     def __getstate__(self):
         state = super().__getstate__()

@@ -61,7 +61,8 @@ def routed(layer: nn.Module, x: torch.Tensor, routing: RoutingInputs | None) -> 
 
 @contextlib.contextmanager
 def bound_routing(module: nn.Module, routing: RoutingInputs | None):
-    """Inside, every expert bank under `module` called without routing inputs gets `routing`:
+    """Inside, every expert bank under `module` whose router reads routing inputs (`reads_routing`)
+    and that is called without them gets `routing`:
     for networks whose forward cannot pass them (a library's, e.g. transformers' CLIP layers).
     Forward pre-hooks on those banks, removed on exit; nothing to bind without routing inputs."""
     if routing is None:
@@ -74,7 +75,7 @@ def bound_routing(module: nn.Module, routing: RoutingInputs | None):
         return None
 
     hooks = [m.register_forward_pre_hook(add, with_kwargs=True) for m in module.modules()
-             if getattr(m, "takes_routing", False)]
+             if getattr(m, "reads_routing", False)]
     try:
         yield
     finally:
