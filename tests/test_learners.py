@@ -652,3 +652,98 @@ def test_limode_plus_context_replay_moves_only_the_new_instruction_column():
         if k:  # the replay ran and moved the new column
             assert len(learner.post_replay_losses) == k
             assert any(not torch.equal(b.context_router[:, k], v[:, k]) for b, v in zip(learner.banks, V))
+
+
+def _two_tasks_then_start_third(learner, epochs=2):
+    ds = [demos(i) for i in range(3)]
+    lang = np.eye(3, dtype=np.float32)
+    for k in range(2):
+        data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+        _fit(learner, data, k, epochs=epochs, seed=k)
+        learner.end_task(k, data)
+    return learner.training_data(2, ds, lang, 3, list(SHAPES))
+
+
+def test_limode_plus_transfer_init_copies_the_old_expert_the_new_task_routes_to_most():
+    """expert_init=transfer: in every layer the new expert starts as a copy of the old expert with
+    the largest mean coefficient on the new task's router inputs (computed before the new expert
+    existed); the zero init leaves it the zero map."""
+    learner, c = make("limode_plus")
+    learner.config.expert_init = "transfer"
+    data = _two_tasks_then_start_third(learner)
+    learner.task = 2  # the inputs start_task reads (router_inputs draws its windows by the task)
+    inputs = learner.router_inputs(data)
+    picks = []
+    for b, (x, d, ctx) in zip(learner.banks, inputs):
+        with torch.no_grad():
+            picks.append(int(b.coefficients(x.float(), d, ctx).mean(0).argmax()))
+    learner.start_task(2, data)
+    for b, j in zip(learner.banks, picks):
+        A, B = b.expert(j)
+        assert b.n_experts == 3 and torch.equal(b.A_new, A) and torch.equal(b.B_new, B)
+        assert B.abs().sum() > 0  # a trained expert, not the zero map
+    learner, c = make("limode_plus")  # the default: the zero map
+    data = _two_tasks_then_start_third(learner)
+    learner.start_task(2, data)
+    assert all(b.B_new.abs().sum() == 0 for b in learner.banks)
+
+
+def test_limode_plus_expert_lr_ratio_puts_the_new_experts_b_in_its_own_group():
+    """expert_lr_ratio (LoRA+): the new expert's B trains at ratio x lr, everything else at lr;
+    ratio 1 is LiMoDE's single-group optimiser."""
+    learner, c = make("limode_plus")
+    learner.config.expert_lr_ratio = 16.0
+    ds, lang = [demos(0)], np.eye(3, dtype=np.float32)
+    data = learner.training_data(0, ds, lang, 3, list(SHAPES))
+    learner.start_task(0, data)
+    slow, fast = learner.opt.param_groups
+    lr = c.lifelong.lr
+    assert slow["lr"] == lr and fast["lr"] == 16.0 * lr
+    assert {id(p) for p in fast["params"]} == {id(b.B_new) for b in learner.banks}
+    assert not ({id(p) for p in slow["params"]} & {id(p) for p in fast["params"]})
+    before = [b.B_new.detach().clone() for b in learner.banks]
+    learner.observe(next(iter(data.epoch(8, np.random.default_rng(0)))))
+    assert any(not torch.equal(b.B_new, o) for b, o in zip(learner.banks, before))
+    plain, _ = make("limode_plus")
+    plain.start_task(0, plain.training_data(0, ds, lang, 3, list(SHAPES)))
+    assert len(plain.opt.param_groups) == 1
+
+
+def test_replay_task_weights_weigh_each_tasks_mean_loss():
+    """L_RS with task weights is the weighted mean of the tasks' own mean losses (weights
+    normalised over the tasks present); equal weights give the unweighted loss bit for bit."""
+    torch.manual_seed(0)
+    b = LiMoEAM(torch.nn.Linear(8, 8), rank=2, top_k=2)
+    for m in (10, 30, 5):
+        b.add_expert()
+        b.remember(torch.randn(m, 8))
+    b.add_expert()
+    with torch.no_grad():
+        b.router.add_(torch.randn_like(b.router))
+    for kind in ("mse", "ce"):
+        per_task = []
+        for t in range(3):
+            picks = [torch.tensor([], dtype=torch.long)] * 3
+            picks[t] = None
+            per_task.append(b.replay_loss(picks, kind))
+        w = [1.0, 1.0, 4.0]
+        got = b.replay_loss(b.replay_rows(None, w), kind)
+        torch.testing.assert_close(got, sum(wi * li for wi, li in zip(w, per_task)) / sum(w))
+        assert torch.equal(b.replay_loss(b.replay_rows(None, [1.0] * 3), kind), b.replay_loss(None, kind))
+    with pytest.raises(ValueError, match="expected 3 non-negative weights"):
+        b.replay_rows(None, [1.0, 2.0])
+
+
+def test_limode_plus_new_task_weight_in_the_after_task_replay():
+    """replay_new_weight: the after-task replay's L_RS weighs the task just learned that many times
+    an old task (the weights it uses), and the loss it keeps is that weighted loss."""
+    learner, c = make("limode_plus")
+    learner.config.replay_new_weight = 3.0
+    learner.config.post_replay_epochs = 2
+    data = _two_tasks_then_start_third(learner)
+    assert learner.post_replay_task_weights() == [1.0, 3.0]
+    weighted = float(learner.replay_loss(None, [1.0, 3.0]).detach())
+    assert weighted == pytest.approx(min(learner.post_replay_losses[-1]), rel=1e-5)
+    assert weighted != pytest.approx(float(learner.replay_loss().detach()), rel=1e-6)
+    plain, _ = make("limode_plus")
+    assert plain.post_replay_task_weights() is None

@@ -178,16 +178,26 @@ class LiMoDE(AdapterLearner):
 
     def start_task(self, k, data=None):
         self.task, self.epoch = k, 0
-        init = data is not None and self.config.query_init in ("task", "centred") and self.banks[0].n_experts > 0
+        init = data is not None and self.needs_task_inputs() and self.banks[0].n_experts > 0
         # the new task's router inputs under the model learned so far, before its query exists
         inputs = self.router_inputs(data) if init else None
         for b in self.banks:
             b.add_expert()
         if inputs is not None:
+            self.init_new_experts(inputs)
+        super().start_task(k, data)
+
+    def needs_task_inputs(self) -> bool:
+        """Whether start_task reads the new task's router inputs (to initialise the new query)."""
+        return self.config.query_init in ("task", "centred")
+
+    def init_new_experts(self, inputs) -> None:
+        """The new query of every layer from the new task's router inputs (x, dyn, ctx) per layer
+        (`query_init`); the new expert stays the zero map."""
+        if self.config.query_init in ("task", "centred"):
             centred = self.config.query_init == "centred"
             for b, (x, _, c) in zip(self.banks, inputs):
                 b.init_query_from(x, centre=b.memory_mean() if centred else None, ctx=c)
-        super().start_task(k, data)
 
     def start_epoch(self, epoch):
         self.epoch = epoch
@@ -203,10 +213,11 @@ class LiMoDE(AdapterLearner):
 
     replay_kind = "mse"  # the paper's L_RS (limode_plus: a choice)
 
-    def replay_loss(self, picks=None) -> torch.Tensor:
-        """L_RS summed over the layers; the picked rows' bookkeeping is built once for all of them."""
+    def replay_loss(self, picks=None, task_weights=None) -> torch.Tensor:
+        """L_RS summed over the layers (`task_weights`: per stored task, None: equal); the picked
+        rows' bookkeeping is built once for all of them."""
         first = self.banks[0]
-        rows = first.replay_rows(picks) if first.memory and not first.shared_expert else picks
+        rows = first.replay_rows(picks, task_weights) if first.memory and not first.shared_expert else picks
         return torch.stack([b.replay_loss(rows, self.replay_kind) for b in self.banks]).sum()
 
     def after_router_step(self) -> None:
@@ -354,18 +365,19 @@ class LiMoDE(AdapterLearner):
         bs = e.replay_batch
         steps = -(-max(sizes) // bs)  # an epoch passes once over the largest memory; smaller ones wrap
         best, kept, losses = float("inf"), None, []
+        tw = self.post_replay_task_weights()
         if self.keep_replay_start:  # the routers as the task left them compete with the epochs
             with torch.no_grad():
-                best, kept = self.replay_epoch_score(float(self.replay_loss())), [p.detach().clone() for p in params]
+                best, kept = self.replay_epoch_score(float(self.replay_loss(None, tw))), [p.detach().clone() for p in params]
         with torch.enable_grad():  # end_task may be called under no_grad
             for _ in range(e.post_replay_epochs):
                 perms = [np.resize(self.rng.permutation(m), steps * bs) for m in sizes]
                 for s in range(steps):
                     picks = [torch.from_numpy(p[s * bs:(s + 1) * bs]) for p in perms]
-                    optimizer_step(opt, self.replay_loss(picks), self.train_cfg.grad_clip)
+                    optimizer_step(opt, self.replay_loss(picks, tw), self.train_cfg.grad_clip)
                     self.after_router_step()
                 with torch.no_grad():
-                    losses.append(float(self.replay_loss()))
+                    losses.append(float(self.replay_loss(None, tw)))
                     score = self.replay_epoch_score(losses[-1])
                 if score < best:
                     best, kept = score, [p.detach().clone() for p in params]
@@ -376,6 +388,10 @@ class LiMoDE(AdapterLearner):
         return losses
 
     keep_replay_start = False  # the paper's (DMPEL's) recipe keeps one of the replay epochs
+
+    def post_replay_task_weights(self) -> list[float] | None:
+        """Each stored task's weight in the after-task replay's L_RS (None: the paper's, equal)."""
+        return None
 
     def post_replay_parameters(self) -> list[torch.Tensor]:
         """What the after-task replay trains: every trainable router parameter (the paper's)."""

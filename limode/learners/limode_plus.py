@@ -37,6 +37,18 @@ switch, so rows can be compared one at a time (`limode ablate` rows or `--set li
   learned. It keeps that task, but the later tasks learn less after it, so it is off by default
   (docs/results.md, LiMoDE+ mechanisms).
 
+Three switches aimed at how well a new task is learned and kept (issue: LiMoDE+ II), all off by
+default until their rows are measured:
+
+* `expert_init="transfer"`: in every layer the new expert starts as a copy of the old expert the
+  router gives the new task's inputs the most weight (their mean coefficient under the model
+  learned so far), instead of the zero map: with the new query pointed at the new task, the
+  top-k mixture then starts from what the nearest old task's expert does there.
+* `expert_lr_ratio`: the new expert's B matrix learns at `expert_lr_ratio` times the stage's
+  learning rate (LoRA+: a zero-initialised B learns too slowly at A's rate); 1 is LiMoDE's.
+* `replay_new_weight`: in the after-task replay the task just learned weighs that many times an
+  old task in L_RS, so moving its routing off its own expert costs more than one old task's share.
+
 Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
 With `limode_plus.routing=top_any` the dynamics threshold, shared by every expert of a layer,
 keeps training: "nothing of task j trains after task j" then holds for the queries only.
@@ -71,6 +83,12 @@ class LiMoDEPlusConfig(LiMoDEConfig):
         replay_params: what the after-task replay trains: "router" (LiMoDE's: the new query, its
             instruction column and a top-any threshold) or "context" (the new instruction column
             of V alone; needs router_context="instruction").
+        expert_init: how a new expert starts: "zero" (LiMoDE's: the zero map) or "transfer" (a
+            copy of the old expert with the largest mean coefficient on the new task's inputs).
+        expert_lr_ratio: the new expert's B learns at this multiple of the learning rate (LoRA+;
+            1: LiMoDE's).
+        replay_new_weight: the weight of the task just learned in the after-task replay's L_RS,
+            relative to one old task (1: LiMoDE's, every task the same).
     """
 
     old_queries: str = "frozen"
@@ -78,9 +96,16 @@ class LiMoDEPlusConfig(LiMoDEConfig):
     replay_keep: str = "loss"
     router_context: str = "none"
     replay_params: str = "router"
+    expert_init: str = "zero"
+    expert_lr_ratio: float = 1.0
+    replay_new_weight: float = 1.0
 
     def validate(self):
         super().validate()
+        check_choice("LiMoDEPlusConfig.expert_init", self.expert_init, ("zero", "transfer"))
+        for name in ("expert_lr_ratio", "replay_new_weight"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LiMoDEPlusConfig.{name} must be > 0, got {getattr(self, name)}")
         check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
         check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
         check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task"))
@@ -126,6 +151,44 @@ class LiMoDEPlus(LiMoDE):
         # the worst task's agreement (mean over layers), as a loss to minimise
         per_layer = [b.routing_agreement() for b in self.banks]
         return -min(float(np.mean([layer[j] for layer in per_layer])) for j in range(len(per_layer[0])))
+
+    def needs_task_inputs(self) -> bool:
+        return super().needs_task_inputs() or self.config.expert_init == "transfer"
+
+    @torch.no_grad()
+    def init_new_experts(self, inputs) -> None:
+        if self.config.expert_init == "transfer":
+            for b, (x, d, c) in zip(self.banks, inputs):
+                if b.shared_expert:
+                    continue
+                n = b.n_experts  # the new expert is n - 1; the old ones route as before it existed
+                b.expert_limit = n - 1
+                try:
+                    j = int(b.coefficients(x.float(), None if d is None else d.float(),
+                                           None if c is None else c.float())[:, :n - 1].mean(0).argmax())
+                finally:
+                    b.expert_limit = None
+                A, B = b.expert(j)
+                b.A_new.copy_(A)
+                b.B_new.copy_(B)
+        super().init_new_experts(inputs)  # the new query (LiMoDE's query_init)
+
+    def make_optimizer(self):
+        ratio = self.config.expert_lr_ratio
+        if ratio == 1.0:
+            return super().make_optimizer()
+        fast = {id(b.B_new) for b in self.banks if b.B_new is not None and b.B_new.requires_grad}
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        lr, wd = self.train_cfg.lr, self.train_cfg.weight_decay
+        groups = [{"params": [p for p in params if id(p) not in fast]},
+                  {"params": [p for p in params if id(p) in fast], "lr": lr * ratio}]
+        return torch.optim.AdamW(groups, lr=lr, weight_decay=wd, fused=True)
+
+    def post_replay_task_weights(self):
+        w = self.config.replay_new_weight
+        if w == 1.0:
+            return None
+        return [1.0] * (len(self.banks[0].memory) - 1) + [w]
 
     def start_task(self, k, data=None):
         super().start_task(k, data)  # the new expert and query (LiMoDE's init from the task's inputs)

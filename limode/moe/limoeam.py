@@ -495,11 +495,14 @@ class LiMoEAM(ExpertBank):
         lang = self.memory_instruction[t] if t < len(self.memory_instruction) else None
         return None if lang is None else lang.float().expand(m, -1)
 
-    def replay_rows(self, picks: list[torch.Tensor | None] | None = None) -> "ReplayRows":
+    def replay_rows(self, picks: list[torch.Tensor | None] | None = None,
+                    task_weights: list[float] | None = None) -> "ReplayRows":
         """The rows of one L_RS mini-batch in the concatenated memory, with their bookkeeping:
         `picks` per stored task the rows of its memory (empty: the task is left out), None for
-        all of them. Every layer of a policy stores the same number of rows per task (a row is one
-        token of one window), so one ReplayRows serves all of them."""
+        all of them; `task_weights` per stored task its weight in the loss (None: tasks weigh the
+        same; the weights of the tasks present are normalised to sum to 1). Every layer of a
+        policy stores the same number of rows per task (a row is one token of one window), so one
+        ReplayRows serves all of them."""
         x_all, _, _, widths, _, offsets = self._memory_cat()
         sizes = [b - a for a, b in zip(offsets, offsets[1:])]
         dev = x_all.device
@@ -514,13 +517,17 @@ class LiMoEAM(ExpertBank):
             if local.numel() and (local.min() < 0 or (local >= limit).any()):
                 raise IndexError(f"L_RS picks: a row outside its task's memory (task sizes {sizes})")
             rows = (local + torch.tensor(offsets[:-1]).repeat_interleave(reps)).to(dev)
-        present = sum(1 for n in counts if n)  # tasks weighted equally; a task given no rows is left out
+        present = sum(1 for n in counts if n)  # a task given no rows is left out
+        tw = [1.0] * len(sizes) if task_weights is None else [float(w) for w in task_weights]
+        if len(tw) != len(sizes) or any(w < 0 for w in tw):
+            raise ValueError(f"L_RS task weights: expected {len(sizes)} non-negative weights, got {task_weights}")
+        total = sum(w for w, n in zip(tw, counts) if n) or 1.0
         return ReplayRows(
             sizes=tuple(sizes), rows=rows, present=present,
             J=max((w for w, n in zip(widths, counts) if n), default=0),
             tasks=torch.arange(len(sizes)).repeat_interleave(reps).to(dev),
             width=torch.tensor(widths).repeat_interleave(reps).to(dev),
-            weight=torch.tensor([1.0 / (n * present) if n else 0.0 for n in counts]).repeat_interleave(reps).to(dev))
+            weight=torch.tensor([w / (n * total) if n else 0.0 for w, n in zip(tw, counts)]).repeat_interleave(reps).to(dev))
 
     def replay_loss(self, picks: "list[torch.Tensor | None] | ReplayRows | None" = None,
                     kind: str = "mse") -> torch.Tensor:
@@ -648,11 +655,11 @@ class ReplayRows(NamedTuple):
     """One L_RS mini-batch (`LiMoEAM.replay_rows`): indices into the concatenated memory."""
     sizes: tuple  # rows stored per task, as the rows were made for
     rows: torch.Tensor | None  # (M,) the picked rows; None: every row
-    present: int  # tasks with at least one row (each weighted 1 / present)
+    present: int  # tasks with at least one row (each weighted 1 / present unless task weights say otherwise)
     J: int  # the widest stored coefficient vector among them
     tasks: torch.Tensor  # (M,) each row's stored task
     width: torch.Tensor  # (M,) each row's j (its task's number of experts when stored)
-    weight: torch.Tensor  # (M,) 1 / (rows of its task x present)
+    weight: torch.Tensor  # (M,) its task's weight / (rows of its task x the present tasks' weights)
 
 
 def _f32(t: torch.Tensor | None) -> torch.Tensor | None:
