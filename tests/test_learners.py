@@ -747,3 +747,16 @@ def test_limode_plus_new_task_weight_in_the_after_task_replay():
     assert weighted != pytest.approx(float(learner.replay_loss().detach()), rel=1e-6)
     plain, _ = make("limode_plus")
     assert plain.post_replay_task_weights() is None
+
+
+def test_diagnostics_are_protocols_of_the_learners_that_have_them():
+    """The base learner has no diagnostics; ER and LiMoDE report their replay memory, LiMoDE (and
+    LiMoDE+) its routing; the loop asks only those (the records of the others say none)."""
+    from limode.learners.base import Learner, ReplayMemory, RoutingDiagnostics, replay_bytes
+
+    assert not hasattr(Learner, "router_drift") and not hasattr(Learner, "probe")
+    has = {name: (isinstance(make(name)[0], ReplayMemory), isinstance(make(name)[0], RoutingDiagnostics))
+           for name in available()}
+    assert has["er"] == (True, False) and has["limode"] == (True, True) and has["limode_plus"] == (True, True)
+    assert has["seqft"] == (False, False) and has["tail"] == (False, False)
+    assert replay_bytes(make("seqft")[0]) == []

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from limode.data import WindowDataset
+from limode.learners.base import RoutingDiagnostics
 from limode.utils import NonFiniteLoss
 
 
@@ -52,10 +53,12 @@ def learn_sequence(learner, tasks: list[str], demo_list, lang, history: int, tc,
         curves.append(curve)
         selected.append(best)  # the restored checkpoint's success, before end_task
         selected_epoch.append(at)  # its index in the curve (0: before training)
-        drift.append(learner.router_drift())
+        routed = isinstance(learner, RoutingDiagnostics)
+        drift.append(learner.router_drift() if routed else None)
         if heldout:
             rows.setdefault("fit", []).append(fit)
-        probe = learner.probe(k, evaluate, lambda j: training_windows(learner, j, demo_list, lang, history, keys))
+        probe = learner.probe(k, evaluate, lambda j: training_windows(learner, j, demo_list, lang, history, keys)) \
+            if routed else None
         if probe is not None:
             rows.setdefault("probes", []).append(probe)
         yield k

@@ -29,6 +29,7 @@ from limode.eval.metrics import lifelong_metrics
 from limode.eval.report import aggregate
 from limode.eval.evaluator import Evaluator
 from limode.learners import get_learner, make_learner
+from limode.learners.base import replay_bytes
 from limode.policy.language import lang_dim, task_embeddings
 from limode.utils import (NonFiniteLoss, generator_from, generator_state, legacy_numpy_from, legacy_numpy_state,
                           provenance, python_random_from, python_random_state, route_mujoco_log, seed_everything,
@@ -149,7 +150,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "metrics": lifelong_metrics(S, curves),
         "trainable_params": learner.trainable_params(),
         "total_params": learner.total_params(),
-        "replay_bytes_per_task": learner.replay_bytes_per_task(),
+        "replay_bytes_per_task": replay_bytes(learner),
         "wall_s": round(spent["wall_s"] + time.time() - t0, 1),  # over every part of a resumed job
         "train_s": round(spent["train_s"], 1),  # optimisation steps
         "eval_s": round(spent["eval_s"], 1),  # rollouts (curves and rows)

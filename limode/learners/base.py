@@ -13,6 +13,8 @@ A checkpoint written by a learner is rebuilt and run by the learner's class, wit
 `select_task(policy, j)` gives the network task j runs, `needs_task_id()` / `per_instruction`
 say what a caller must supply (`for_checkpoint` finds the class from a checkpoint's spec).
 The base class is sequential full fine-tuning; other learners override only what differs.
+Diagnostics are optional protocols a learner implements when it has them (`ReplayMemory`: ER,
+LiMoDE; `RoutingDiagnostics`: LiMoDE); the loop records them for the learners that do.
 
 A learner with settings of its own declares them as a typed dataclass `Config` in its file; the
 run config holds one section per such learner, named after it (`--set er.memories_per_task=500`,
@@ -21,6 +23,7 @@ run config holds one section per such learner, named after it (`--set er.memorie
 from __future__ import annotations
 
 import copy
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -105,18 +108,6 @@ class Learner:
 
     def total_params(self) -> int:
         return sum(p.numel() for p in self.policy.parameters())
-
-    def replay_bytes_per_task(self) -> list[int]:
-        return []
-
-    def probe(self, k: int, evaluate, data_of) -> dict | None:
-        """Diagnostics after task k's row (None: none); evaluate(j) rolls out task j on the current
-        policy, data_of(j) gives task j's training windows."""
-        return None
-
-    def router_drift(self) -> dict | None:
-        """How far the routing of earlier tasks has moved (learners with a router; None otherwise)."""
-        return None
 
     def adapter_spec(self) -> dict | None:
         """How to rebuild the adapted policy from a checkpoint (None: plain policy)."""
@@ -218,3 +209,28 @@ class AdapterLearner(Learner):
     def trainable_params(self):
         """Every task's adapter (one expert per task and adapted layer)."""
         return sum(b.A_new.numel() + b.B_new.numel() for b in self.banks) * self.banks[0].n_experts
+
+
+@runtime_checkable
+class ReplayMemory(Protocol):
+    """A learner that stores data of past tasks (ER's windows, LiMoDE's router inputs)."""
+
+    def replay_bytes_per_task(self) -> list[int]:
+        """The bytes stored for each task learned so far."""
+
+
+@runtime_checkable
+class RoutingDiagnostics(Protocol):
+    """A learner with a router over per-task experts (LiMoDE): how its routing of old tasks moves."""
+
+    def router_drift(self) -> dict | None:
+        """How far the routing of earlier tasks has moved (None: nothing stored yet)."""
+
+    def probe(self, k: int, evaluate, data_of) -> dict | None:
+        """Diagnostics after task k's row (None: none); evaluate(j) rolls out task j on the current
+        policy, data_of(j) gives task j's training windows."""
+
+
+def replay_bytes(learner) -> list[int]:
+    """The learner's replay memory per task ([] for a learner that stores nothing)."""
+    return learner.replay_bytes_per_task() if isinstance(learner, ReplayMemory) else []
