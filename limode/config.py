@@ -13,6 +13,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+from limode.registry import Registry
 from limode.settings import DataConfig, DyMoESConfig, EvalConfig, PolicyConfig, TrainConfig
 from limode.typed import at_least, check_choice, from_dict, Typed
 
@@ -230,32 +231,27 @@ def reject_stage1_settings(assignments) -> None:
 # dimensions while the means of the hard ones stay off (README, Measured).
 SCRIPTED_MIN_STD = 0.05
 
-PRESETS: dict[str, Callable[[], RunConfig]] = {}
-# each preset's benchmark, known without building the preset (a LIBERO one reads LIBERO's task files)
-PRESET_BENCHMARKS: dict[str, str] = {}
+# name -> a function returning the preset's RunConfig; each preset's benchmark in its info, known
+# without building the preset (a LIBERO one reads LIBERO's task files)
+PRESETS = Registry("preset")
 
 
 def preset(fn: Callable[[], RunConfig] | None = None, *, benchmark: str = "metaworld"):
     """`@preset` (a Meta-World preset) or `@preset(benchmark="libero")`: registered under its
     function's name with dashes."""
     def register(fn: Callable[[], RunConfig]) -> Callable[[], RunConfig]:
-        PRESETS[fn.__name__.replace("_", "-")] = fn
-        PRESET_BENCHMARKS[fn.__name__.replace("_", "-")] = benchmark
-        return fn
+        return PRESETS.register(fn.__name__.replace("_", "-"), benchmark=benchmark)(fn)
     return register(fn) if fn is not None else register
 
 
 def get_preset(name: str) -> RunConfig:
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
     return PRESETS[name]()
 
 
 def preset_benchmark(name: str) -> str:
     """The benchmark of preset `name`, without building it."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; available: {', '.join(sorted(PRESETS))}")
-    return PRESET_BENCHMARKS[name]
+    PRESETS[name]  # an unknown name: the registry's error
+    return PRESETS.info[name]["benchmark"]
 
 
 @preset

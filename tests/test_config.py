@@ -253,3 +253,29 @@ def test_action_noise_default_is_the_benchmarks_and_documented_as_it_is():
         assert cfg.data.action_noise is None
         assert resolve_noise(get_benchmark(cfg.benchmark), cfg.data.action_noise) == 0.1
     assert resolve_noise(get_benchmark("metaworld"), 0) == 0.0
+
+
+def test_every_lookup_by_name_is_one_registry_style():
+    """Learners, presets, benchmarks and adapter kinds are all `limode.registry.Registry`s: the
+    same decorator to add one, the same error naming the kind and the known names for a typo."""
+    from limode.benchmarks import BENCHMARKS
+    from limode.learners import LEARNERS
+    from limode.moe import ADAPTERS
+    from limode.registry import Registry
+
+    for reg, kind, known in ((LEARNERS, "method", "limode"), (PRESETS, "preset", "quick"),
+                             (BENCHMARKS, "benchmark", "metaworld"), (ADAPTERS, "adapter kind", "limoeam")):
+        assert isinstance(reg, Registry) and known in reg and known in reg.names()
+        with pytest.raises(ValueError, match=f"unknown {kind} 'nope'; available: .*{known}"):
+            reg["nope"]
+    assert PRESETS.info["libero-quick"]["benchmark"] == "libero"
+    demo = Registry("thing")
+
+    @demo.register("a")
+    class A:
+        pass
+
+    with pytest.raises(ValueError, match="thing 'a' is registered twice"):
+        demo.register("a")(int)
+    demo.unregister("a")
+    assert "a" not in demo and list(demo) == []

@@ -1,6 +1,7 @@
 """limode's floors point down: no two packages import each other, directly or around a loop, and
-the MoE layers import nothing of limode's but themselves and `limode.typed`. Every import counts,
-module-level and inside functions (a function-level import hides a loop; it does not remove it)."""
+the MoE layers import nothing of limode's but themselves and the leaf modules `limode.typed` and
+`limode.registry`. Every import counts, module-level and inside functions (a function-level
+import hides a loop; it does not remove it)."""
 from __future__ import annotations
 
 import ast
@@ -77,7 +78,8 @@ def test_no_two_packages_import_each_other():
 
 def test_moe_imports_only_itself_and_typed():
     graph = import_graph()
-    assert set(graph.get("moe", {})) <= {"typed"}, dict(graph["moe"])
+    assert set(graph.get("moe", {})) <= {"typed", "registry"}, dict(graph["moe"])
+    assert not graph.get("registry") and not graph.get("typed")  # both leaf modules
 
 
 def test_the_check_sees_a_loop_and_a_hidden_function_level_import():

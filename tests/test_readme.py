@@ -92,4 +92,4 @@ def test_the_add_a_learner_snippet_learns_through_the_registry():
             moved[name] = sum(float(((p - s) ** 2).sum()) for p, s in zip(learner.policy.parameters(), start))
         assert 0 < moved["l2sp"] < moved["seqft"]
     finally:
-        LEARNERS.pop("l2sp", None)
+        LEARNERS.unregister("l2sp")

@@ -1,16 +1,21 @@
-"""Benchmark registry: name -> benchmark class (imported lazily, simulators load on first use)."""
+"""Benchmark registry (a `limode.registry.Registry`): `@BENCHMARKS.register("name")` on a
+benchmark class in its own module; simulators load on first use, not on import."""
 from __future__ import annotations
 
 import importlib
 
-BENCHMARKS = {
-    "metaworld": "limode.benchmarks.metaworld:MetaWorldBenchmark",
-    "libero": "limode.benchmarks.libero:LiberoBenchmark",  # needs the [libero] extra
-}
+from limode.registry import Registry
+
+MODULES = ("limode.benchmarks.metaworld", "limode.benchmarks.libero")  # libero's simulator needs the [libero] extra
+
+
+def _load_all() -> None:
+    for m in MODULES:
+        importlib.import_module(m)
+
+
+BENCHMARKS = Registry("benchmark", load=_load_all)
 
 
 def get_benchmark(name: str):
-    if name not in BENCHMARKS:
-        raise ValueError(f"unknown benchmark {name!r}; available: {', '.join(BENCHMARKS)}")
-    module, cls = BENCHMARKS[name].split(":")
-    return getattr(importlib.import_module(module), cls)()
+    return BENCHMARKS[name]()

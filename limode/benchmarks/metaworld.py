@@ -18,6 +18,8 @@ import warnings
 
 import numpy as np
 
+from limode.benchmarks import BENCHMARKS
+
 MT50 = (
     "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
     "button-press-topdown-wall-v3", "button-press-v3", "button-press-wall-v3", "coffee-button-v3",
@@ -178,6 +180,7 @@ class MetaWorldEnv:
         self.env.close()
 
 
+@BENCHMARKS.register("metaworld")
 class MetaWorldBenchmark:
     name = "metaworld"
     tasks = MT50

@@ -1,4 +1,4 @@
-"""Learner registry: `@register("name")` on a Learner subclass; one file per learner.
+"""Learner registry (a `limode.registry.Registry`): `@register("name")` on a Learner subclass; one file per learner.
 
 Every module of this package is imported on first lookup, so a new learner is one new file with
 its decorator and nothing else."""
@@ -7,29 +7,19 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-LEARNERS: dict[str, type] = {}
-_loaded = False
-
-
-def register(name: str):
-    def deco(cls):
-        LEARNERS[name] = cls
-        return cls
-    return deco
+from limode.registry import Registry
 
 
 def _load_all() -> None:
-    global _loaded
-    if not _loaded:
-        for mod in pkgutil.iter_modules(__path__):
-            importlib.import_module(f"{__name__}.{mod.name}")
-        _loaded = True
+    for mod in pkgutil.iter_modules(__path__):
+        importlib.import_module(f"{__name__}.{mod.name}")
+
+
+LEARNERS = Registry("method", load=_load_all)
+register = LEARNERS.register  # `@register("name")` on a Learner subclass
 
 
 def get_learner(name: str):
-    _load_all()
-    if name not in LEARNERS:
-        raise ValueError(f"unknown method {name!r}; available: {', '.join(sorted(LEARNERS))}")
     return LEARNERS[name]
 
 
@@ -41,20 +31,18 @@ def make_learner(name: str, policy, cfg):
 def for_checkpoint(adapters: dict | None):
     """The learner class that rebuilds and runs a checkpoint whose spec holds `adapters` (its
     "adapters" entry): the one listing that kind in `adapter_kinds`, the plain Learner without."""
-    _load_all()
     from limode.learners.base import Learner
 
     if not adapters:
         return Learner
     kind = adapters.get("kind")
-    for name in sorted(LEARNERS):
+    for name in LEARNERS.names():
         if kind in LEARNERS[name].adapter_kinds:
             return LEARNERS[name]
-    known = sorted({k for c in LEARNERS.values() for k in c.adapter_kinds})
+    known = sorted({k for _, c in LEARNERS.items() for k in c.adapter_kinds})
     raise ValueError(f"adapters of kind {kind!r} cannot be rebuilt (known: {', '.join(known)})"
                      + (f": {adapters['note']}" if "note" in adapters else ""))
 
 
 def available() -> list[str]:
-    _load_all()
-    return sorted(LEARNERS)
+    return LEARNERS.names()

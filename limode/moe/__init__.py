@@ -10,21 +10,19 @@
 * `ADAPTERS`: the stage-2 adapter kinds by name (where they go on limode's policy, and how a
   checkpoint rebuilds them, is `limode.policy.adapters`).
 
-The package imports nothing of limode's but `limode.moe` and `limode.typed` (a test checks it).
+The package imports nothing of limode's but `limode.moe` and the leaf modules `limode.typed` and
+`limode.registry` (a test checks it).
 """
 from __future__ import annotations
 
 import torch.nn as nn
 
 from limode.moe.dymoes import FFN, DyMoES, DyMoESConfig, lowrank_mix
-from limode.moe.limoeam import ExpertBank, LiMoEAM, TaskLoRA, memory_left_out
+from limode.moe.limoeam import ADAPTERS, ExpertBank, LiMoEAM, TaskLoRA, memory_left_out
 from limode.moe.routing import RoutingInputs, bound_routing, routed
 
 __all__ = ["DyMoES", "DyMoESConfig", "LiMoEAM", "TaskLoRA", "ExpertBank", "FFN", "lowrank_mix", "attach", "ADAPTERS",
            "banks", "RoutingInputs", "routed", "bound_routing", "memory_left_out"]
-
-ADAPTERS: dict[str, type[ExpertBank]] = {"limoeam": LiMoEAM, "tasklora": TaskLoRA}
-
 
 def attach(root: nn.Module, factory, targets=("qkv", "proj", "fc1", "fc2"), skip=()) -> list[ExpertBank]:
     """Replace every nn.Linear named in `targets` (None: every nn.Linear) under `root` by

@@ -38,6 +38,10 @@ import torch.nn as nn
 
 from limode.moe.dymoes import grouped_lowrank_mix, grouped_pairs_mix, lowrank_mix, softmax_rows
 from limode.moe.routing import RoutingInputs
+from limode.registry import Registry
+
+# the stage-2 adapter kinds by name (a checkpoint's adapter spec names its kind)
+ADAPTERS = Registry("adapter kind")
 
 # From this many experts on, and where the dense path's work N n r (C_in + C_out) reaches
 # GROUPED_MIN_WORK, LiMoEAM computes each token's selected experts only (grouped_pairs_mix), so
@@ -178,6 +182,7 @@ class ExpertBank(nn.Module):
         return lowrank_mix(xf, A, B, C, idx, add=y)
 
 
+@ADAPTERS.register("limoeam")
 class LiMoEAM(ExpertBank):
     """Mixture of lifelong experts with a growing router and coefficient replay."""
 
@@ -666,6 +671,7 @@ def _f32(t: torch.Tensor | None) -> torch.Tensor | None:
     return None if t is None else t.float()
 
 
+@ADAPTERS.register("tasklora")
 class TaskLoRA(ExpertBank):
     """TAIL: a task-specific LoRA per task, selected by the oracle task id `active`."""
 

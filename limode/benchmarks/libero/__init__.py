@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from limode.benchmarks import BENCHMARKS
 from limode.benchmarks.libero.setup import INSTALL_HINT, ensure_libero
 
 SUITES = ("libero_object", "libero_spatial", "libero_goal", "libero_10", "libero_90")
@@ -195,6 +196,7 @@ class LiberoEnv:
         self.control.close()
 
 
+@BENCHMARKS.register("libero")
 class LiberoBenchmark:
     name = "libero"
     action_dim = 7
