@@ -1,6 +1,6 @@
 """Typed configuration for every stage, and the named presets.
 
-One dataclass per concern (the leaf configs live in `limode.settings`, re-exported here);
+One dataclass per concern (the leaf configs live in `limode.sections`, re-exported here);
 `RunConfig` composes them with the learners' own sections. Presets are functions returning a
 `RunConfig`, so a preset is ordinary, inspectable Python. The CLI maps its flags onto these
 fields and nothing else (see `limode.cli`).
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from limode.registry import Registry
-from limode.settings import DataConfig, DyMoESConfig, EvalConfig, PolicyConfig, TrainConfig
+from limode.sections import DataConfig, DyMoESConfig, EvalConfig, PolicyConfig, TrainConfig
 from limode.typed import at_least, check_choice, from_dict, Typed
 
 

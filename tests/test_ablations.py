@@ -75,7 +75,7 @@ def test_every_row_names_real_fields_and_applies_to_every_preset():
 
     from limode.config import PRESETS, apply_set, field_path, get_preset, RunConfig
     from limode.learners.limode import LiMoDEConfig
-    from limode.settings import DyMoESConfig, TrainConfig
+    from limode.sections import DyMoESConfig, TrainConfig
     from limode.tools.ablations import PAPER_ROWS, REPLAY_ROWS, ROWS
 
     assert set(PAPER_ROWS) <= set(ROWS) and set(REPLAY_ROWS) <= set(ROWS)

@@ -242,7 +242,7 @@ def test_action_noise_default_is_the_benchmarks_and_documented_as_it_is():
     through resolve_noise only; its docstring (and so `limode demos --action-noise`'s help) says which."""
     from limode.benchmarks import get_benchmark
     from limode.recording import resolve_noise
-    from limode.settings import DataConfig
+    from limode.sections import DataConfig
     from limode.typed import field_doc
 
     noise = {b: get_benchmark(b).demo_action_noise for b in ("metaworld", "libero")}

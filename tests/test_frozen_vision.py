@@ -15,7 +15,7 @@ from limode.data import WindowDataset, read_demos
 from limode.learners.tail import TAIL, TAILConfig
 from limode.policy import Policy
 from limode.recording import record_task
-from limode.settings import TrainConfig
+from limode.sections import TrainConfig
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """Command line: `limode run | demos | pretrain | lifelong | eval | serve | ablate | sweep | analyze | report | bench`.
 
-This package only parses and dispatches: `pipeline.py` and `tools.py` declare each command's
+This package only parses and dispatches: `pipeline.py` and `tool_commands.py` declare each command's
 flags and call its engine function; `options.py` holds what they share. Every command that trains
 or evaluates starts from a preset (`--preset`, default `quick`) and maps its flags onto the
 RunConfig fields; `--set section.field=value` reaches any other field (e.g. the ablations:
@@ -15,7 +15,7 @@ import sys
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
-from limode.cli import pipeline, tools
+from limode.cli import pipeline, tool_commands
 
 
 def parser() -> argparse.ArgumentParser:
@@ -26,7 +26,7 @@ def parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
     methods = available()  # the registry, so a new learner appears in the help without an edit here
     pipeline.register(sub, methods)
-    tools.register(sub, methods)
+    tool_commands.register(sub, methods)
     ap.set_defaults(commands=sub.choices)
     return ap
 

@@ -8,7 +8,7 @@ import typing
 from pathlib import Path
 
 from limode.config import PRESETS, RunConfig, apply_set, get_preset
-from limode.settings import DataConfig, EvalConfig, PolicyConfig
+from limode.sections import DataConfig, EvalConfig, PolicyConfig
 from limode.typed import field_doc, int_in
 
 # the flags that set one config field each, whatever the command: their help is the field's

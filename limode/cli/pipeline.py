@@ -1,5 +1,5 @@
 """The pipeline's commands: `run`, `demos`, `pretrain`, `lifelong`, `eval`, `serve`. Each parses
-its flags and calls one engine function (`limode.engine`, `limode.recording`, `limode.evaluate`,
+its flags and calls one engine function (`limode.engine`, `limode.recording`, `limode.eval.checkpoint_eval`,
 `limode.serve`), the same one the Python API and the tests call."""
 from __future__ import annotations
 
@@ -72,8 +72,8 @@ def cmd_lifelong(args) -> None:
 def cmd_eval(args) -> None:
     import numpy as np
 
-    from limode.evaluate import check_benchmark, evaluate
-    from limode.settings import api_key_from_env
+    from limode.eval.checkpoint_eval import check_benchmark, evaluate
+    from limode.sections import api_key_from_env
 
     # a benchmark asked for (a preset, --set benchmark=...) must be the checkpoint's; by default its own is used
     if args.preset and args.checkpoint and not args.server:  # before the preset is built (LIBERO's reads LIBERO)
@@ -100,7 +100,7 @@ def cmd_serve(args) -> None:
     import logging
 
     from limode.serve.server import serve_forever
-    from limode.settings import ServeConfig, api_key_from_env
+    from limode.sections import ServeConfig, api_key_from_env
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = config_from_flags(args, ServeConfig, api_key=api_key_from_env(args.api_key))
@@ -124,7 +124,7 @@ class _DeprecatedEpisodes(argparse.Action):
 
 
 def register(sub, methods: list[str]) -> None:
-    from limode.settings import DataConfig, ServeConfig  # not limode.serve: building the parser needs no websockets
+    from limode.sections import DataConfig, ServeConfig  # not limode.serve: building the parser needs no websockets
 
     p = sub.add_parser("run", help="the whole pipeline: demos, pre-training, lifelong learning for every method, "
                        "metrics table, results.json and heatmaps")

@@ -28,7 +28,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from limode.settings import TrainConfig
+from limode.sections import TrainConfig
 from limode.data.dataset import WindowDataset
 from limode.utils import optimizer_step
 

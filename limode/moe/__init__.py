@@ -1,7 +1,7 @@
 """Mixture-of-experts layers, usable as drop-in layers in other backbones.
 
 * `DyMoES(dim, hidden, cfg)`: replaces a transformer FFN; forward(x, dyn); cfg a `DyMoESConfig`
-  (defined here; `limode.settings` re-uses it).
+  (defined here; `limode.sections` re-uses it).
 * `LiMoEAM(linear, rank, top_k)`: wraps a frozen nn.Linear with lifelong experts and a router;
   forward(x, routing) with `RoutingInputs` (dynamics for top-any routing, instructions for
   `context_dim`); `routed(linear, x, routing)` calls a linear that may have been swapped.

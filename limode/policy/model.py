@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from limode.settings import PolicyConfig
+from limode.sections import PolicyConfig
 from limode.moe.routing import RoutingInputs
 from limode.policy.encoders import ConvEncoder, StateEncoder
 from limode.policy.gmm import GMMHead

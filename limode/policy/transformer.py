@@ -10,7 +10,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from limode.settings import DyMoESConfig
+from limode.sections import DyMoESConfig
 from limode.moe.dymoes import FFN, DyMoES
 from limode.moe.routing import RoutingInputs, routed
 

@@ -39,7 +39,7 @@ import torch
 from websockets.exceptions import ConnectionClosed
 
 from limode.serve.wire import WireError, packb, unpackb
-from limode.settings import ServeConfig
+from limode.sections import ServeConfig
 
 log = logging.getLogger("limode.serve")
 def _clip(text: str, n: int = 120) -> str:

@@ -1,4 +1,5 @@
-"""The leaf configs: the policy, a training stage, the demonstrations, the evaluation, serving.
+"""The sections of a RunConfig: the policy, a training stage, the demonstrations, the evaluation,
+serving.
 
 Typed dataclasses that every layer may read (the policy reads PolicyConfig, a learner its
 TrainConfig); `limode.config` composes them with the learners' own sections into `RunConfig` and
