@@ -19,7 +19,9 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import pickle
 import time
+import types
 from pathlib import Path
 
 import torch
@@ -329,11 +331,27 @@ def load_state(path: Path) -> dict:
         raise ValueError(f"{path}: damaged resume state ({type(e).__name__}: {e}){hint}") from None
 
 
+# modules renamed since old runs pickled their learners (the pickle names each object's module)
+_MOVED_MODULES = {"limode.settings": "limode.sections"}
+
+
+class _MovedModulesUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        return super().find_class(_MOVED_MODULES.get(module, module), name)
+
+
+def _legacy_pickle_module():
+    mod = types.ModuleType("limode_legacy_pickle")
+    mod.__dict__.update({k: getattr(pickle, k) for k in dir(pickle) if not k.startswith("__")})
+    mod.Unpickler = _MovedModulesUnpickler
+    return mod
+
+
 def _legacy_state(path: Path, hint: str) -> dict:
     """An old run's pickled state (torch.save of the learner object and RNG objects) as the values
     `save_state` takes. Only a run directory's own file is loaded (a pickle runs code)."""
     try:
-        st = torch.load(path, weights_only=False)
+        st = torch.load(path, weights_only=False, pickle_module=_legacy_pickle_module())
         return {**st, "learner": st["learner"].state_dict(), "rng": generator_state(st["rng"]),
                 "numpy_rng": legacy_numpy_state(st["numpy_rng"]), "python_rng": python_random_state(st["python_rng"])}
     except Exception as e:  # a pickle error names no file
@@ -361,16 +379,27 @@ def checkpoint_identity(directory: Path) -> str:
 
 # settings added after runs were made, with their default (the behaviour those runs had): at that
 # default they are left out of a job's fingerprint
-LATER_FIELDS = {("policy", "frozen_vision"): False, ("data", "heldout_demos"): 0}
+# (a path of keys into the config dict, the field last)
+LATER_FIELDS = {("policy", "frozen_vision"): False, ("data", "heldout_demos"): 0,
+                ("learners", "limode_plus", "expert_init"): "zero",
+                ("learners", "limode_plus", "expert_lr_ratio"): 1.0,
+                ("learners", "limode_plus", "replay_new_weight"): 1.0}
 
 
 def without_later_defaults(config: dict) -> dict:
     """A config dict less the LATER_FIELDS at their defaults: so a run made before such a field
     existed compares (and fingerprints) equal to the same run made now."""
+    def drop(d: dict, path: tuple, default) -> dict:
+        key, rest = path[0], path[1:]
+        if not rest:
+            return {k: v for k, v in d.items() if k != key} if d.get(key, default) == default else d
+        if not isinstance(d.get(key), dict):
+            return d
+        return {**d, key: drop(d[key], rest, default)}
+
     out = dict(config)
-    for (section, name), default in LATER_FIELDS.items():
-        if isinstance(out.get(section), dict) and out[section].get(name, default) == default:
-            out[section] = {k: v for k, v in out[section].items() if k != name}
+    for path, default in LATER_FIELDS.items():
+        out = drop(out, path, default)
     return out
 
 
