@@ -386,6 +386,23 @@ def cw10_evidence() -> RunConfig:
 
 
 @preset
+def evidence_validation() -> RunConfig:
+    """The validation sequence of the tuning protocol (docs/method.md): `evidence` with every 8th
+    base task (assembly, coffee-button, door-unlock, lever-pull, peg-insert-side) held out of
+    pre-training and learned as the lifelong sequence instead of CW10's. A learning-rate or budget
+    choice is made here, the same grid for every method, never on the tasks it is reported on
+    (CW10, `evidence` and `cw10-evidence`)."""
+    from limode.benchmarks.metaworld import BASE_TASKS
+
+    cfg = evidence()
+    cfg.name = "evidence-validation"
+    held_out = BASE_TASKS[::8]
+    cfg.base_tasks = tuple(t for t in BASE_TASKS if t not in held_out)
+    cfg.lifelong_tasks = held_out
+    return cfg
+
+
+@preset
 def cw10() -> RunConfig:
     """The full protocol: 40 base tasks, the 10 CW10 tasks, 3 seeds, all methods."""
     from limode.benchmarks.metaworld import BASE_TASKS, CW10
