@@ -20,7 +20,7 @@ from limode.utils import atomic_write, read_json, write_json_atomic
 def save_checkpoint(policy: Policy, directory: Path, adapters: dict | None = None, **meta) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous().clone() for k, v in policy.state_dict().items()}
+    state = {k: v.detach().cpu().contiguous().clone() for k, v in policy.state_dict().items()}  # a GPU policy's too
     with atomic_write(directory / "model.safetensors") as tmp:
         save_file(state, str(tmp))
     spec = {"policy": dataclasses.asdict(policy.cfg), "obs_shapes": {k: list(v) for k, v in policy.obs_shapes.items()},

@@ -16,6 +16,7 @@ from typing import Any, Callable
 from limode.registry import Registry
 from limode.sections import DataConfig, DyMoESConfig, EvalConfig, PolicyConfig, TrainConfig
 from limode.typed import at_least, check_choice, from_dict, Typed
+from limode.utils import DEVICES
 
 
 @dataclass
@@ -47,6 +48,11 @@ class RunConfig(Typed):
         jobs: parallel processes for the independent (seed, backbone) pre-trainings and (seed,
             method) lifelong runs, 1 torch thread each, each evaluating in its own process;
             results do not depend on the number of jobs > 1.
+        device: where both stages train (the one home of the setting): "cpu" (default; every
+            reported result), "cuda" (the policy, each training batch and the learners' memories
+            on the GPU, fp32; rollouts stay on CPU workers; checkpoints and resume states are
+            saved as CPU tensors) or "auto" (cuda when torch sees a GPU). cuda without a GPU is
+            an error when a run starts.
     """
 
     name: str = "custom"
@@ -65,6 +71,7 @@ class RunConfig(Typed):
     baseline_backbone: str = "dense"
     threads: int = 2
     jobs: int = 1
+    device: str = "cpu"
 
     def __post_init__(self):
         self.learners = learner_sections(self.learners)
@@ -85,6 +92,7 @@ class RunConfig(Typed):
                 dup = sorted({str(v) for v in values if values.count(v) > 1})
                 raise ValueError(f"RunConfig.{name} names {', '.join(dup)} more than once")
         check_choice("RunConfig.baseline_backbone", self.baseline_backbone, ("dense", "dymoes", "scratch"))
+        check_choice("RunConfig.device", self.device, DEVICES)  # whether a GPU is there: when a run starts
 
     def backbone_policy(self, backbone: str) -> PolicyConfig:
         """The policy config of a backbone: "dymoes" puts this run's DyMoES section into it (the
@@ -472,7 +480,8 @@ def libero_object_image() -> RunConfig:
     """LIBERO-Object in the paper's regime: images (128 x 128, agentview and eye-in-hand, the two
     cameras LIBERO's, TAIL's and DMPEL's image policies read; the paper names the static one),
     proprio, AdamW 1e-4, batch 32, 10 epochs per task, evaluated every 2, 20 episodes, 3 seeds.
-    Sized for a GPU machine: on 2 CPU cores its image pre-training alone takes days."""
+    Sized for a GPU machine (`--device cuda`; scripts/gpu_evidence.sh runs a slice of it): on 2 CPU
+    cores its image pre-training alone takes days."""
     cfg = _libero("libero-object-image", "libero_object")
     cfg.policy = dataclasses.replace(cfg.policy, obs_mode="image")
     cfg.learners["limode"].replay_epochs = 10

@@ -39,8 +39,8 @@ def init() -> None:
     """Join the process group torchrun set up (NCCL when this rank has a GPU, else gloo)."""
     if not launched() or dist.is_initialized():
         return
-    backend = "gloo"  # CPU tensors (limode's pre-training runs on the CPU)
-    if torch.cuda.is_available():  # CUDA tensors through NCCL, should a caller put the model on a GPU
+    backend = "gloo"  # CPU tensors (device=cpu)
+    if torch.cuda.is_available():  # CUDA tensors through NCCL (device=cuda: each rank on its LOCAL_RANK's GPU)
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
         backend = "cpu:gloo,cuda:nccl"
     # rank 0 may record demos for a long while before the others' first collective

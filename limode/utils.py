@@ -71,6 +71,8 @@ def provenance() -> dict:
     out = {"limode": limode.__version__, "torch": torch.__version__, "numpy": np.__version__,
            "python": platform.python_version(), "cpus": os.cpu_count(), "cpu": cpu_model(),
            "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    if torch.cuda.is_initialized():  # a run that trained on a GPU (RunConfig.device): which one
+        out["cuda_device"] = torch.cuda.get_device_name()
     root = Path(limode.__file__).resolve().parent.parent
     if not (root / ".git").exists():  # an installed package: no commit (not some enclosing repo's)
         return out
@@ -166,6 +168,39 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+DEVICES = ("cpu", "cuda", "auto")  # RunConfig.device
+
+
+def resolve_device(name: str) -> torch.device:
+    """The torch device that training runs on for the setting `name` (RunConfig.device,
+    `--device`): "auto" is cuda when torch sees a GPU, else cpu; "cuda" without one is a
+    one-line error naming the setting."""
+    if name not in DEVICES:
+        raise ValueError(f"RunConfig.device must be one of {', '.join(DEVICES)}, got {name!r}")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        build = "a CPU-only build" if torch.version.cuda is None else f"built for CUDA {torch.version.cuda}"
+        raise ValueError(f"device=cuda (RunConfig.device, --device): torch {torch.__version__} ({build}) sees no "
+                         f"CUDA device; use --device cpu, or auto (cuda where there is one)")
+    return torch.device(name)
+
+
+def to_device(value, device: torch.device):
+    """`value` (a batch or a saved state: nested dicts, lists and tuples of tensors) with its
+    tensors on `device`, copied without blocking the host. On the CPU `value` itself, untouched:
+    training data is made on the CPU, so today's CPU path makes no copy."""
+    if device.type == "cpu":
+        return value
+    if isinstance(value, torch.Tensor):
+        return value.to(device, non_blocking=True)
+    if isinstance(value, dict):
+        return {k: to_device(v, device) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(to_device(v, device) for v in value)
+    return value
 
 
 class NonFiniteLoss(ValueError):

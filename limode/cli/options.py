@@ -23,6 +23,7 @@ FIELD_FLAGS = {
     "--seeds": (RunConfig, "seeds"),
     "--methods": (RunConfig, "methods"),
     "--action-noise": (DataConfig, "action_noise"),
+    "--device": (RunConfig, "device"),
 }
 
 
@@ -94,6 +95,8 @@ def build_config(args) -> RunConfig:
         cfg.threads = args.threads
     if getattr(args, "jobs", None) is not None:
         cfg.jobs = args.jobs
+    if getattr(args, "device", None):
+        cfg.device = args.device
     if getattr(args, "methods", None):
         cfg.methods = csv(args.methods)
     if getattr(args, "seeds", None):
@@ -104,8 +107,8 @@ def build_config(args) -> RunConfig:
     return cfg
 
 
-_SETTINGS = ("preset", "data_dir", "obs_mode", "episodes", "workers", "threads", "jobs", "methods", "seeds", "set",
-             "pretrained", "tasks", "checkpoint", "method", "seed", "out")
+_SETTINGS = ("preset", "data_dir", "obs_mode", "episodes", "workers", "threads", "jobs", "device", "methods", "seeds",
+             "set", "pretrained", "tasks", "checkpoint", "method", "seed", "out")
 
 
 def resumed(args) -> tuple[RunConfig, dict]:

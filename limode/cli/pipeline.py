@@ -125,6 +125,7 @@ class _DeprecatedEpisodes(argparse.Action):
 
 def register(sub, methods: list[str]) -> None:
     from limode.sections import DataConfig, ServeConfig  # not limode.serve: building the parser needs no websockets
+    from limode.utils import DEVICES
 
     p = sub.add_parser("run", help="the whole pipeline: demos, pre-training, lifelong learning for every method, "
                        "metrics table, results.json and heatmaps")
@@ -133,6 +134,7 @@ def register(sub, methods: list[str]) -> None:
     add_field_flag(p, "--methods", f"; of: {', '.join(methods)}")
     add_field_flag(p, "--seeds")
     add_field_flag(p, "--jobs", type=int)
+    add_field_flag(p, "--device", choices=DEVICES)
     p.add_argument("--pretrained", metavar="RUN_DIR", help="use RUN_DIR/pretrain/<backbone>-seed<s> (made with the "
                    "same settings) instead of pre-training again; RUN_DIR must hold every backbone the methods and "
                    "seeds need")
@@ -166,6 +168,7 @@ def register(sub, methods: list[str]) -> None:
                    help="dymoes (LiMoDE) or dense (the baselines' backbone)")
     p.add_argument("--tasks", help="comma-separated base tasks (default: the preset's)")
     p.add_argument("--seed", type=int_in(0), default=0)
+    add_field_flag(p, "--device", choices=DEVICES)
     p.add_argument("--out", help="run directory; the checkpoint goes to OUT/pretrain/<backbone>-seed<seed>")
     p.set_defaults(fn=cmd_pretrain)
 
@@ -176,6 +179,7 @@ def register(sub, methods: list[str]) -> None:
     p.add_argument("--method", default="limode", help=f"one of: {', '.join(methods)} (default limode)")
     p.add_argument("--tasks", help="comma-separated lifelong tasks in order (default: the preset's)")
     p.add_argument("--seed", type=int_in(0), default=0)
+    add_field_flag(p, "--device", choices=DEVICES)
     p.add_argument("--out", help="run directory (default: runs/<preset>-lifelong)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue the stopped `limode lifelong` run in RUN_DIR")
     p.set_defaults(fn=cmd_lifelong)

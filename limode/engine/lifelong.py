@@ -16,7 +16,7 @@ import torch
 
 from limode.data import WindowDataset
 from limode.learners.base import RoutingDiagnostics
-from limode.utils import NonFiniteLoss
+from limode.utils import NonFiniteLoss, to_device
 
 
 def new_rows(K: int) -> dict:
@@ -136,10 +136,11 @@ def bc_nll(policy, data: WindowDataset, chunk: int = 256) -> float:
     """The behaviour-cloning NLL per valid timestep over every window of `data` (eval mode)."""
     was = policy.training
     policy.eval()
+    device = next(policy.parameters()).device
     total = count = 0.0
     try:
         for s in range(0, len(data), chunk):
-            batch = data.batch(np.arange(s, min(s + chunk, len(data))))
+            batch = to_device(data.batch(np.arange(s, min(s + chunk, len(data)))), device)
             valid = float(batch["valid"].float().sum())
             total += float(policy(batch)[0]) * valid
             count += valid

@@ -19,7 +19,7 @@ from limode.engine.demos import prepare_demos
 from limode.engine.progress import BARS, log
 from limode.policy.language import lang_dim, task_embeddings
 from limode.policy.model import Policy
-from limode.utils import NonFiniteLoss, optimizer_step, seed_everything
+from limode.utils import NonFiniteLoss, optimizer_step, resolve_device, seed_everything, to_device
 
 
 def make_policy(cfg: RunConfig, bench, backbone: str) -> Policy:
@@ -32,12 +32,15 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
     """Multi-task pre-training on the base tasks with L_BC + lambda * sum L_RDR; returns the checkpoint
     dir. backbone="scratch": no training, the seeded initial weights with the base tasks' input
     normalisation (the baselines trained from scratch on the lifelong sequence)."""
+    device = resolve_device(cfg.device)
     seed_everything(seed)
     policy = make_policy(cfg, bench, backbone)
     tasks = list(demos)
     lang = task_embeddings(bench, tasks, cfg.policy.language)
     data = WindowDataset([demos[t] for t in tasks], lang, cfg.policy.history, list(policy.obs_shapes))
     policy.set_normalizer({k: (torch.as_tensor(m), torch.as_tensor(s)) for k, (m, s) in data.normalizer().items()})
+    if device.type != "cpu":  # initialised and normalised on the CPU as ever: the same initial weights
+        policy.to(device)
     tc = cfg.pretrain if backbone != "scratch" else dataclasses.replace(cfg.pretrain, epochs=0)
     opt = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay, fused=True)
     steps_per_epoch = min(len(data) // tc.batch_size or 1, tc.max_steps_per_epoch or 1 << 30)
@@ -57,6 +60,7 @@ def pretrain(cfg: RunConfig, bench, backbone: str, seed: int, demos: dict, out_d
     for epoch in range(tc.epochs):
         nll_sum, n = 0.0, 0
         for batch in data.epoch(tc.batch_size, rng, tc.max_steps_per_epoch, dist.rank(), dist.world()):
+            batch = to_device(batch, device)
             if dist.active():
                 total = dist.all_sum(batch["valid"].sum().float()).clamp(min=1.0)  # valid steps of the global batch
                 nll, info = model(batch, valid_total=total / dist.world())
@@ -143,6 +147,7 @@ def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=p
     the checkpoint. Under torchrun every rank joins (limode.distributed): rank 0 records missing
     demos first, the others then read them; rank 0 alone reports."""
     torch.set_num_threads(cfg.threads)
+    resolve_device(cfg.device)  # no GPU for device=cuda: the error before any work
     bench = get_benchmark(cfg.benchmark)
     dist.init()
     try:

@@ -32,8 +32,8 @@ from limode.learners import get_learner, make_learner
 from limode.learners.base import replay_bytes
 from limode.policy.language import lang_dim, task_embeddings
 from limode.utils import (NonFiniteLoss, generator_from, generator_state, legacy_numpy_from, legacy_numpy_state,
-                          provenance, python_random_from, python_random_state, route_mujoco_log, seed_everything,
-                          spawn_pool, stop_pool, write_json_atomic)
+                          provenance, python_random_from, python_random_state, resolve_device, route_mujoco_log,
+                          seed_everything, spawn_pool, stop_pool, to_device, write_json_atomic)
 
 
 def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, demos: dict, evaluator: Evaluator,
@@ -56,6 +56,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     caps = episode_caps(cfg, demo_list)
     spath = rundir.state_path(out_dir, method, seed) if out_dir is not None else None
     p = cfg.policy
+    device = resolve_device(cfg.device)
 
     def new_learner():
         policy, _ = load_checkpoint(pretrained, expect={  # refuse a checkpoint made for other observations
@@ -65,6 +66,8 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         # checkpoint then carries it, so a rebuild places adapters as this run did)
         policy.cfg = dataclasses.replace(policy.cfg, frozen_vision=p.frozen_vision)
         policy.freeze_vision()
+        if device.type != "cpu":  # before the learner attaches its own modules and tensors, on the policy's device
+            policy.to(device)
         return make_learner(method, policy, cfg)
 
     found = rundir.find_state(out_dir, method, seed) if out_dir is not None else None
@@ -75,12 +78,14 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     learner = new_learner()  # resumed: made as the job made it, then given its saved state
     if st is not None:  # the job as it stood after its last saved task
         try:
-            learner.load_state_dict(st["learner"])
+            learner.load_state_dict(to_device(st["learner"], device))  # saved as CPU tensors
         except (KeyError, ValueError, RuntimeError) as e:
             raise ValueError(f"{found}: the saved learner state does not fit {method} ({type(e).__name__}: {e}); "
                              f"delete it to redo that job from its first task") from None
         rng, rows, spent = generator_from(st["rng"]), st["rows"], st["spent"]
         torch.set_rng_state(st["torch_rng"])
+        if "cuda_rng" in st:  # a GPU job's: its expert inits and dropout draw from the CUDA generator
+            torch.cuda.set_rng_state(st["cuda_rng"])
         np.random.set_state(legacy_numpy_from(st["numpy_rng"]))
         random.setstate(python_random_from(st["python_rng"]))
         log(f"[{method} seed {seed}] resumed after task {st['next_task']}/{K} from {found}")
@@ -125,7 +130,8 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
                                           "learner": learner.state_dict(), "rng": generator_state(rng),
                                           "rows": rows, "spent": spent_now, "torch_rng": torch.get_rng_state(),
                                           "numpy_rng": legacy_numpy_state(np.random.get_state()),
-                                          "python_rng": python_random_state(random.getstate())})
+                                          "python_rng": python_random_state(random.getstate()),
+                                          **({"cuda_rng": torch.cuda.get_rng_state()} if device.type == "cuda" else {})})
                 rundir.log_event(out_dir, "task", method=method, seed=seed, task=k + 1, name=tasks[k], curve=curve,
                                  selected=best, row=S[k][:k + 1], wall_s=round(spent_now["wall_s"], 1))
     except NonFiniteLoss as e:
@@ -258,6 +264,7 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
     stopped there (finished pre-trainings, tasks and jobs are not redone) with the results an
     uninterrupted run gives."""
     out = Path(out)
+    resolve_device(cfg.device)  # no GPU for device=cuda: the error before anything is laid out
     bench = get_benchmark(cfg.benchmark)
     for m in cfg.methods:
         get_learner(m)  # fail fast on an unknown method name
@@ -348,6 +355,7 @@ def run_lifelong(cfg: RunConfig, out: Path, method: str | None = None, seed: int
     checkpoint, in its own run directory `out` (resume=True continues the run stopped there, with
     the method, seed and checkpoint it started with); writes and returns results.json."""
     out = Path(out)
+    resolve_device(cfg.device)  # no GPU for device=cuda: the error before anything is laid out
     if resume:
         _, opts = rundir.read_run(out, "lifelong")
         rundir.check_resumed(out, "lifelong", cfg.to_dict())

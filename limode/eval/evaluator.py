@@ -87,8 +87,22 @@ def _lockstep(policy, bench, task, seeds, lang, max_steps, obs_mode, image_size,
 
 
 def _worker_job(blob: bytes, benchmark_name, task, seeds, lang, max_steps, obs_mode, image_size, max_envs):
-    policy = torch.load(io.BytesIO(blob), weights_only=False)
+    policy = torch.load(io.BytesIO(blob), weights_only=False, map_location="cpu")  # a worker never touches a GPU
     return run_episodes(policy, benchmark_name, task, seeds, lang, max_steps, obs_mode, image_size, max_envs)
+
+
+def cpu_policy(policy):
+    """`policy` itself when it lies on the CPU; else a CPU copy of it (a GPU run's: rollouts
+    run on the CPU, in-process or in the workers), without the replay memory. Through torch's
+    serialisation with map_location="cpu", so every tensor it holds lands on the CPU, the
+    per-forward statistics and caches kept as plain attributes included."""
+    if all(t.device.type == "cpu" for t in (*policy.parameters(), *policy.buffers())):
+        return policy
+    buf = io.BytesIO()
+    with memory_left_out(policy):  # the memory stays on the device, out of the copy
+        torch.save(policy, buf)
+    buf.seek(0)
+    return torch.load(buf, weights_only=False, map_location="cpu")
 
 
 class Evaluator:
@@ -121,6 +135,7 @@ class Evaluator:
         return seeds, min(max_steps or cap, cap)
 
     def evaluate(self, policy, task: str, lang: np.ndarray, max_steps: int | None = None) -> float:
+        policy = cpu_policy(policy)
         seeds, max_steps = self.plan(task, max_steps)
         max_envs = self.bench.lockstep_envs
         was_training = policy.training

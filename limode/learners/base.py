@@ -30,7 +30,7 @@ import torch
 
 from limode.sections import TrainConfig
 from limode.data.dataset import WindowDataset
-from limode.utils import optimizer_step
+from limode.utils import optimizer_step, to_device
 
 
 class Learner:
@@ -74,11 +74,18 @@ class Learner:
         params = [p for p in self.policy.parameters() if p.requires_grad]
         return torch.optim.AdamW(params, lr=self.train_cfg.lr, weight_decay=self.train_cfg.weight_decay, fused=True)
 
+    @property
+    def device(self) -> torch.device:
+        """The policy's device (RunConfig.device): where the learner keeps its own tensors too."""
+        return next(self.policy.parameters()).device
+
     def loss(self, batch) -> tuple[torch.Tensor, dict]:
         return self.policy(batch)
 
     def observe(self, batch) -> dict:
+        """One optimisation step on `batch` (a WindowDataset batch, moved to the policy's device here)."""
         self.policy.train()
+        batch = to_device(batch, self.device)
         loss, info = self.loss(batch)
         info["loss"] = optimizer_step(self.opt, loss, self.train_cfg.grad_clip)
         return info

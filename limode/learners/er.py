@@ -9,7 +9,7 @@ import torch
 from limode.learners import register
 from limode.learners.base import Learner
 from limode.typed import at_least, check_choice, Typed
-from limode.utils import generator_from, generator_state
+from limode.utils import generator_from, generator_state, to_device
 
 
 @dataclass
@@ -72,7 +72,7 @@ class ER(Learner):
     def end_task(self, k, data):
         n = min(self.config.memories_per_task, len(data))
         idx = np.arange(n) if self.config.memory == "first" else self.rng.choice(len(data), n, replace=False)
-        stored = data.batch(idx)
+        stored = to_device(data.batch(idx), self.device)  # the memory lives where the policy trains
         self.bytes_per_task.append(_nbytes(stored))
         self.memory = stored if self.memory is None else _cat(self.memory, stored)
 

@@ -16,6 +16,7 @@ import torch
 from limode.learners import register
 from limode.learners.base import Learner
 from limode.typed import at_least, Typed
+from limode.utils import to_device
 
 
 @dataclass
@@ -75,7 +76,7 @@ class EWC(Learner):
         n = 0
         for batch in data.epoch(self.train_cfg.batch_size, rng, self.config.fisher_batches):
             self.policy.zero_grad(set_to_none=True)
-            nll, _ = self.policy(batch)
+            nll, _ = self.policy(to_device(batch, self.device))
             nll.backward()
             for name, p in params.items():
                 if p.grad is not None:

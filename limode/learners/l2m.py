@@ -105,7 +105,7 @@ class L2M(AdapterLearner):
     def __init__(self, policy, train=None, config=None):
         super().__init__(policy, train, config)
         self.selector = _select_by_key(policy, self.banks)
-        self.old_keys = torch.zeros(0, policy.lang_dim)
+        self.old_keys = torch.zeros(0, policy.lang_dim, device=self.device)
         self.key: torch.nn.Parameter | None = None
 
     def keys(self) -> torch.Tensor:
@@ -118,7 +118,7 @@ class L2M(AdapterLearner):
             init = data.lang[torch.from_numpy(data.task)].mean(0)
         else:
             init = torch.randn(self.policy.lang_dim, generator=torch.Generator().manual_seed(4000 + k))
-        self.key = torch.nn.Parameter(init.clone())
+        self.key = torch.nn.Parameter(init.to(self.device).clone())  # .to: a no-op on the CPU
         for b in self.banks:
             b.add_expert()
         self.selector.keys = self.keys().detach().clone()
@@ -150,7 +150,7 @@ class L2M(AdapterLearner):
     def selected(self, lang: torch.Tensor) -> int:
         """The modulator the query `lang` (D,) or (B, D) picks."""
         self.selector.keys = self.keys().detach().clone()
-        return self.selector.select(torch.as_tensor(lang))
+        return self.selector.select(torch.as_tensor(lang, device=self.device))
 
     def snapshot(self):
         return {"policy": super().snapshot(), "key": self.key.detach().clone()}
@@ -194,7 +194,7 @@ class L2M(AdapterLearner):
 
 def _select_by_key(policy, banks) -> KeySelector:
     """The key table and the hooks on the encoders that pick a modulator by instruction."""
-    table = L2MKeys(policy.lang_dim)
+    table = L2MKeys(policy.lang_dim).to(policy.action_query.device)
     policy.add_module("l2m_keys", table)
     selector = KeySelector(banks, table)
     for enc in policy.encoders.values():

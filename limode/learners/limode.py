@@ -42,7 +42,7 @@ from limode.moe import LiMoEAM
 from limode.policy.adapters import check_placement
 from limode.moe.routing import RoutingInputs
 from limode.typed import at_least, check_choice, Typed
-from limode.utils import generator_from, generator_state, optimizer_step
+from limode.utils import generator_from, generator_state, optimizer_step, to_device
 
 
 @dataclass
@@ -257,7 +257,7 @@ class LiMoDE(AdapterLearner):
             d = routing.dynamics_rows(x.shape[0]) if mod.routing == "top_any" else None
             c = routing.instruction_rows(x.shape[0]) if mod.context_router is not None else None
             pick = (torch.arange(B)[:, None] * r
-                    + torch.randint(0, r, (B, e.replay_tokens_per_window), generator=rng)).reshape(-1)
+                    + torch.randint(0, r, (B, e.replay_tokens_per_window), generator=rng)).reshape(-1).to(x.device)
             rows[id(mod)].append((x[pick].clone(), None if d is None else d[pick].clone(),
                                   None if c is None else c[pick].clone()))
 
@@ -269,7 +269,7 @@ class LiMoDE(AdapterLearner):
                 idx = windows[s:s + chunk].numpy()
                 B = len(idx)
                 seen.clear()
-                self.policy(data.batch(idx))  # the training forward: the tokens the loss reads
+                self.policy(to_device(data.batch(idx), self.device))  # the training forward: the tokens the loss reads
                 if len(seen) != len(self.banks):
                     raise RuntimeError(f"expected one input per LiMoEAM layer, saw {len(seen)} for {len(self.banks)}")
         finally:
@@ -283,7 +283,7 @@ class LiMoDE(AdapterLearner):
             parts = rows[id(b)]
             x, d, c = (None if parts[0][i] is None else torch.cat([p[i] for p in parts]) for i in range(3))
             if cap is not None:
-                x, d, c = (None if t is None else t[cap] for t in (x, d, c))
+                x, d, c = (None if t is None else t[cap.to(t.device)] for t in (x, d, c))
             out.append((x, d, c))
         return out
 

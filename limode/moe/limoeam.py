@@ -205,7 +205,7 @@ class LiMoEAM(ExpertBank):
             if dyn_dim is None:
                 raise ValueError("LiMoEAM routing='top_any' needs dyn_dim (the width of the dynamics features)")
             # M = w . (f_o - f_{o-T}) + b; starts at 0: an expert is active where its logit is > 0
-            self.threshold = nn.Linear(dyn_dim, 1)
+            self.threshold = nn.Linear(dyn_dim, 1, device=base.weight.device)  # beside the layer (a GPU policy's)
             nn.init.zeros_(self.threshold.weight)
             nn.init.zeros_(self.threshold.bias)
             self.threshold.requires_grad_(not frozen_router)

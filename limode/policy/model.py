@@ -101,7 +101,8 @@ class Policy(nn.Module):
         """The frozen tower of `key` on frames (N, H, W, 3) uint8 with their instructions lang (N, D)
         -> (N, feature_dim) float32, in chunks (a task's frames at once would not fit a cache)."""
         enc = self.encoders[key]
-        out = [enc.features(torch.from_numpy(frames[i:i + chunk]), lang[i:i + chunk]).numpy()
+        dev = self.action_query.device  # .to / .cpu: no-ops on the CPU
+        out = [enc.features(torch.from_numpy(frames[i:i + chunk]).to(dev), lang[i:i + chunk].to(dev)).cpu().numpy()
                for i in range(0, len(frames), chunk)]
         return np.concatenate(out).astype(np.float32, copy=False)
 
