@@ -24,6 +24,7 @@ class Registry:
     def __init__(self, kind: str, load: Callable[[], None] | None = None):
         self.kind = kind
         self._load = load
+        self._loading = False
         self._entries: dict[str, Any] = {}
         self.info: dict[str, dict] = {}
 
@@ -45,9 +46,15 @@ class Registry:
         self.info.pop(name, None)
 
     def _loaded(self) -> dict[str, Any]:
-        if self._load is not None:
-            load, self._load = self._load, None
-            load()
+        # a lookup while loading (a registering module asking the registry) sees what is there so
+        # far; a load that fails is tried again on the next lookup, not left half done
+        if self._load is not None and not self._loading:
+            self._loading = True
+            try:
+                self._load()
+                self._load = None
+            finally:
+                self._loading = False
         return self._entries
 
     def __getitem__(self, name: str):

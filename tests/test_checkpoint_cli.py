@@ -258,7 +258,7 @@ def test_a_learner_whose_end_task_changes_the_weights_gets_its_diagonal_re_measu
             assert len(calls) == n_curve + off_diagonal + diagonal_evals
     finally:
         ev.close()
-        LEARNERS.pop("test-perturbing")
+        LEARNERS.unregister("test-perturbing")
 
 
 def test_baselines_from_scratch_start_from_untrained_weights(tmp_path):
