@@ -1,14 +1,12 @@
 """`limode ablate` on a real (smoke) run: rows reuse the run's checkpoints and change one switch."""
 import json
+import shutil
 
 from limode.cli import main
 
 
-def test_ablate_reruns_limode_with_one_switch_per_row(tmp_path, capsys):
-    run = tmp_path / "run"
-    assert main(["run", "--preset", "smoke", "--methods", "limode,tail", "--set", "baseline_backbone=dense",
-                 "--out", str(run)]) == 0
-    capsys.readouterr()
+def test_ablate_reruns_limode_with_one_switch_per_row(smoke_run, tmp_path, capsys):
+    run = shutil.copytree(smoke_run[0], tmp_path / "run")  # `limode run --preset smoke` (conftest.py), ablated in place
     assert main(["ablate", str(run), "--rows", "default,dense,top1", "--tasks", "1", "--jobs", "2"]) == 0
     table = capsys.readouterr().out
     assert "dense" in table and "top1" in table
@@ -25,9 +23,10 @@ def test_ablate_reruns_limode_with_one_switch_per_row(tmp_path, capsys):
     assert "unknown ablation row" in capsys.readouterr().err
 
 
-def test_run_reuses_pretrained_checkpoints_of_the_same_settings(tmp_path, capsys):
+def test_run_reuses_pretrained_checkpoints_of_the_same_settings(smoke_run, tmp_path, capsys):
     common = ["run", "--preset", "smoke", "--methods", "limode", "--jobs", "1"]
-    assert main(common + ["--out", str(tmp_path / "a")]) == 0
+    # a: `limode run --preset smoke` (conftest.py; LiMoDE's job among the other methods'), copied to be edited below
+    shutil.copytree(smoke_run[0], tmp_path / "a")
     assert main(common + ["--pretrained", str(tmp_path / "a"), "--out", str(tmp_path / "b")]) == 0
     a, b = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("a", "b"))
     assert a["methods"]["limode"]["success_matrix"] == b["methods"]["limode"]["success_matrix"]
@@ -46,7 +45,9 @@ def test_run_reuses_pretrained_checkpoints_of_the_same_settings(tmp_path, capsys
     strip(tmp_path / "a" / "run.json", lambda d: d["config"]["policy"])
     assert main(["run", "--resume", str(tmp_path / "a")]) == 0
     strip(tmp_path / "a" / "pretrain" / "dymoes-seed0" / "config.json", lambda d: d["policy"])
-    assert main(common + ["--pretrained", str(tmp_path / "a"), "--out", str(tmp_path / "e")]) == 0
+    # (one epoch, in-process rollouts: only the backbone's reuse is checked here)
+    assert main(common + ["--pretrained", str(tmp_path / "a"), "--set", "lifelong.epochs=1", "--workers", "1",
+                          "--out", str(tmp_path / "e")]) == 0
     assert not (tmp_path / "e" / "pretrain").exists()
     capsys.readouterr()
     # --pretrained must name a run directory holding every backbone the methods need
@@ -57,6 +58,7 @@ def test_run_reuses_pretrained_checkpoints_of_the_same_settings(tmp_path, capsys
                          (empty, "lacks dymoes-seed0")):
         assert main(common + ["--pretrained", str(given), "--out", str(tmp_path / "d")]) == 2
         assert words in capsys.readouterr().err and not (tmp_path / "d").exists()
+    shutil.rmtree(tmp_path / "a" / "pretrain" / "dense-seed0")  # as a LiMoDE-only run leaves it: no dense backbone
     assert main(["run", "--preset", "smoke", "--methods", "limode,seqft", "--pretrained", str(tmp_path / "a"),
                  "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err

@@ -11,11 +11,8 @@ from limode.cli import main
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("an") / "run"
-    assert main(["run", "--preset", "smoke", "--methods", "limode", "--set", "lifelong.epochs=1", "--set",
-                 "eval.episodes=1", "--out", str(out)]) == 0
-    return out
+def run(smoke_run):
+    return smoke_run[0]  # `limode run --preset smoke` (conftest.py); analyze writes to its own --out
 
 
 def test_phases_follow_the_gripper_command():

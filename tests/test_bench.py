@@ -44,7 +44,10 @@ def test_bench_small_policy_writes_ratios(tmp_path):
 
 def test_bench_cli(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    assert main(["bench", "--repeats", "3", "--json", str(out)]) == 0
+    # the smallest timing (one run per model, one round, batch 2, 4 evaluation episodes): the command's rows
+    # and output are checked here, the timings' ratios by test_bench_small_policy_writes_ratios
+    assert main(["bench", "--repeats", "1", "--rounds", "1", "--train-batch", "2", "--eval-episodes", "4",
+                 "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "limode_stage2_10" in text and "episodes/s" in text and "samples/s" in text
     assert "100 experts: control step" in text  # the 100 / 10 ratios are printed
@@ -63,7 +66,7 @@ def test_paper_preset_runs_on_a_tiny_random_clip():
     tiny CLIP; the output names the CLIP it used."""
     from limode.tools.bench import format_bench, run_bench
 
-    res = run_bench("paper", repeats=2, warmup=1, clip="tiny", train_batch=2)
+    res = run_bench("paper", repeats=1, warmup=1, clip="tiny", train_batch=1, rounds=1)  # timings unchecked here
     assert res["clip"] == "tiny" and res["clip_pretrained"] is False
     m = res["models"]
     assert m["tail"]["trainable_params"] < m["limode_stage2_10"]["trainable_params"] < m["dense"]["trainable_params"]

@@ -126,10 +126,8 @@ def test_cli_rejects_bad_names(tmp_path, capsys):
     assert not (tmp_path / "r").exists()  # nothing written on bad input
 
 
-def test_smoke_run_end_to_end(tmp_path, capsys):
-    out = tmp_path / "smoke"
-    assert main(["run", "--preset", "smoke", "--out", str(out)]) == 0
-    table = capsys.readouterr().out
+def test_smoke_run_end_to_end(smoke_run, tmp_path):
+    out, table = smoke_run  # `limode run --preset smoke --out DIR` (conftest.py) and what it printed
     header = next(line for line in table.splitlines() if "FWT" in line)
     assert "limode" in table and all(c in header.split() for c in ("NBT", "NBT@sel", "final", "AUC", "drop"))
     res = json.loads((out / "results.json").read_text())
@@ -270,7 +268,8 @@ def test_baselines_from_scratch_start_from_untrained_weights(tmp_path):
 
     out = tmp_path / "r"
     assert main(["run", "--preset", "smoke", "--methods", "seqft,limode", "--set", "baseline_backbone=scratch",
-                 "--set", "lifelong.epochs=1", "--set", "limode.probe_forgetting=true", "--out", str(out)]) == 0
+                 "--set", "lifelong.epochs=1", "--set", "limode.probe_forgetting=true", "--workers", "1",
+                 "--out", str(out)]) == 0
     cfg = get_preset("smoke")
     seed_everything(0)
     fresh = make_policy(cfg, get_benchmark("metaworld"), "scratch").state_dict()

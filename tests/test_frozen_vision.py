@@ -85,7 +85,8 @@ def test_an_image_run_with_frozen_vision_end_to_end(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["run", "--preset", "smoke", "--obs-mode", "image", "--set", "policy.image_size=16",
                  "--set", "policy.frozen_vision=true", "--set", "data.demos_per_task=3", "--set", "lifelong.epochs=2",
-                 "--set", "lifelong.eval_every=2", "--episodes", "1", "--methods", "limode,er", "--out", str(out)]) == 0
+                 "--set", "lifelong.eval_every=2", "--episodes", "1", "--workers", "1", "--methods", "limode,er",
+                 "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["config"]["policy"]["frozen_vision"] and res["config"]["policy"]["obs_mode"] == "image"
     er = res["methods"]["er"]

@@ -118,7 +118,7 @@ def test_evaluator_runs_a_policy_on_libero(bench):
         ev.close()
 
 
-def test_recorded_demos_never_start_from_an_eval_init_state(bench, tmp_path):
+def test_recorded_demos_never_start_from_an_eval_init_state(bench, env, tmp_path):
     """`limode demos` for LIBERO: the scripted expert's episode is kept in the official layout, and
     its first state is none of the suite's fixed init states (those are kept for evaluation)."""
     from limode.recording import record_task
@@ -133,19 +133,15 @@ def test_recorded_demos_never_start_from_an_eval_init_state(bench, tmp_path):
         assert {"joint_states", "gripper_states", "ee_pos", "ee_ori", "ee_states", "object"} <= set(g["demo_0/obs"])
         start = g["demo_0/states"][0]
     inits = init_states(TASK)
-    env = bench.make_env(TASK, "state")
-    try:
-        m = env.control.sim.model
-        adr = np.array([m.jnt_qposadr[m.joint(f"{n}_joint0").id] for n in env._objects])
-        cols = (1 + adr[:, None] + np.arange(2)[None]).ravel()  # objects' xy in the flattened state (time first)
+    m = env.control.sim.model  # the module's env of the task (a second one costs seconds)
+    adr = np.array([m.jnt_qposadr[m.joint(f"{n}_joint0").id] for n in env._objects])
+    cols = (1 + adr[:, None] + np.arange(2)[None]).ravel()  # objects' xy in the flattened state (time first)
 
-        def gap(state):  # per init state: the largest object xy offset (settling barely moves xy)
-            return np.abs(inits[:, cols] - state[cols]).max(axis=1)
+    def gap(state):  # per init state: the largest object xy offset (settling barely moves xy)
+        return np.abs(inits[:, cols] - state[cols]).max(axis=1)
 
-        env.reset(bench.eval_seed(TASK, 3))  # the metric recognises an eval start ...
-        assert gap(env.sim_state()).argmin() == 3 and gap(env.sim_state()).min() < 1e-3
-    finally:
-        env.close()
+    env.reset(bench.eval_seed(TASK, 3))  # the metric recognises an eval start ...
+    assert gap(env.sim_state()).argmin() == 3 and gap(env.sim_state()).min() < 1e-3
     g = gap(start)  # ... and the demo starts from none of them
     assert g.min() > 2e-3, f"demo starts {g.min():.4f} m from init state {g.argmin()}"
     demos = bench.read_demos(path, "state", 128)

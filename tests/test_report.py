@@ -26,7 +26,7 @@ def _browser_dom(path) -> str:
 def two_runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     args = ["run", "--preset", "smoke", "--methods", "limode,er", "--set", "lifelong.epochs=1", "--set",
-            "eval.episodes=1"]
+            "eval.episodes=1", "--workers", "1"]
     assert main(args + ["--out", str(root / "a")]) == 0
     assert main(args + ["--seeds", "0,1", "--out", str(root / "b")]) == 0
     return root / "a", root / "b"

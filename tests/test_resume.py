@@ -44,10 +44,10 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def _run_and_kill(out: Path, when, timeout: float = 300) -> None:
-    """Start `limode run`, SIGKILL the parent alone once when(out) holds, check its workers die."""
+def _run_and_kill(args: list[str], out: Path, when, timeout: float = 300) -> None:
+    """Start `limode ARGS`, SIGKILL the parent alone once when(out) holds, check its workers die."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "limode.cli", *ARGS, "--out", str(out)], env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "limode.cli", *args], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
     while not when(out):
@@ -107,12 +107,15 @@ KILL_POINTS = {
 }
 
 
-@pytest.mark.parametrize("point", list(KILL_POINTS))
-def test_killed_run_resumes_to_the_uninterrupted_results(reference, tmp_path, point):
+def test_killed_run_resumes_to_the_uninterrupted_results(reference, tmp_path):
+    """One run killed at each point in turn (the first kill by `limode run`, the later ones by the
+    `--resume` that continued it), then resumed to its end."""
     out = tmp_path / "run"
-    _run_and_kill(out, KILL_POINTS[point])
-    assert not (out / "results.json").exists()
-    assert main(ARGS + ["--out", str(out)]) == 2  # an unfinished run is not overwritten
+    for i, when in enumerate(KILL_POINTS.values()):
+        _run_and_kill(["run", "--resume", str(out)] if i else [*ARGS, "--out", str(out)], out, when)
+        assert not (out / "results.json").exists()
+        if not i:
+            assert main(ARGS + ["--out", str(out)]) == 2  # an unfinished run is not overwritten
     assert main(["run", "--resume", str(out)]) == 0
     got, want = (json.loads((d / "results.json").read_text()) for d in (out, reference))
     assert got["resumed"] is True
@@ -158,7 +161,8 @@ def test_lifelong_command_resumes_from_its_saved_state(reference, tmp_path):
     import shutil
 
     ck = reference / "pretrain" / "dymoes-seed0"
-    common = ["lifelong", "--preset", "smoke", "--method", "limode", "--checkpoint", str(ck)]
+    # rollouts in this process (--workers 1): the saved state is what is tested, not the rollout pool
+    common = ["lifelong", "--preset", "smoke", "--method", "limode", "--checkpoint", str(ck), "--workers", "1"]
     full, cut = tmp_path / "full", tmp_path / "cut"
     assert main(common + ["--out", str(full)]) == 0
     assert main(common + ["--out", str(full)]) == 2  # not overwritten
@@ -229,7 +233,7 @@ def test_a_moved_run_resumes_and_a_foreign_record_is_refused(reference, tmp_path
     assert main(["run", "--resume", str(moved)]) == 0
     assert _strip(json.loads((moved / "results.json").read_text())["methods"]) == _strip(before["methods"])
     other = tmp_path / "other"
-    assert main(["run", "--preset", "smoke", "--methods", "er", "--set", "lifelong.epochs=1",
+    assert main(["run", "--preset", "smoke", "--methods", "er", "--set", "lifelong.epochs=1", "--workers", "1",
                  "--out", str(other)]) == 0
     shutil.copy(other / "records" / "er-seed0.json", moved / "records" / "er-seed0.json")
     assert main(["run", "--resume", str(moved)]) == 2
@@ -246,7 +250,8 @@ def test_a_live_run_directory_is_locked_against_a_second_process(tmp_path):
     """Two real processes started at once on one new directory: exactly one runs, the other is
     refused; while the winner lives, neither a new run nor --resume may use its directory."""
     out = tmp_path / "run"
-    procs = [_start(ARGS + ["--out", str(out)]) for _ in range(2)]
+    args = ["run", "--preset", "smoke", "--jobs", "1", "--workers", "1"]  # one process each: the lock is the parent's
+    procs = [_start(args + ["--out", str(out)]) for _ in range(2)]
     try:
         t0 = time.time()
         while all(p.poll() is None for p in procs):
@@ -260,9 +265,9 @@ def test_a_live_run_directory_is_locked_against_a_second_process(tmp_path):
         assert winner.poll() is None
         while not (out / "run.json").exists():
             time.sleep(0.05)
-        for args in (["run", "--resume", str(out)], ARGS + ["--out", str(out)]):
-            r = subprocess.run([sys.executable, "-W", "ignore", "-m", "limode", *args], capture_output=True, text=True,
-                               timeout=120)
+        for again in (["run", "--resume", str(out)], args + ["--out", str(out)]):
+            r = subprocess.run([sys.executable, "-W", "ignore", "-m", "limode", *again], capture_output=True,
+                               text=True, timeout=120)
             assert r.returncode == 2 and f"(pid {winner.pid})" in r.stderr, r.stderr[-2000:]
         assert winner.poll() is None  # untouched by the refused ones
     finally:
@@ -341,7 +346,7 @@ def test_heldout_demos_measure_the_fit_and_change_nothing_else(reference, tmp_pa
     import math
 
     ck = reference / "pretrain" / "dense-seed0"
-    common = ["lifelong", "--preset", "smoke", "--method", "tail", "--checkpoint", str(ck)]
+    common = ["lifelong", "--preset", "smoke", "--method", "tail", "--checkpoint", str(ck), "--workers", "1"]
     assert main(common + ["--out", str(tmp_path / "plain")]) == 0
     assert main(common + ["--out", str(tmp_path / "fit"), "--set", "data.heldout_demos=2"]) == 0
     plain, fit = (json.loads((tmp_path / d / "results.json").read_text())["methods"]["tail"] for d in ("plain", "fit"))

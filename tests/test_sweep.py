@@ -41,7 +41,7 @@ def cfg_default_dymoes():
 def test_sweep_runs_cells_on_ray_and_skips_finished_ones(tmp_path, capsys):
     out = tmp_path / "sw"
     args = ["sweep", "--preset", "smoke", "--grid", "limode.top_k=1,2", "--seeds", "0,1", "--methods", "limode",
-            "--set", "lifelong.epochs=1", "--set", "eval.episodes=1", "--out", str(out)]
+            "--set", "lifelong.epochs=1", "--set", "eval.episodes=1", "--set", "eval.workers=1", "--out", str(out)]
     assert main(args + ["--grid", "limode.rank=zero"]) == 2  # a bad value: refused before Ray starts
     assert "LiMoDEConfig.rank" in capsys.readouterr().err and not out.exists()
     assert main(args) == 0

@@ -69,7 +69,8 @@ def cmd_bench(args) -> None:
     else:
         res = bench.run_bench(args.preset, repeats=args.repeats, rounds=args.rounds, device=args.device,
                               train_batch=args.train_batch, compile=args.compile,
-                              throughput=False if args.no_throughput else None, clip=args.clip, progress=progress)
+                              throughput=False if args.no_throughput else None, clip=args.clip, progress=progress,
+                              eval_episodes=args.eval_episodes)
         print(bench.format_bench(res))
     if args.json:
         from limode.utils import write_json_atomic
@@ -140,6 +141,8 @@ def register(sub, methods: list[str]) -> None:
     p.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     p.add_argument("--train-batch", type=int_in(1), help="training-step batch (default 32; paper preset on a CPU: 2)")
     p.add_argument("--compile", action="store_true", help="torch.compile the control step")
+    p.add_argument("--eval-episodes", type=int_in(1), default=8,
+                   help="episodes per worker count of the evaluation row (default 8; timed after one warm-up pass)")
     p.add_argument("--no-throughput", action="store_true", help="skip the data-loader, evaluation and env-step rows")
     p.add_argument("--serve", action="store_true", help="instead: `limode serve` on loopback, latency percentiles "
                    "and throughput at 1 / 8 / 32 clients")

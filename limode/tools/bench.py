@@ -361,7 +361,8 @@ def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int
 
 def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: RunConfig | None = None,
               device: str | None = None, train_batch: int | None = None, compile: bool = False,
-              throughput: bool | None = None, progress=None, clip: str | None = None, rounds: int = 5) -> dict:
+              throughput: bool | None = None, progress=None, clip: str | None = None, rounds: int = 5,
+              eval_episodes: int = 8) -> dict:
     s = setup(preset, clip) if cfg is None else BenchSetup(cfg, _shapes_of(cfg), 4)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     amp = device.startswith("cuda")  # bf16 autocast on a GPU
@@ -429,7 +430,8 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
            "replay_mb_per_task": replay / 2**20, "replay_rows_per_task": stored, "scaling": scaling}
     if throughput if throughput is not None else preset == "small":
         res["data_loader"] = data_loader_throughput(s, rows["limode_stage2_10"]["train_step_ms"] / 1e3, 32)
-        res["eval_episodes_per_s"] = eval_throughput(models["limode_stage2_10"][0]) if preset == "small" else None
+        res["eval_episodes"] = eval_episodes
+        res["eval_episodes_per_s"] = eval_throughput(models["limode_stage2_10"][0], episodes=eval_episodes) if preset == "small" else None
         res["env_step"] = env_step_cost() if preset == "small" else None
     return res
 
