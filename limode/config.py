@@ -285,8 +285,9 @@ def smoke() -> RunConfig:
 
 @preset
 def quick() -> RunConfig:
-    """Default of `limode run`: 10 base tasks, the first 5 CW10 tasks, 4 methods, minutes on 2 CPU
-    cores. Reduced against the paper's protocol to fit: 300 optimisation steps per task (6
+    """Default of `limode run`: 10 base tasks, the first 3 CW10 tasks, 4 methods, minutes on 2 CPU
+    cores (each of the 3 learnable by some method; the first k tasks of a run are computed as a
+    k-task run's, so its rows are the first 3 of the 5-task run it replaced). Reduced against the paper's protocol to fit: 300 optimisation steps per task (6
     epochs of at most 50 batches), evaluation every 3 epochs with a step cap of 1.5x the mean
     demo length, one seed, 10 episodes. The paper's comparison: baselines on the dense
     backbone, LiMoDE on DyMoES (the two pre-trainings run side by side as 2 jobs)."""
@@ -295,7 +296,7 @@ def quick() -> RunConfig:
     return RunConfig(
         name="quick",
         base_tasks=BASE_TASKS[::4],
-        lifelong_tasks=CW10[:5],
+        lifelong_tasks=CW10[:3],
         methods=("limode", "seqft", "er", "tail"),
         # dropout off: its masks are a large share of a small policy's step on a CPU
         policy=PolicyConfig(embed_dim=64, n_layers=4, n_heads=4, history=10, dropout=0.0,

@@ -217,11 +217,16 @@ class _Jobs:
     """The schedule of `run`'s jobs: with cfg.jobs > 1 a pool of that many processes (one torch
     thread and in-process rollouts each), else this process with the run's evaluator (its
     rollout workers, each job when its result is first needed); `pretrain` / `lifelong` return
-    futures either way, `lifelong` taking its checkpoint as a future too."""
+    futures either way, `lifelong` taking its checkpoint as a future too. In a pool, a job is
+    handed to a process only when one is free, the first-asked of the jobs whose backbone is
+    ready (the longest first, as `run` asks), so a backbone finished early starts its jobs at
+    once and a queue never holds a short job in front of a long one; `wait()` runs the pool."""
 
     def __init__(self, cfg: RunConfig, bench, out: Path, base: dict, life: dict):
         self.cfg, self.bench, self.out, self.base, self.life = cfg, bench, out, base, life
         self.pool = self.evaluator = None
+        self.waiting: list = []  # (job's future, its checkpoint: None, a path or a future, fn, args(path)), asked order
+        self.running: dict = {}  # pool future -> the job's future
 
     def __enter__(self):
         if self.cfg.jobs > 1:
@@ -239,16 +244,53 @@ class _Jobs:
             else:  # a failed job or Ctrl-C: drop the queued jobs and stop the running ones
                 stop_pool(self.pool)
 
+    def _ask(self, fn, args, ckpt=None):
+        import concurrent.futures as cf
+
+        fut = cf.Future()
+        self.waiting.append((fut, ckpt, fn, args))
+        self._dispatch()
+        return fut
+
+    def _dispatch(self) -> None:
+        """Fill the free processes with the first-asked jobs whose checkpoint is there."""
+        for item in list(self.waiting):
+            if len(self.running) >= self.cfg.jobs:
+                return
+            fut, ckpt, fn, args = item
+            if hasattr(ckpt, "done"):
+                if not ckpt.done():
+                    continue
+                if ckpt.exception() is not None:  # its backbone failed: so does the job
+                    self.waiting.remove(item)
+                    fut.set_exception(ckpt.exception())
+                    continue
+            self.waiting.remove(item)
+            self.running[self.pool.submit(fn, *args(ckpt.result() if hasattr(ckpt, "done") else ckpt))] = fut
+
+    def wait(self) -> None:
+        """A pool: run it until every job asked for has finished (raises the first failure)."""
+        import concurrent.futures as cf
+
+        while self.running:
+            done, _ = cf.wait(list(self.running), return_when=cf.FIRST_COMPLETED)
+            for f in done:
+                job = self.running.pop(f)
+                if f.exception() is not None:
+                    raise f.exception()
+                job.set_result(f.result())
+            self._dispatch()
+        assert not self.waiting, "jobs left waiting on a backbone that never finished"
+
     def pretrain(self, backbone: str, seed: int):
         if self.pool is not None:
-            return self.pool.submit(_pretrain_job, self.cfg.to_dict(), backbone, seed, str(self.out), list(self.base))
+            return self._ask(_pretrain_job, lambda _: (self.cfg.to_dict(), backbone, seed, str(self.out), list(self.base)))
         return _Inline(lambda: str(pretrain(self.cfg, self.bench, backbone, seed, self.base, self.out)))
 
     def lifelong(self, method: str, seed: int, ckpt):
         """`ckpt`: the backbone's path, or the future of its pre-training."""
         if self.pool is not None:
-            ckpt = ckpt.result() if hasattr(ckpt, "result") else ckpt
-            return self.pool.submit(_lifelong_job, self.cfg.to_dict(), method, seed, ckpt, str(self.out))
+            return self._ask(_lifelong_job, lambda path: (self.cfg.to_dict(), method, seed, path, str(self.out)), ckpt)
         return _Inline(lambda c: lifelong(self.cfg, self.bench, method, seed, Path(c), self.life, self.evaluator,
                                           self.out), ckpt)
 
@@ -321,6 +363,7 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
                     if (s, m) not in done:
                         key = (s, backbone_of(m, cfg))
                         futs[(s, m)] = jobs.lifelong(m, s, str(reused[key]) if key in reused else pre[key])
+            jobs.wait()
             for s in cfg.seeds:
                 for m in cfg.methods:
                     per_method[m].append(done[(s, m)] if (s, m) in done else futs[(s, m)].result())

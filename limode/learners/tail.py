@@ -32,6 +32,7 @@ class TAILConfig(Typed):
 class TAIL(AdapterLearner):
     name = "tail"
     told = "task id"
+    cost = 1.1  # its LoRA wrappers make a step dearer than SeqFT's
     Config = TAILConfig
     adapter_kinds = ("tasklora",)
 
