@@ -277,6 +277,7 @@ class _Jobs:
             for f in done:
                 job = self.running.pop(f)
                 if f.exception() is not None:
+                    job.set_exception(f.exception())
                     raise f.exception()
                 job.set_result(f.result())
             self._dispatch()
