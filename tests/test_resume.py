@@ -345,11 +345,18 @@ def test_heldout_demos_measure_the_fit_and_change_nothing_else(reference, tmp_pa
     matrix, curves and weights are those of the run without the measurement."""
     import math
 
+    from limode.eval.report import format_fit
+
     ck = reference / "pretrain" / "dense-seed0"
     common = ["lifelong", "--preset", "smoke", "--method", "tail", "--checkpoint", str(ck), "--workers", "1"]
     assert main(common + ["--out", str(tmp_path / "plain")]) == 0
     assert main(common + ["--out", str(tmp_path / "fit"), "--set", "data.heldout_demos=2"]) == 0
-    plain, fit = (json.loads((tmp_path / d / "results.json").read_text())["methods"]["tail"] for d in ("plain", "fit"))
+    whole = {d: json.loads((tmp_path / d / "results.json").read_text()) for d in ("plain", "fit")}
+    plain, fit = (whole[d]["methods"]["tail"] for d in ("plain", "fit"))
+    # the fit table (`limode run` / `lifelong` print it): a row per task with its two NLLs and their gap
+    table, r0 = format_fit(whole["fit"]).splitlines(), fit["per_seed"][0]["fit"][0]
+    assert format_fit(whole["plain"]) == "" and len(table) == 2 + 2 + 1
+    assert f"{r0['train_nll_selected']:.3f}" in table[2] and f"{r0['heldout_nll_selected']:.3f}" in table[2]
     rows = fit["per_seed"][0].pop("fit")
     assert len(rows) == 2
     for r in rows:

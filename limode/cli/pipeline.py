@@ -12,7 +12,7 @@ from limode.cli.options import (add_common, add_config_flags, add_field_flag, bu
 
 
 def cmd_run(args) -> None:
-    from limode.eval.report import format_table
+    from limode.eval.report import format_fit, format_table
     from limode.engine.run import run
 
     if args.resume:
@@ -24,6 +24,8 @@ def cmd_run(args) -> None:
     args.resume_hint, args.run_dir = f"limode run --resume {out}", out
     results = run(cfg, out, Path(pretrained) if pretrained else None, resume=bool(args.resume))
     print(format_table(results))
+    if fit := format_fit(results):
+        print(fit)
     print(f"wall time {results['wall_s']:.0f} s; results in {out / 'results.json'}")
 
 
@@ -49,7 +51,7 @@ def cmd_pretrain(args) -> None:
 
 def cmd_lifelong(args) -> None:
     from limode.config import reject_stage1_settings
-    from limode.eval.report import format_table
+    from limode.eval.report import format_fit, format_table
     from limode.engine.run import run_lifelong
 
     if args.resume:
@@ -66,6 +68,8 @@ def cmd_lifelong(args) -> None:
                            resume=bool(args.resume))
     method, seed = next(iter(results["methods"])), results["seeds"][0]
     print(format_table(results))
+    if fit := format_fit(results):
+        print(fit)
     print(f"results in {out / 'results.json'}; final checkpoint in {out / method / f'seed{seed}'}")
 
 

@@ -77,5 +77,32 @@ def format_table(results: dict) -> str:
     return "\n".join(rows)
 
 
+def format_fit(results: dict) -> str:
+    """The fit of each method (runs with data.heldout_demos > 0), so that learning less can be told
+    apart as underfitting or as the same loss and worse rollouts: per task, the BC negative
+    log-likelihood (lower is better) on the task's training windows and on its held-out demos at
+    the selected checkpoint, beside the selected success; means over the seeds that have it.
+    Empty when no method measured it."""
+    rows = []
+    for m, rec in results["methods"].items():
+        seeds = [r for r in rec["per_seed"] if r.get("fit")]
+        if not seeds:
+            continue
+        if not rows:
+            rows = [f"{'fit (BC NLL at the selected checkpoint; mean over seeds)':<58}",
+                    f"{'method':<12} {'task':<22} {'train':>8} {'held-out':>9} {'gap':>7} {'selected':>9}"]
+        for k, task in enumerate(rec["tasks"]):
+            tr = float(np.mean([r["fit"][k]["train_nll_selected"] for r in seeds]))
+            ho = float(np.mean([r["fit"][k]["heldout_nll_selected"] for r in seeds]))
+            sel = float(np.mean([r["selected"][k] for r in seeds]))
+            rows.append(f"{m:<12} {task:<22} {tr:>8.3f} {ho:>9.3f} {ho - tr:>7.3f} {sel:>9.2f}")
+        tr = np.mean([f["train_nll_selected"] for r in seeds for f in r["fit"]])
+        ho = np.mean([f["heldout_nll_selected"] for r in seeds for f in r["fit"]])
+        sel = np.mean([x for r in seeds for x in r["selected"]])
+        rows.append(f"{m:<12} {'(all tasks)':<22} {tr:>8.3f} {ho:>9.3f} {ho - tr:>7.3f} {sel:>9.2f}"
+                    f"  ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
+    return "\n".join(rows)
+
+
 # the groups of the metric table, by what a method is told at evaluation (Learner.told)
 TOLD_ORDER = ("nothing", "instruction lookup", "task id", "all data")
