@@ -14,7 +14,7 @@ import torch  # noqa: E402
 
 torch.set_num_threads(2)
 
-# pytest-xdist (.ci/run: `-n 2 --dist loadgroup`): each file is one unit of work, run by one worker
+# pytest-xdist (.ci/run: `-n 2 --dist loadgroup --no-loadscope-reorder`, which keeps the order below): each file is one unit of work, run by one worker
 # (its module fixtures built once), except the files of a group below, which share a session fixture
 # and so go to one worker together; the longest units are handed out first
 GROUPS = {"test_checkpoint_cli.py": "smoke_run", "test_ablations.py": "smoke_run", "test_analyze.py": "smoke_run"}

@@ -45,12 +45,16 @@ def _alive(pid: int) -> bool:
 
 
 def _run_and_kill(args: list[str], out: Path, when, timeout: float = 300) -> None:
-    """Start `limode ARGS`, SIGKILL the parent alone once when(out) holds, check its workers die."""
+    """Start `limode ARGS`, SIGKILL the parent alone once when(out, records there before it
+    started) holds (never before it starts: the kill is inside this process's work), check its
+    workers die."""
+    before = {p.name for p in (out / "records").glob("*.json")}
+    assert not when(out, before), "the kill point holds before the process starts"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "limode.cli", *args], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     t0 = time.time()
-    while not when(out):
+    while not when(out, before):
         assert proc.poll() is None, f"the run ended before the kill point: {proc.stderr.read().decode()[-2000:]}"
         assert time.time() - t0 < timeout
         time.sleep(0.02)
@@ -100,10 +104,10 @@ def reference(tmp_path_factory):
     return out
 
 
-KILL_POINTS = {
-    "during pre-training": lambda out: (out / "log.jsonl").exists() and "pretrain_epoch" in (out / "log.jsonl").read_text(),
-    "after a task, mid-job": lambda out: (out / "state" / "limode-seed0" / "state.json").exists(),
-    "after a finished job": lambda out: (out / "records" / "er-seed0.json").exists(),
+KILL_POINTS = {  # (run directory, the records it held when the killed process started)
+    "during pre-training": lambda out, _: (out / "log.jsonl").exists() and "pretrain_epoch" in (out / "log.jsonl").read_text(),
+    "after a task, mid-job": lambda out, _: (out / "state" / "limode-seed0" / "state.json").exists(),
+    "after a finished job": lambda out, before: bool({p.name for p in (out / "records").glob("*.json")} - before),
 }
 
 

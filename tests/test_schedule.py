@@ -18,11 +18,12 @@ def _jobs(n: int):
 
 
 def test_a_ready_job_is_not_held_behind_one_whose_backbone_is_still_training():
-    jobs, started, gate = _jobs(1), [], threading.Event()
+    jobs, started, gate, running = _jobs(1), [], threading.Event(), threading.Event()
 
     def job(name, ckpt=None):
         started.append((name, ckpt))
         if name == "pretrain dymoes":
+            running.set()
             gate.wait(10)
         return f"ckpt-{name.split()[-1]}"
 
@@ -30,7 +31,7 @@ def test_a_ready_job_is_not_held_behind_one_whose_backbone_is_still_training():
         dymoes = jobs._ask(job, lambda _: ("pretrain dymoes",))
         limode = jobs._ask(job, lambda p: ("limode", p), dymoes)  # asked first: the longest job
         er = jobs._ask(job, lambda p: ("er", p), "ckpt-dense")  # its backbone is already there
-        assert started == [("pretrain dymoes", None)]  # one process: the rest wait for it
+        assert running.wait(10) and started == [("pretrain dymoes", None)]  # one process: the rest wait for it
         gate.set()
         jobs.wait()
         # the process freed by the pre-training takes LiMoDE (first asked, now ready), then ER

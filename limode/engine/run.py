@@ -281,7 +281,8 @@ class _Jobs:
                     raise f.exception()
                 job.set_result(f.result())
             self._dispatch()
-        assert not self.waiting, "jobs left waiting on a backbone that never finished"
+        if self.waiting:
+            raise RuntimeError(f"{len(self.waiting)} job(s) left waiting on a backbone that never finished")
 
     def pretrain(self, backbone: str, seed: int):
         if self.pool is not None:

@@ -88,18 +88,19 @@ def format_fit(results: dict) -> str:
         seeds = [r for r in rec["per_seed"] if r.get("fit")]
         if not seeds:
             continue
+        w = max(22, *(len(t) for t in rec["tasks"]))
         if not rows:
-            rows = [f"{'fit (BC NLL at the selected checkpoint; mean over seeds)':<58}",
-                    f"{'method':<12} {'task':<22} {'train':>8} {'held-out':>9} {'gap':>7} {'selected':>9}"]
+            rows = ["fit (BC NLL at the selected checkpoint; mean over seeds)",
+                    f"{'method':<12} {'task':<{w}} {'train':>8} {'held-out':>9} {'gap':>7} {'selected':>9}"]
         for k, task in enumerate(rec["tasks"]):
             tr = float(np.mean([r["fit"][k]["train_nll_selected"] for r in seeds]))
             ho = float(np.mean([r["fit"][k]["heldout_nll_selected"] for r in seeds]))
             sel = float(np.mean([r["selected"][k] for r in seeds]))
-            rows.append(f"{m:<12} {task:<22} {tr:>8.3f} {ho:>9.3f} {ho - tr:>7.3f} {sel:>9.2f}")
+            rows.append(f"{m:<12} {task:<{w}} {tr:>8.3f} {ho:>9.3f} {ho - tr:>7.3f} {sel:>9.2f}")
         tr = np.mean([f["train_nll_selected"] for r in seeds for f in r["fit"]])
         ho = np.mean([f["heldout_nll_selected"] for r in seeds for f in r["fit"]])
         sel = np.mean([x for r in seeds for x in r["selected"]])
-        rows.append(f"{m:<12} {'(all tasks)':<22} {tr:>8.3f} {ho:>9.3f} {ho - tr:>7.3f} {sel:>9.2f}"
+        rows.append(f"{m:<12} {'(all tasks)':<{w}} {tr:>8.3f} {ho:>9.3f} {ho - tr:>7.3f} {sel:>9.2f}"
                     f"  ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
     return "\n".join(rows)
 
