@@ -383,7 +383,8 @@ def checkpoint_identity(directory: Path) -> str:
 LATER_FIELDS = {("policy", "frozen_vision"): False, ("data", "heldout_demos"): 0,
                 ("learners", "limode_plus", "expert_init"): "zero",
                 ("learners", "limode_plus", "expert_lr_ratio"): 1.0,
-                ("learners", "limode_plus", "replay_new_weight"): 1.0, ("device",): "cpu"}
+                ("learners", "limode_plus", "replay_new_weight"): 1.0,
+                ("learners", "limode_plus", "replay_anchor"): 0.0, ("device",): "cpu"}
 
 
 def without_later_defaults(config: dict) -> dict:

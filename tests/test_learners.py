@@ -760,3 +760,42 @@ def test_diagnostics_are_protocols_of_the_learners_that_have_them():
     assert has["er"] == (True, False) and has["limode"] == (True, True) and has["limode_plus"] == (True, True)
     assert has["seqft"] == (False, False) and has["tail"] == (False, False)
     assert replay_bytes(make("seqft")[0]) == []
+
+
+def test_limode_plus_replay_anchor_adds_the_new_tasks_bc_loss_to_each_replay_step():
+    """replay_anchor: an after-task replay step minimises L_RS plus anchor x the BC loss of a batch
+    of the task just learned (drawn from the learner's generator); with a strong anchor the replay
+    leaves the new task's BC loss lower than the plain replay does; 0 is LiMoDE's step."""
+    from limode.engine.lifelong import bc_nll
+
+    ds, lang = [demos(0), demos(1)], np.eye(3, dtype=np.float32)
+    after = {}
+    for anchor in (0.0, 100.0):
+        learner, c = make("limode_plus")
+        learner.config.replay_anchor = anchor
+        learner.config.post_replay_epochs = 4
+        for k in range(2):
+            data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+            _fit(learner, data, k, epochs=3, seed=k)
+            if k == 1:
+                picks = learner.replay_picks()
+                plain = learner.post_replay_step_loss(picks, None)
+                learner._anchor = data
+                learner.policy.eval()  # (no dropout masks: the two forwards below must be the same)
+                state = learner.rng.bit_generator.state
+                got = learner.post_replay_step_loss(picks, None)
+                learner.rng.bit_generator.state = state
+                idx = learner.rng.choice(len(data), size=min(c.lifelong.batch_size, len(data)), replace=False)
+                want = learner.replay_loss(picks, None) + anchor * learner.policy(data.batch(idx))[0]
+                torch.testing.assert_close(got, want)
+                if anchor == 0.0:
+                    assert torch.equal(got, plain)
+                learner._anchor = None
+                learner.policy.train()
+            learner.end_task(k, data)
+        assert all(p.grad is None for p in learner.policy.parameters())  # the anchor's gradients are dropped
+        assert getattr(learner, "_anchor", None) is None
+        after[anchor] = bc_nll(learner.policy_for_task(1), data)
+    assert after[100.0] < after[0.0]
+    with pytest.raises(ValueError, match="replay_anchor"):
+        RunConfig(learners={"limode_plus": {"replay_anchor": -1.0}})

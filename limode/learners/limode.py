@@ -374,7 +374,7 @@ class LiMoDE(AdapterLearner):
                 perms = [np.resize(self.rng.permutation(m), steps * bs) for m in sizes]
                 for s in range(steps):
                     picks = [torch.from_numpy(p[s * bs:(s + 1) * bs]) for p in perms]
-                    optimizer_step(opt, self.replay_loss(picks, tw), self.train_cfg.grad_clip)
+                    optimizer_step(opt, self.post_replay_step_loss(picks, tw), self.train_cfg.grad_clip)
                     self.after_router_step()
                 with torch.no_grad():
                     losses.append(float(self.replay_loss(None, tw)))
@@ -388,6 +388,10 @@ class LiMoDE(AdapterLearner):
         return losses
 
     keep_replay_start = False  # the paper's (DMPEL's) recipe keeps one of the replay epochs
+
+    def post_replay_step_loss(self, picks, task_weights) -> torch.Tensor:
+        """What one after-task replay step minimises: L_RS on the picked rows (the paper's)."""
+        return self.replay_loss(picks, task_weights)
 
     def post_replay_task_weights(self) -> list[float] | None:
         """Each stored task's weight in the after-task replay's L_RS (None: the paper's, equal)."""

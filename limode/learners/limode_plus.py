@@ -48,6 +48,11 @@ default until their rows are measured:
   learning rate (LoRA+: a zero-initialised B learns too slowly at A's rate); 1 is LiMoDE's.
 * `replay_new_weight`: in the after-task replay the task just learned weighs that many times an
   old task in L_RS, so moving its routing off its own expert costs more than one old task's share.
+* `replay_anchor`: each after-task replay step also minimises this weight times the BC loss of a
+  batch of the task just learned (its training windows, the stage's batch size): the routers may
+  move off the old tasks' inputs only as far as the new task's behaviour allows. Aimed at what the
+  fit table measured on `evidence` (docs/results.md): LiMoDE+'s replay raised the new task's
+  training NLL by up to 8.6 nats after its selection, where LiMoDE's moved it by at most 0.4.
 
 Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
 With `limode_plus.routing=top_any` the dynamics threshold, shared by every expert of a layer,
@@ -63,6 +68,7 @@ import torch
 from limode.learners import register
 from limode.learners.limode import LiMoDE, LiMoDEConfig
 from limode.typed import check_choice
+from limode.utils import to_device
 
 
 @dataclass
@@ -89,6 +95,8 @@ class LiMoDEPlusConfig(LiMoDEConfig):
             1: LiMoDE's).
         replay_new_weight: the weight of the task just learned in the after-task replay's L_RS,
             relative to one old task (1: LiMoDE's, every task the same).
+        replay_anchor: the weight of the new task's BC loss (a batch of its training windows)
+            added to every after-task replay step (0: LiMoDE's, L_RS alone).
     """
 
     old_queries: str = "frozen"
@@ -99,6 +107,7 @@ class LiMoDEPlusConfig(LiMoDEConfig):
     expert_init: str = "zero"
     expert_lr_ratio: float = 1.0
     replay_new_weight: float = 1.0
+    replay_anchor: float = 0.0
 
     def validate(self):
         super().validate()
@@ -106,6 +115,8 @@ class LiMoDEPlusConfig(LiMoDEConfig):
         for name in ("expert_lr_ratio", "replay_new_weight"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LiMoDEPlusConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not self.replay_anchor >= 0:
+            raise ValueError(f"LiMoDEPlusConfig.replay_anchor must be >= 0, got {self.replay_anchor}")
         check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
         check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
         check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task"))
@@ -189,6 +200,23 @@ class LiMoDEPlus(LiMoDE):
         if w == 1.0:
             return None
         return [1.0] * (len(self.banks[0].memory) - 1) + [w]
+
+    def end_task(self, k, data):
+        self._anchor = data if self.config.replay_anchor > 0 else None  # post_replay's BC batches
+        try:
+            super().end_task(k, data)
+        finally:
+            self._anchor = None
+            self.policy.zero_grad(set_to_none=True)  # the anchor's gradients on what the replay does not train
+
+    def post_replay_step_loss(self, picks, task_weights) -> torch.Tensor:
+        loss = super().post_replay_step_loss(picks, task_weights)
+        data = getattr(self, "_anchor", None)
+        if data is None:
+            return loss
+        idx = self.rng.choice(len(data), size=min(self.train_cfg.batch_size, len(data)), replace=False)
+        device = next(self.policy.parameters()).device
+        return loss + self.config.replay_anchor * self.policy(to_device(data.batch(idx), device))[0]
 
     def start_task(self, k, data=None):
         super().start_task(k, data)  # the new expert and query (LiMoDE's init from the task's inputs)
