@@ -289,8 +289,9 @@ def quick() -> RunConfig:
     cores (each of the 3 learnable by some method; the first k tasks of a run are computed as a
     k-task run's, so its rows are the first 3 of the 5-task run it replaced). Reduced against the
     paper's protocol to fit: 300 optimisation steps per task (6 epochs of at most 50 batches),
-    evaluation every 3 epochs with a step cap of 1.5x the mean demo length, one seed, 10 episodes. The paper's comparison: baselines on the dense
-    backbone, LiMoDE on DyMoES (the two pre-trainings run side by side as 2 jobs)."""
+    evaluation every 3 epochs with a step cap of 1.5x the mean demo length, one seed, 10 episodes.
+    The paper's comparison: baselines on the dense backbone, LiMoDE on DyMoES (the two
+    pre-trainings run side by side as 2 jobs)."""
     from limode.benchmarks.metaworld import BASE_TASKS, CW10
 
     return RunConfig(

@@ -794,7 +794,7 @@ def test_limode_plus_replay_anchor_adds_the_new_tasks_bc_loss_to_each_replay_ste
                 learner.policy.train()
             learner.end_task(k, data)
         assert all(p.grad is None for p in learner.policy.parameters())  # the anchor's gradients are dropped
-        assert getattr(learner, "_anchor", None) is None
+        assert learner._anchor is None
         after[anchor] = bc_nll(learner.policy_for_task(1), data)
     assert after[100.0] < after[0.0]
     with pytest.raises(ValueError, match="replay_anchor"):

@@ -258,15 +258,14 @@ class _Jobs:
             if len(self.running) >= self.cfg.jobs:
                 return
             fut, ckpt, fn, args = item
-            if hasattr(ckpt, "done"):
-                if not ckpt.done():
-                    continue
-                if ckpt.exception() is not None:  # its backbone failed: so does the job
-                    self.waiting.remove(item)
-                    fut.set_exception(ckpt.exception())
-                    continue
+            pending = hasattr(ckpt, "done")  # a backbone's pre-training (else a path, or none)
+            if pending and not ckpt.done():
+                continue
             self.waiting.remove(item)
-            self.running[self.pool.submit(fn, *args(ckpt.result() if hasattr(ckpt, "done") else ckpt))] = fut
+            if pending and ckpt.exception() is not None:  # its backbone failed: so does the job
+                fut.set_exception(ckpt.exception())
+                continue
+            self.running[self.pool.submit(fn, *args(ckpt.result() if pending else ckpt))] = fut
 
     def wait(self) -> None:
         """A pool: run it until every job asked for has finished (raises the first failure)."""

@@ -137,6 +137,7 @@ class LiMoDEPlus(LiMoDE):
         super().__init__(policy, train, config)
         # per bank: (router attribute, its frozen columns); by name: restoring a checkpoint replaces the parameters
         self._fixed: list[list[tuple[str, torch.Tensor]]] = []
+        self._anchor = None  # replay_anchor: the task just learned's windows, while end_task replays
 
     def adapter_options(self, policy) -> dict:
         extra = {"context_dim": policy.lang_dim} if self.config.router_context == "instruction" else {}
@@ -211,9 +212,9 @@ class LiMoDEPlus(LiMoDE):
 
     def post_replay_step_loss(self, picks, task_weights) -> torch.Tensor:
         loss = super().post_replay_step_loss(picks, task_weights)
-        data = getattr(self, "_anchor", None)
-        if data is None:
+        if self._anchor is None:
             return loss
+        data = self._anchor
         idx = self.rng.choice(len(data), size=min(self.train_cfg.batch_size, len(data)), replace=False)
         device = next(self.policy.parameters()).device
         return loss + self.config.replay_anchor * self.policy(to_device(data.batch(idx), device))[0]

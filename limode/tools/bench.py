@@ -431,7 +431,8 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
     if throughput if throughput is not None else preset == "small":
         res["data_loader"] = data_loader_throughput(s, rows["limode_stage2_10"]["train_step_ms"] / 1e3, 32)
         res["eval_episodes"] = eval_episodes
-        res["eval_episodes_per_s"] = eval_throughput(models["limode_stage2_10"][0], episodes=eval_episodes) if preset == "small" else None
+        res["eval_episodes_per_s"] = (eval_throughput(models["limode_stage2_10"][0], episodes=eval_episodes)
+                                      if preset == "small" else None)
         res["env_step"] = env_step_cost() if preset == "small" else None
     return res
 
