@@ -279,7 +279,10 @@ def smoke() -> RunConfig:
         data=DataConfig(demos_per_task=10),
         pretrain=TrainConfig(epochs=2, lr=1e-3, eval_every=0, max_steps_per_epoch=10),
         lifelong=TrainConfig(epochs=8, lr=1e-3, eval_every=4, max_steps_per_epoch=5),
-        eval=EvalConfig(episodes=2, max_steps=40, workers=2),
+        eval=EvalConfig(episodes=2, max_steps=40, workers=1),
+        # one thread, rollouts in this process: a policy this small is per-op-overhead bound, and
+        # a second thread or rollout process only adds work (results do not depend on either)
+        threads=1,
     )
 
 

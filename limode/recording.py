@@ -1,7 +1,8 @@
 """Scripted-expert demonstrations: fresh seeded layouts, successes only, one hdf5 file per task.
 
 Generation is resumable (a task whose file already holds >= n demos is skipped) and runs in
-`spawn`ed worker processes (EGL and MuJoCo state do not survive a fork).
+fresh worker processes (`limode.utils.spawn_pool`: forked by a fork server that holds no EGL or
+MuJoCo state, which do not survive a fork).
 """
 from __future__ import annotations
 

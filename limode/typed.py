@@ -197,3 +197,15 @@ def int_in(low: int, high: int | None = None):
             raise argparse.ArgumentTypeError(f"must be {range_text(low, high)}, got {v}")
         return v
     return parse
+
+
+def ints_in(low: int, high: int | None = None):
+    """An argparse type: comma-separated integers, each in [low, high] (`10,30,100`)."""
+    one = int_in(low, high)
+
+    def parse(raw: str) -> tuple[int, ...]:
+        parts = [x.strip() for x in raw.split(",")]
+        if not all(parts):
+            raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {raw!r}")
+        return tuple(one(x) for x in parts)
+    return parse

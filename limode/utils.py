@@ -226,10 +226,50 @@ def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: fl
 
 
 # ------------------------------------------------------------------------------ worker processes
-def _pool_init(parent: int, mujoco_log: str | None, fn, args) -> None:
-    """Every pool worker: die with the parent (Linux: the kernel sends SIGKILL when it dies, even
-    by SIGKILL, so no worker outlives it), leave Ctrl-C and SIGTERM to the parent (which stops the pool), send
-    MuJoCo's warnings where the parent's go, then the pool's own initializer."""
+# what every pool worker imports, loaded once in the fork server (multiprocessing's "forkserver":
+# a fresh single-threaded process that forks the workers), so a worker starts without importing
+# torch and torch._dynamo (which the first optimiser loads) itself; nothing here imports MuJoCo
+# or OpenGL, whose rendering backend is read from the environment when they are imported
+_PRELOAD = ["torch", "torch._dynamo", "limode.engine.run", "limode.eval.evaluator"]
+
+
+def _die_with(parent: int) -> None:
+    """SIGKILL this process as soon as process `parent` exits (SIGKILL included): a thread waits
+    on a pidfd of it (Linux >= 5.3), or else polls it once a second. A pool worker's own parent is
+    the fork server, which waits for its workers, so the kernel's parent-death signal alone
+    would leave them running after the real parent died."""
+    import select
+    import signal
+    import threading
+    import time
+
+    try:
+        fd = os.pidfd_open(parent)
+    except ProcessLookupError:  # it died already
+        os._exit(1)
+    except (AttributeError, OSError):  # no pidfds: poll
+        fd = None
+
+    def watch():
+        if fd is not None:
+            select.select([fd], [], [])
+        else:
+            while True:
+                try:
+                    os.kill(parent, 0)
+                except ProcessLookupError:
+                    break
+                time.sleep(1)
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="limode-parent-watch", daemon=True).start()
+
+
+def _pool_init(parent: int, environ: dict, mujoco_log: str | None, fn, args) -> None:
+    """Every pool worker: die with the parent (see _die_with; and by the kernel's parent-death
+    signal when the fork server dies), leave Ctrl-C and SIGTERM to the parent (which stops the
+    pool), take the parent's environment as it is now (the fork server's is that of its start),
+    send MuJoCo's warnings where the parent's go, then the pool's own initializer."""
     import signal
     import sys
 
@@ -240,20 +280,27 @@ def _pool_init(parent: int, mujoco_log: str | None, fn, args) -> None:
 
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    if os.getppid() != parent:  # the parent died before prctl took effect
-        os._exit(1)
+        if os.getppid() == 1:  # the fork server died before prctl took effect
+            os._exit(1)
+    _die_with(parent)
+    os.environ.clear()
+    os.environ.update(environ)
     route_mujoco_log(mujoco_log)
     if fn is not None:
         fn(*args)
 
 
 def spawn_pool(workers: int, initializer=None, initargs: tuple = ()):
-    """A ProcessPoolExecutor of `spawn`ed workers that die with this process (see _pool_init)."""
+    """A ProcessPoolExecutor of fresh workers (forked by a fork server that has imported torch and
+    limode, not by this process, whose threads and state they do not share) that die with this
+    process (see _pool_init)."""
     import concurrent.futures as cf
     import multiprocessing as mp
 
-    return cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_pool_init,
-                                  initargs=(os.getpid(), _MUJOCO_LOG[0], initializer, initargs))
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(_PRELOAD)
+    return cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_init,
+                                  initargs=(os.getpid(), dict(os.environ), _MUJOCO_LOG[0], initializer, initargs))
 
 
 def stop_pool(pool) -> None:

@@ -12,7 +12,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # two pytest-xdist workers on two cores: a second thread per worker only waits
 
 # pytest-xdist (.ci/run: `-n 2 --dist loadgroup --no-loadscope-reorder`, which keeps the order below): each file is one unit of work, run by one worker
 # (its module fixtures built once), except the files of a group below, which share a session fixture

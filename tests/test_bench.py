@@ -47,14 +47,15 @@ def test_bench_cli(tmp_path, capsys):
     # the smallest timing (one run per model, one round, batch 2, 4 evaluation episodes): the command's rows
     # and output are checked here, the timings' ratios by test_bench_small_policy_writes_ratios
     assert main(["bench", "--repeats", "1", "--rounds", "1", "--train-batch", "2", "--eval-episodes", "4",
-                 "--json", str(out)]) == 0
+                 "--experts", "2,12", "--eval-workers", "1,2", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "limode_stage2_10" in text and "episodes/s" in text and "samples/s" in text
-    assert "100 experts: control step" in text  # the 100 / 10 ratios are printed
+    assert "12 experts: control step" in text and "against n = 2" in text  # the cost against tasks learned
+    assert [e["experts"] for e in json.loads(out.read_text())["scaling"]] == [2, 12]
     res = json.loads(out.read_text())
     assert {"ratios_vs_tail", "replay_mb_per_task", "models", "data_loader", "eval_episodes_per_s"} <= set(res)
     assert res["provenance"]["cpu_capability"] and res["provenance"]["torch"]  # which machine and kernels timed it
-    assert set(res["eval_episodes_per_s"]) == {"1", "2", "4"}
+    assert set(res["eval_episodes_per_s"]) == {"1", "2"}
     # quick stores every window (no cap): the memory of a 1,000-window task is reported, not zero
     assert res["replay_rows_per_task"] == 1000 and res["replay_mb_per_task"] > 1
     assert all(v > 0 for v in res["eval_episodes_per_s"].values())
@@ -66,7 +67,8 @@ def test_paper_preset_runs_on_a_tiny_random_clip():
     tiny CLIP; the output names the CLIP it used."""
     from limode.tools.bench import format_bench, run_bench
 
-    res = run_bench("paper", repeats=1, warmup=1, clip="tiny", train_batch=1, rounds=1)  # timings unchecked here
+    res = run_bench("paper", repeats=1, warmup=1, clip="tiny", train_batch=1, rounds=1,
+                    experts=(2, 3))  # timings unchecked here
     assert res["clip"] == "tiny" and res["clip_pretrained"] is False
     m = res["models"]
     assert m["tail"]["trainable_params"] < m["limode_stage2_10"]["trainable_params"] < m["dense"]["trainable_params"]
@@ -96,3 +98,10 @@ def test_interleaved_rounds_give_the_ratio_of_the_models_times(monkeypatch):
     assert per == pytest.approx([2.0] * 3)
     assert timed["b"]["train_rounds_ms"] == pytest.approx([4.0] * 3)
     assert timed["a"]["latency_rounds_ms"] == pytest.approx([2.0] * 3)
+
+
+@pytest.mark.parametrize("flag", [["--experts", "1,10"], ["--experts", "10,,30"], ["--eval-workers", "0"]])
+def test_bench_rejects_bad_counts_before_measuring(flag, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["bench", *flag])
+    assert e.value.code == 2 and flag[0] in capsys.readouterr().err

@@ -1,10 +1,13 @@
 """scripts/merge_results.py on a real run's results: seeds run separately pool into what one run
 of those seeds records; mismatches are refused."""
+import contextlib
 import copy
+import importlib.util
+import io
 import json
-import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -30,9 +33,27 @@ def _one_seed(res: dict, i: int) -> dict:
     return out
 
 
+def _script(*args) -> SimpleNamespace:
+    """`python scripts/merge_results.py ARGS`, its `main` called in this process (the interpreter
+    start and imports paid once): returncode, stdout, stderr."""
+    sys.path.insert(0, str(ROOT / "scripts"))  # where the script finds its `_cli`, as when run
+    try:
+        spec = importlib.util.spec_from_file_location("merge_results", ROOT / "scripts" / "merge_results.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = module.main([str(a) for a in args])
+            except SystemExit as e:  # argparse: --help, a usage error
+                code = e.code
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    return SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
+
+
 def _merge(tmp_path, *files):
-    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "merge_results.py"), str(tmp_path / "out.json"),
-                        *map(str, files)], capture_output=True, text=True)
+    r = _script(tmp_path / "out.json", *files)
     return r, (json.loads((tmp_path / "out.json").read_text()) if r.returncode == 0 else None)
 
 
@@ -93,8 +114,7 @@ def test_bad_inputs_are_one_line_errors_and_no_input_is_overwritten(tmp_path):
     before = a.read_bytes()
 
     def run(*args):
-        r = subprocess.run([sys.executable, str(ROOT / "scripts" / "merge_results.py"), *map(str, args)],
-                           capture_output=True, text=True)
+        r = _script(*args)
         assert "Traceback" not in r.stderr, r.stderr
         return r
 

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from limode.cli.options import add_field_flag, csv, ints
-from limode.typed import int_in
+from limode.typed import int_in, ints_in
 from limode.config import PRESETS
 
 
@@ -70,7 +70,8 @@ def cmd_bench(args) -> None:
         res = bench.run_bench(args.preset, repeats=args.repeats, rounds=args.rounds, device=args.device,
                               train_batch=args.train_batch, compile=args.compile,
                               throughput=False if args.no_throughput else None, clip=args.clip, progress=progress,
-                              eval_episodes=args.eval_episodes)
+                              eval_episodes=args.eval_episodes,
+                              **{k: v for k in ("experts", "eval_workers") if (v := getattr(args, k)) is not None})
         print(bench.format_bench(res))
     if args.json:
         from limode.utils import write_json_atomic
@@ -143,6 +144,10 @@ def register(sub, methods: list[str]) -> None:
     p.add_argument("--compile", action="store_true", help="torch.compile the control step")
     p.add_argument("--eval-episodes", type=int_in(1), default=8,
                    help="episodes per worker count of the evaluation row (default 8; timed after one warm-up pass)")
+    p.add_argument("--experts", type=ints_in(2), metavar="N,N,...",
+                   help="lifelong expert counts of the cost-against-tasks rows (default 10,30,100)")
+    p.add_argument("--eval-workers", type=ints_in(1), metavar="W,W,...",
+                   help="rollout-worker counts of the evaluation row (default 1,2,4)")
     p.add_argument("--no-throughput", action="store_true", help="skip the data-loader, evaluation and env-step rows")
     p.add_argument("--serve", action="store_true", help="instead: `limode serve` on loopback, latency percentiles "
                    "and throughput at 1 / 8 / 32 clients")

@@ -1,7 +1,7 @@
 """Rollout evaluation in parallel worker processes.
 
-A persistent pool of `spawn`ed workers (one torch thread each) lives for the whole run. Each
-evaluation ships the policy (pickled, CPU) and a chunk of held-out seeds to every worker; a
+A persistent pool of fresh workers (`limode.utils.spawn_pool`, one torch thread each) lives for
+the whole run. Each evaluation ships the policy (pickled, CPU) and a chunk of held-out seeds to every worker; a
 worker steps its envs in lock-step and runs one batched policy forward per step for all its
 envs. Envs are cached per worker. Memory decides how many: Meta-World envs are light and cached
 for every task; a LIBERO env holds ~1.9 GB, so a worker keeps at most `lockstep_envs` envs of

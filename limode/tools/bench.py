@@ -35,7 +35,8 @@ from limode.policy.rollout import RolloutPolicy
 from limode.utils import provenance
 
 BENCH_PRESETS = ("small", "paper")
-SCALING = (10, 30, 100)  # lifelong expert counts of the cost-versus-tasks figures ("scaling")
+SCALING = (10, 30, 100)  # default lifelong expert counts of the cost-versus-tasks rows ("scaling")
+EVAL_WORKERS = (1, 2, 4)  # default rollout-worker counts of the evaluation row
 REPLAY_WINDOWS = 1000  # the task size whose replay memory `limode bench` reports when it has no cap
 SPREAD_WARN = 0.15  # a ratio whose rounds differ by more than this (relative) is flagged as noisy
 CLIP_ID = "openai/clip-vit-base-patch32"
@@ -103,12 +104,14 @@ def _adapted(learner_name: str, cfg: RunConfig, pol: Policy, n_tasks: int):
     return learner.policy_for_task(n_tasks - 1), learner.banks
 
 
-def build_models(s: BenchSetup) -> dict[str, tuple[Policy, list]]:
+def build_models(s: BenchSetup, experts=SCALING) -> dict[str, tuple[Policy, list]]:
+    """TAIL, the dense and DyMoES backbones, and LiMoDE in stage 2 with 1, 5, 10 and each of
+    `experts` lifelong experts (LiMoDE-10 is the headline row)."""
     cfg = s.cfg
     models = {"dense": (_policy(cfg, s.shapes, s.action_dim, "dense"), []),
               "tail": _adapted("tail", cfg, _policy(cfg, s.shapes, s.action_dim, "dense"), 10),
               "limode_stage1": (_policy(cfg, s.shapes, s.action_dim, "dymoes"), [])}
-    for n in sorted({1, 5, *SCALING}):
+    for n in sorted({1, 5, 10, *experts}):
         models[f"limode_stage2_{n}"] = _adapted("limode", cfg, _policy(cfg, s.shapes, s.action_dim, "dymoes"), n)
     return models
 
@@ -265,8 +268,8 @@ def data_loader_throughput(s: BenchSetup, train_step_s: float, batch_size: int =
     return {"samples_per_s": rate, "consumed_per_s": need, "headroom": rate / need}
 
 
-def eval_throughput(pol: Policy, workers=(1, 2, 4), episodes: int = 8, max_steps: int = 100) -> dict:
-    """Meta-World evaluation episodes per second with 1, 2, 4 rollout workers (pool start excluded)."""
+def eval_throughput(pol: Policy, workers=EVAL_WORKERS, episodes: int = 8, max_steps: int = 100) -> dict:
+    """Meta-World evaluation episodes per second with each of `workers` rollout workers (pool start excluded)."""
     from limode.benchmarks import get_benchmark
     from limode.eval.evaluator import Evaluator
 
@@ -314,8 +317,8 @@ def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5)
 
 
 def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int, rounds: int,
-                      amp: bool = False) -> dict[int, dict[str, list[float]]]:
-    """Per lifelong-expert count n (SCALING): LiMoDE-n's training step (ms, one per round) without
+                      amp: bool = False, experts=SCALING) -> dict[int, dict[str, list[float]]]:
+    """Per lifelong-expert count n of `experts`: LiMoDE-n's training step (ms, one per round) without
     L_RS ("plain") and in a replay epoch, L_RS on, with the learner's mini-batch of the n - 1
     earlier tasks' memory (random router inputs): `replay_batch` rows of each ("replay", the
     default) or in all (`replay_split`, "replay_split"); every kind of every n timed in the same
@@ -324,7 +327,7 @@ def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int
     batch = _train_batch(s, train_batch, device)
     sync, autocast = _device_hooks(device, amp)
     steps = {}
-    for n in SCALING:
+    for n in experts:
         pol, banks = models[f"limode_stage2_{n}"]
         pol.to(device).train()
         for b in banks:
@@ -345,14 +348,14 @@ def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int
             opt.step()
         steps[n] = step
     kinds = ("plain", "replay", "replay_split")
-    times = {n: {kind: [] for kind in kinds} for n in SCALING}
+    times = {n: {kind: [] for kind in kinds} for n in experts}
     for r in range(rounds + 1):  # round 0 warms up
-        for n in SCALING[r % len(SCALING):] + SCALING[:r % len(SCALING)]:
+        for n in experts[r % len(experts):] + experts[:r % len(experts)]:
             for kind in kinds[r % len(kinds):] + kinds[:r % len(kinds)]:
                 t = _median_time(lambda: steps[n](kind), 1, 0, sync)
                 if r:
                     times[n][kind].append(1e3 * t)
-    for n in SCALING:
+    for n in experts:
         models[f"limode_stage2_{n}"][0].to("cpu")
         for b in models[f"limode_stage2_{n}"][1]:
             b.clear_memory()
@@ -362,13 +365,14 @@ def replay_step_times(models: dict, s: BenchSetup, device: str, train_batch: int
 def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: RunConfig | None = None,
               device: str | None = None, train_batch: int | None = None, compile: bool = False,
               throughput: bool | None = None, progress=None, clip: str | None = None, rounds: int = 5,
-              eval_episodes: int = 8) -> dict:
+              eval_episodes: int = 8, experts=SCALING, eval_workers=EVAL_WORKERS) -> dict:
     s = setup(preset, clip) if cfg is None else BenchSetup(cfg, _shapes_of(cfg), 4)
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     amp = device.startswith("cuda")  # bf16 autocast on a GPU
     if train_batch is None:  # the paper's batch 32; ViT-B on 2 CPU cores: 2 (stated in the output)
         train_batch = 2 if (preset == "paper" and device == "cpu") else 32
-    models = build_models(s)
+    experts = tuple(sorted(set(experts)))
+    models = build_models(s, experts)
     rows, timers = {}, {}
     for name, (pol, _) in models.items():
         if progress:
@@ -384,7 +388,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
         rows[name]["train_spread"] = _spread(t["train_rounds_ms"])
     if progress:
         progress("LiMoDE training steps with coefficient replay")
-    replay_ms = replay_step_times(models, s, device, train_batch, rounds, amp)
+    replay_ms = replay_step_times(models, s, device, train_batch, rounds, amp, experts)
     for pol, _ in models.values():
         pol.to("cpu")
     # coefficient replay memory of one task, fp16: the learner stores replay_tokens_per_window
@@ -409,8 +413,8 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
     noisy = sorted({n for n, sp in spreads.items() for v in sp.values() if v > SPREAD_WARN})
     # cost against the number of tasks learned: per round against LiMoDE-10 in the same round
     scaling = []
-    base = f"limode_stage2_{SCALING[0]}"
-    for n in SCALING:
+    base = f"limode_stage2_{experts[0]}"
+    for n in experts:
         name, pol = f"limode_stage2_{n}", models[f"limode_stage2_{n}"][0]
         scaling.append({"experts": n, "control_step_ms": rows[name]["latency_ms"], "train_step_ms": rows[name]["train_step_ms"],
                         "model_mb": _model_mb(pol), "replay_mb_all_tasks": (n - 1) * replay / 2**20,
@@ -419,9 +423,9 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
                         "train_step_replay_split_ms": statistics.median(replay_ms[n]["replay_split"]),
                         "vs_10": {"control_step": _round_ratio(timed[name]["latency_rounds_ms"], timed[base]["latency_rounds_ms"]),
                                   "train_step": _round_ratio(timed[name]["train_rounds_ms"], timed[base]["train_rounds_ms"]),
-                                  "train_step_replay": _round_ratio(replay_ms[n]["replay"], replay_ms[SCALING[0]]["replay"]),
+                                  "train_step_replay": _round_ratio(replay_ms[n]["replay"], replay_ms[experts[0]]["replay"]),
                                   "train_step_replay_split": _round_ratio(replay_ms[n]["replay_split"],
-                                                                          replay_ms[SCALING[0]]["replay_split"])}})
+                                                                          replay_ms[experts[0]]["replay_split"])}})
     res = {"preset": preset, "device": _device_name(device), "provenance": provenance(), "threads": torch.get_num_threads(),
            "history": s.cfg.policy.history, "train_batch": train_batch, "compile": compile, "bf16_autocast": amp,
            "clip": s.clip, "clip_pretrained": s.clip_pretrained, "rounds": rounds, "models": rows, "ratios": ratios,
@@ -431,7 +435,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
     if throughput if throughput is not None else preset == "small":
         res["data_loader"] = data_loader_throughput(s, rows["limode_stage2_10"]["train_step_ms"] / 1e3, 32)
         res["eval_episodes"] = eval_episodes
-        res["eval_episodes_per_s"] = (eval_throughput(models["limode_stage2_10"][0], episodes=eval_episodes)
+        res["eval_episodes_per_s"] = (eval_throughput(models["limode_stage2_10"][0], eval_workers, eval_episodes)
                                       if preset == "small" else None)
         res["env_step"] = env_step_cost() if preset == "small" else None
     return res
