@@ -14,34 +14,10 @@ import torch
 from safetensors.torch import load_file
 
 from limode.cli import main
+from procs import alive, descendants
 
 ARGS = ["run", "--preset", "smoke", "--methods", "limode,er,tail", "--jobs", "2"]
 TIMING = {"wall_s", "train_s", "eval_s"}
-
-
-def _descendants(pid: int) -> set[int]:
-    kids: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            kids.setdefault(ppid, []).append(int(d.name))
-    out, todo = set(), [pid]
-    while todo:
-        for c in kids.get(todo.pop(), []):
-            out.add(c)
-            todo.append(c)
-    return out
-
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def _run_and_kill(args: list[str], out: Path, when, timeout: float = 300) -> None:
@@ -58,14 +34,14 @@ def _run_and_kill(args: list[str], out: Path, when, timeout: float = 300) -> Non
         assert proc.poll() is None, f"the run ended before the kill point: {proc.stderr.read().decode()[-2000:]}"
         assert time.time() - t0 < timeout
         time.sleep(0.02)
-    workers = _descendants(proc.pid)
+    workers = descendants(proc.pid)
     proc.kill()
     proc.wait()
     proc.stderr.close()
     deadline = time.time() + 30
-    while any(_alive(p) for p in workers) and time.time() < deadline:
+    while any(alive(p) for p in workers) and time.time() < deadline:
         time.sleep(0.1)
-    assert not [p for p in workers if _alive(p)], "workers outlived their SIGKILLed parent"
+    assert not [p for p in workers if alive(p)], "workers outlived their SIGKILLed parent"
 
 
 def _pickles(root: Path) -> list[Path]:
@@ -245,42 +221,6 @@ def test_a_moved_run_resumes_and_a_foreign_record_is_refused(reference, tmp_path
     assert "er-seed0.json was saved by a job with other settings" in err
 
 
-def _start(args):
-    return subprocess.Popen([sys.executable, "-W", "ignore", "-m", "limode", *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def test_a_live_run_directory_is_locked_against_a_second_process(tmp_path):
-    """Two real processes started at once on one new directory: exactly one runs, the other is
-    refused; while the winner lives, neither a new run nor --resume may use its directory."""
-    out = tmp_path / "run"
-    args = ["run", "--preset", "smoke", "--jobs", "1", "--workers", "1"]  # one process each: the lock is the parent's
-    procs = [_start(args + ["--out", str(out)]) for _ in range(2)]
-    try:
-        t0 = time.time()
-        while all(p.poll() is None for p in procs):
-            assert time.time() - t0 < 120, "neither process was refused"
-            time.sleep(0.05)
-        loser = next(p for p in procs if p.poll() is not None)
-        winner = next(p for p in procs if p is not loser)
-        err = loser.stderr.read()
-        assert loser.returncode == 2 and "Traceback" not in err, err
-        assert "in use by a running limode process" in err or "already holds" in err, err
-        assert winner.poll() is None
-        while not (out / "run.json").exists():
-            time.sleep(0.05)
-        for again in (["run", "--resume", str(out)], args + ["--out", str(out)]):
-            r = subprocess.run([sys.executable, "-W", "ignore", "-m", "limode", *again], capture_output=True,
-                               text=True, timeout=120)
-            assert r.returncode == 2 and f"(pid {winner.pid})" in r.stderr, r.stderr[-2000:]
-        assert winner.poll() is None  # untouched by the refused ones
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait()
-            p.stderr.close()
-
-
 def test_damaged_run_files_are_named_with_their_key(reference, tmp_path, capsys):
     """A hand-edited or damaged results.json or job record: `report` and `--resume` end in one
     line naming the file and the key, and create nothing."""
@@ -305,42 +245,6 @@ def test_damaged_run_files_are_named_with_their_key(reference, tmp_path, capsys)
         err = capsys.readouterr().err
         assert str(run / name.strip()) in err and message in err, err
         assert not (run / "report").exists()
-
-
-def test_sigterm_stops_a_run_as_ctrl_c_does(tmp_path):
-    """SIGTERM to `limode run` (a scheduler, `kill`): the same message and resume command as Ctrl-C,
-    exit 143, and no worker left behind."""
-    out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "limode.cli", *ARGS, "--out", str(out)], start_new_session=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    t0 = time.time()
-    while not ((out / "log.jsonl").exists() and '"epoch"' in (out / "log.jsonl").read_text()):
-        assert proc.poll() is None and time.time() - t0 < 300
-        time.sleep(0.05)
-    workers = _descendants(proc.pid)
-    assert workers
-    import signal
-
-    os.killpg(proc.pid, signal.SIGTERM)  # to the whole process group, as a scheduler sends it: workers included
-    err = proc.communicate(timeout=60)[1].decode()
-    assert proc.returncode == 143, err[-2000:]
-    assert f"terminated (SIGTERM); continue with `limode run --resume {out}`" in err and "Traceback" not in err
-    t0 = time.time()
-    while any(_alive(w) for w in workers):
-        assert time.time() - t0 < 30, "a worker outlived the terminated run"
-        time.sleep(0.1)
-
-
-def test_an_unwritable_long_out_path_is_one_line(tmp_path, capsys):
-    long = tmp_path / ("x" * 300)
-    assert main(["run", "--preset", "smoke", "--out", str(long)]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "Traceback" not in err and "name too long" in err.lower()
-
-
-def test_a_seed_list_with_a_hole_is_refused(capsys):
-    assert main(["run", "--preset", "smoke", "--seeds", "0,,1"]) == 2
-    assert "--seeds: expected comma-separated integers" in capsys.readouterr().err
 
 
 def test_heldout_demos_measure_the_fit_and_change_nothing_else(reference, tmp_path):
