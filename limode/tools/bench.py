@@ -288,6 +288,48 @@ def eval_throughput(pol: Policy, workers=EVAL_WORKERS, episodes: int = 8, max_st
     return out
 
 
+def _worker_ready() -> int:
+    """What a job worker does before its first task: limode's engine imported, an optimiser built
+    (torch's first one loads torch._dynamo)."""
+    import limode.engine.run  # noqa: F401  (the import is the work)
+
+    torch.optim.AdamW([torch.zeros(1, requires_grad=True)])
+    return os.getpid()
+
+
+def pool_start_cost(workers: int = 2, rounds: int = 3) -> dict:
+    """Seconds from creating a pool of `workers` processes to each having run `_worker_ready`: with
+    `spawn`ed workers (each imports torch and limode itself) and with limode's pool
+    (`limode.utils.spawn_pool`: forked by a fork server that imported them once), in interleaved
+    rounds (medians). `fork_server_start_s`: the first limode pool of this process, the fork
+    server's own start included (None when one was already running)."""
+    import concurrent.futures as cf
+    import multiprocessing as mp
+    from multiprocessing import forkserver
+
+    from limode.utils import spawn_pool
+
+    def start(make) -> float:
+        t0 = time.perf_counter()
+        pool = make()
+        try:
+            pids = {f.result() for f in [pool.submit(_worker_ready) for _ in range(workers)]}
+        finally:
+            pool.shutdown()
+        assert len(pids) >= 1
+        return time.perf_counter() - t0
+
+    first = start(lambda: spawn_pool(workers)) if forkserver._forkserver._forkserver_pid is None else None
+    kinds = {"spawn_s": lambda: cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")),
+             "fork_server_s": lambda: spawn_pool(workers)}
+    times: dict[str, list[float]] = {k: [] for k in kinds}
+    for r in range(rounds):
+        for k in (list(kinds) if r % 2 else list(kinds)[::-1]):
+            times[k].append(start(kinds[k]))
+    out = {k: statistics.median(v) for k, v in times.items()}
+    return {"workers": workers, **out, "fork_server_start_s": first, "ratio": out["spawn_s"] / out["fork_server_s"]}
+
+
 def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5) -> dict:
     """A Meta-World env step (ms) with Meta-World's own finger-pad contact check (a Python loop
     over contact structs) and with limode's (`limode.benchmarks.metaworld._touching_object`), on
@@ -438,6 +480,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
         res["eval_episodes_per_s"] = (eval_throughput(models["limode_stage2_10"][0], eval_workers, eval_episodes)
                                       if preset == "small" else None)
         res["env_step"] = env_step_cost() if preset == "small" else None
+        res["pool_start"] = pool_start_cost(rounds=rounds) if preset == "small" else None
     return res
 
 
@@ -498,6 +541,12 @@ def format_bench(res: dict) -> str:
         e = res["env_step"]
         lines.append(f"Meta-World env step ({e['task']}, expert actions): {e['metaworld_ms']:.3f} ms with its own contact "
                      f"check, {e['limode_ms']:.3f} ms with limode's ({e['ratio']:.2f}x)")
+    if res.get("pool_start"):
+        p = res["pool_start"]
+        first = (f"; this process's first, the fork server's start included, {p['fork_server_start_s']:.2f} s"
+                 if p["fork_server_start_s"] is not None else "")
+        lines.append(f"a pool of {p['workers']} job workers ready: {p['spawn_s']:.2f} s spawned, {p['fork_server_s']:.2f} s "
+                     f"forked by limode's fork server ({p['ratio']:.1f}x){first}")
     return "\n".join(lines)
 
 
