@@ -226,11 +226,25 @@ def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, grad_clip: fl
 
 
 # ------------------------------------------------------------------------------ worker processes
-# what every pool worker imports, loaded once in the fork server (multiprocessing's "forkserver":
-# a fresh single-threaded process that forks the workers), so a worker starts without importing
-# torch and torch._dynamo (which the first optimiser loads) itself; nothing here imports MuJoCo
-# or OpenGL, whose rendering backend is read from the environment when they are imported
-_PRELOAD = ["torch", "torch._dynamo", "limode.engine.run", "limode.eval.evaluator"]
+# what every pool worker imports, loaded once by the fork server (multiprocessing's "forkserver",
+# Linux: a fresh single-threaded process that forks the workers), so a worker starts without
+# importing torch and torch._dynamo (which the first optimiser loads) itself; nothing here imports
+# MuJoCo or OpenGL, whose rendering backend is read from the environment when they are imported
+_PRELOAD = ["limode._pool_server", "torch", "torch._dynamo", "limode.engine.run", "limode.eval.evaluator"]
+
+
+def pool_context():
+    """The multiprocessing context of limode's pools: a fork server on Linux (see _PRELOAD),
+    `spawn` elsewhere (macOS and Windows, where forking a process that has imported torch is unsafe
+    or impossible)."""
+    import multiprocessing as mp
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(_PRELOAD)
+    return ctx
 
 
 def _die_with(parent: int) -> None:
@@ -250,15 +264,21 @@ def _die_with(parent: int) -> None:
     except (AttributeError, OSError):  # no pidfds: poll
         fd = None
 
+    def gone() -> bool:
+        try:
+            os.kill(parent, 0)
+        except (ProcessLookupError, PermissionError):  # exited (its pid perhaps someone else's now)
+            return True
+        return False
+
     def watch():
         if fd is not None:
-            select.select([fd], [], [])
+            poll = select.poll()  # any fd number, unlike select.select
+            poll.register(fd, select.POLLIN)
+            while not poll.poll():
+                pass
         else:
-            while True:
-                try:
-                    os.kill(parent, 0)
-                except ProcessLookupError:
-                    break
+            while not gone():
                 time.sleep(1)
         os.kill(os.getpid(), signal.SIGKILL)
 
@@ -266,40 +286,37 @@ def _die_with(parent: int) -> None:
 
 
 def _pool_init(parent: int, environ: dict, mujoco_log: str | None, fn, args) -> None:
-    """Every pool worker: die with the parent (see _die_with; and by the kernel's parent-death
-    signal when the fork server dies), leave Ctrl-C and SIGTERM to the parent (which stops the
-    pool), take the parent's environment as it is now (the fork server's is that of its start),
-    send MuJoCo's warnings where the parent's go, then the pool's own initializer."""
+    """Every pool worker: leave Ctrl-C and SIGTERM to the parent (which stops the pool), take the
+    parent's environment as it was when the pool was made (what is read from it from now on: the
+    fork server's libraries, torch among them, were loaded under the environment of its own start,
+    the first pool's), die with the parent (see _die_with; and by the kernel's parent-death signal
+    when its own parent, the fork server, dies), send MuJoCo's warnings where the parent's go,
+    then the pool's own initializer."""
     import signal
     import sys
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a process group's SIGTERM: the parent stops the pool
+    os.environ.clear()
+    os.environ.update(environ)
     if sys.platform.startswith("linux"):
         import ctypes
 
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-        if os.getppid() == 1:  # the fork server died before prctl took effect
-            os._exit(1)
     _die_with(parent)
-    os.environ.clear()
-    os.environ.update(environ)
     route_mujoco_log(mujoco_log)
     if fn is not None:
         fn(*args)
 
 
 def spawn_pool(workers: int, initializer=None, initargs: tuple = ()):
-    """A ProcessPoolExecutor of fresh workers (forked by a fork server that has imported torch and
-    limode, not by this process, whose threads and state they do not share) that die with this
-    process (see _pool_init)."""
+    """A ProcessPoolExecutor of fresh workers (`pool_context`: on Linux forked by a fork server that
+    has imported torch and limode, not by this process, whose threads and state they do not share)
+    that die with this process (see _pool_init)."""
     import concurrent.futures as cf
-    import multiprocessing as mp
 
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(_PRELOAD)
-    return cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_pool_init,
+    return cf.ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_pool_init,
                                   initargs=(os.getpid(), dict(os.environ), _MUJOCO_LOG[0], initializer, initargs))
 
 

@@ -3,6 +3,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+# a smoke run of three methods as two parallel jobs: a run with worker processes to kill
+ARGS = ["run", "--preset", "smoke", "--methods", "limode,er,tail", "--jobs", "2"]
+
 
 def descendants(pid: int) -> set[int]:
     kids: dict[int, list[int]] = {}

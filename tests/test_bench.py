@@ -61,7 +61,8 @@ def test_bench_cli(tmp_path, capsys):
     assert all(v > 0 for v in res["eval_episodes_per_s"].values())
     assert res["env_step"]["limode_ms"] > 0 and res["env_step"]["metaworld_ms"] > 0 and "env step" in text
     p = res["pool_start"]
-    assert p["workers"] == 2 and p["spawn_s"] > 0 and p["fork_server_s"] > 0 and "job workers ready" in text
+    assert p["workers"] == 2 and p["spawn_s"] > 0 and p["fork_server_s"] > 0 and p["first_pool_s"] > 0
+    assert "job workers ready" in text
 
 
 def test_paper_preset_runs_on_a_tiny_random_clip():

@@ -14,9 +14,8 @@ import torch
 from safetensors.torch import load_file
 
 from limode.cli import main
-from procs import alive, descendants
+from procs import ARGS, alive, descendants
 
-ARGS = ["run", "--preset", "smoke", "--methods", "limode,er,tail", "--jobs", "2"]
 TIMING = {"wall_s", "train_s", "eval_s"}
 
 

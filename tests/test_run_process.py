@@ -7,11 +7,10 @@ import subprocess
 import sys
 import time
 
-from procs import alive, descendants
+from procs import ARGS, alive, descendants
 
 from limode.cli import main
 
-ARGS = ["run", "--preset", "smoke", "--methods", "limode,er,tail", "--jobs", "2"]
 
 
 def _start(args):
@@ -84,3 +83,33 @@ def test_an_unwritable_long_out_path_is_one_line(tmp_path, capsys):
 def test_a_seed_list_with_a_hole_is_refused(capsys):
     assert main(["run", "--preset", "smoke", "--seeds", "0,,1"]) == 2
     assert "--seeds: expected comma-separated integers" in capsys.readouterr().err
+
+
+def test_the_fork_server_loads_no_renderer_and_survives_a_sigterm():
+    """limode's pools on Linux: the fork server that forks the workers holds torch but no MuJoCo,
+    EGL or GL library (their backend is chosen from the environment when they load), and a SIGTERM
+    to it (a process group's, as a scheduler sends) leaves it serving: the run handles that signal,
+    and the server's death would SIGKILL every worker first."""
+    import signal
+    from multiprocessing import forkserver
+    from pathlib import Path
+
+    from limode.utils import spawn_pool
+
+    pool = spawn_pool(1)
+    try:
+        assert pool.submit(os.getpid).result() != os.getpid()
+    finally:
+        pool.shutdown()
+    server = forkserver._forkserver._forkserver_pid
+    maps = Path(f"/proc/{server}/maps").read_text()
+    assert "libtorch" in maps
+    assert not [lib for lib in ("mujoco", "libEGL", "libGL", "libOSMesa") if lib in maps]
+    os.kill(server, signal.SIGTERM)
+    time.sleep(0.5)
+    assert alive(server)
+    pool = spawn_pool(1)
+    try:
+        assert pool.submit(os.getpid).result() != os.getpid()
+    finally:
+        pool.shutdown()

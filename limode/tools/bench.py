@@ -288,46 +288,54 @@ def eval_throughput(pol: Policy, workers=EVAL_WORKERS, episodes: int = 8, max_st
     return out
 
 
-def _worker_ready() -> int:
-    """What a job worker does before its first task: limode's engine imported, an optimiser built
-    (torch's first one loads torch._dynamo)."""
+def _worker_ready(barrier) -> None:
+    """A pool initializer: what a job worker does before its first task (limode's engine imported,
+    an optimiser built: torch's first one loads torch._dynamo), then wait until every worker has."""
     import limode.engine.run  # noqa: F401  (the import is the work)
 
     torch.optim.AdamW([torch.zeros(1, requires_grad=True)])
-    return os.getpid()
+    barrier.wait(timeout=300)
 
 
 def pool_start_cost(workers: int = 2, rounds: int = 3) -> dict:
-    """Seconds from creating a pool of `workers` processes to each having run `_worker_ready`: with
-    `spawn`ed workers (each imports torch and limode itself) and with limode's pool
-    (`limode.utils.spawn_pool`: forked by a fork server that imported them once), in interleaved
-    rounds (medians). `fork_server_start_s`: the first limode pool of this process, the fork
-    server's own start included (None when one was already running)."""
+    """Seconds from creating a pool of `workers` processes to all of them having run
+    `_worker_ready` (a task's result: each worker's initializer waits for all), with `spawn`ed
+    workers (each imports torch and limode itself) and with limode's pool (`limode.utils.spawn_pool`:
+    on Linux forked by a fork server that imported them once), in interleaved rounds (medians).
+    `first_pool_s`: this process's first limode pool, timed before the rounds (on Linux the fork
+    server's own start included, unless an earlier pool of this process started it)."""
     import concurrent.futures as cf
     import multiprocessing as mp
-    from multiprocessing import forkserver
 
-    from limode.utils import spawn_pool
+    from limode.utils import pool_context, spawn_pool
 
-    def start(make) -> float:
+    def start(kind: str) -> float:
         t0 = time.perf_counter()
-        pool = make()
+        if kind == "spawn_s":
+            ctx = mp.get_context("spawn")
+            barrier = ctx.Barrier(workers)
+            pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_ready, initargs=(barrier,))
+        else:
+            barrier = pool_context().Barrier(workers)
+            pool = spawn_pool(workers, _worker_ready, (barrier,))
         try:
-            pids = {f.result() for f in [pool.submit(_worker_ready) for _ in range(workers)]}
+            # every worker is started by its own submit (none is idle yet) and held at the barrier
+            # until all have started, so the first result means all are ready
+            futs = [pool.submit(os.getpid) for _ in range(workers)]
+            pids = {f.result() for f in futs}
         finally:
             pool.shutdown()
-        assert len(pids) >= 1
+        assert len(pids) == workers, f"{len(pids)} of {workers} workers ran a task"
         return time.perf_counter() - t0
 
-    first = start(lambda: spawn_pool(workers)) if forkserver._forkserver._forkserver_pid is None else None
-    kinds = {"spawn_s": lambda: cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")),
-             "fork_server_s": lambda: spawn_pool(workers)}
+    first = start("fork_server_s")
+    kinds = ("spawn_s", "fork_server_s")
     times: dict[str, list[float]] = {k: [] for k in kinds}
     for r in range(rounds):
-        for k in (list(kinds) if r % 2 else list(kinds)[::-1]):
-            times[k].append(start(kinds[k]))
+        for k in (kinds if r % 2 else kinds[::-1]):
+            times[k].append(start(k))
     out = {k: statistics.median(v) for k, v in times.items()}
-    return {"workers": workers, **out, "fork_server_start_s": first, "ratio": out["spawn_s"] / out["fork_server_s"]}
+    return {"workers": workers, **out, "first_pool_s": first, "ratio": out["spawn_s"] / out["fork_server_s"]}
 
 
 def env_step_cost(task: str = "push-wall-v3", steps: int = 150, rounds: int = 5) -> dict:
@@ -455,6 +463,7 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
     noisy = sorted({n for n, sp in spreads.items() for v in sp.values() if v > SPREAD_WARN})
     # cost against the number of tasks learned: per round against LiMoDE-10 in the same round
     scaling = []
+    # each count's ratios against the first count's in the same rounds ("vs_10": 10 is the first by default)
     base = f"limode_stage2_{experts[0]}"
     for n in experts:
         name, pol = f"limode_stage2_{n}", models[f"limode_stage2_{n}"][0]
@@ -543,10 +552,9 @@ def format_bench(res: dict) -> str:
                      f"check, {e['limode_ms']:.3f} ms with limode's ({e['ratio']:.2f}x)")
     if res.get("pool_start"):
         p = res["pool_start"]
-        first = (f"; this process's first, the fork server's start included, {p['fork_server_start_s']:.2f} s"
-                 if p["fork_server_start_s"] is not None else "")
         lines.append(f"a pool of {p['workers']} job workers ready: {p['spawn_s']:.2f} s spawned, {p['fork_server_s']:.2f} s "
-                     f"forked by limode's fork server ({p['ratio']:.1f}x){first}")
+                     f"as limode starts them ({p['ratio']:.1f}x; this process's first limode pool "
+                     f"{p['first_pool_s']:.2f} s)")
     return "\n".join(lines)
 
 
