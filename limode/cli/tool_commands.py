@@ -148,7 +148,8 @@ def register(sub, methods: list[str]) -> None:
                    help="lifelong expert counts of the cost-against-tasks rows (default 10,30,100)")
     p.add_argument("--eval-workers", type=ints_in(1), metavar="W,W,...",
                    help="rollout-worker counts of the evaluation row (default 1,2,4)")
-    p.add_argument("--no-throughput", action="store_true", help="skip the data-loader, evaluation, env-step and pool-start rows")
+    p.add_argument("--no-throughput", action="store_true",
+                   help="skip the data-loader, evaluation, env-step and pool-start rows")
     p.add_argument("--serve", action="store_true", help="instead: `limode serve` on loopback, latency percentiles "
                    "and throughput at 1 / 8 / 32 clients")
     p.add_argument("--clip", help="paper preset: CLIP weights folder, or random-B/32 / random-B/16 / tiny "

@@ -552,8 +552,8 @@ def format_bench(res: dict) -> str:
                      f"check, {e['limode_ms']:.3f} ms with limode's ({e['ratio']:.2f}x)")
     if res.get("pool_start"):
         p = res["pool_start"]
-        lines.append(f"a pool of {p['workers']} job workers ready: {p['spawn_s']:.2f} s spawned, {p['fork_server_s']:.2f} s "
-                     f"as limode starts them ({p['ratio']:.1f}x; this process's first limode pool "
+        lines.append(f"a pool of {p['workers']} job workers ready: {p['spawn_s']:.2f} s spawned, "
+                     f"{p['fork_server_s']:.2f} s as limode starts them ({p['ratio']:.1f}x; this process's first limode pool "
                      f"{p['first_pool_s']:.2f} s)")
     return "\n".join(lines)
 
