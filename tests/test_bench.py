@@ -51,8 +51,8 @@ def test_bench_cli(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "limode_stage2_10" in text and "episodes/s" in text and "samples/s" in text
     assert "12 experts: control step" in text and "against n = 2" in text  # the cost against tasks learned
-    assert [e["experts"] for e in json.loads(out.read_text())["scaling"]] == [2, 12]
     res = json.loads(out.read_text())
+    assert [e["experts"] for e in res["scaling"]] == [2, 12]
     assert {"ratios_vs_tail", "replay_mb_per_task", "models", "data_loader", "eval_episodes_per_s"} <= set(res)
     assert res["provenance"]["cpu_capability"] and res["provenance"]["torch"]  # which machine and kernels timed it
     assert set(res["eval_episodes_per_s"]) == {"1", "2"}

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from limode.config import PRESETS, RunConfig, apply_set, get_preset
 from limode.sections import DataConfig, EvalConfig, PolicyConfig
-from limode.typed import field_doc, int_in
+from limode.typed import field_doc, int_in, ints_in
 
 # the flags that set one config field each, whatever the command: their help is the field's
 # docstring entry (`add_field_flag`), so a setting's meaning is written once, next to the field
@@ -32,12 +32,11 @@ def csv(s: str) -> tuple[str, ...]:
 
 
 def ints(s: str) -> tuple[int, ...]:
+    """--seeds: comma-separated integers; `0,,1` or a stray comma is an error (a seed left out by
+    mistake, not silently dropped)."""
     try:
-        parts = [x.strip() for x in s.split(",")]
-        if not all(parts):  # `0,,1` or a stray comma: a seed left out by mistake, not silently dropped
-            raise ValueError
-        return tuple(int(x) for x in parts)
-    except ValueError:
+        return ints_in(-2**63)(s)
+    except argparse.ArgumentTypeError:
         raise ValueError(f"--seeds: expected comma-separated integers, got {s!r}") from None
 
 

@@ -461,9 +461,9 @@ def run_bench(preset: str = "small", repeats: int = 50, warmup: int = 5, cfg: Ru
                         "flops": r["flops_per_step"] / rows["tail"]["flops_per_step"]}
         spreads[name] = {"inference_latency": lat_s, "train_step": tr_s}
     noisy = sorted({n for n, sp in spreads.items() for v in sp.values() if v > SPREAD_WARN})
-    # cost against the number of tasks learned: per round against LiMoDE-10 in the same round
+    # cost against the number of tasks learned: per round against the first expert count in the
+    # same round (the key "vs_10": 10 is the first by default)
     scaling = []
-    # each count's ratios against the first count's in the same rounds ("vs_10": 10 is the first by default)
     base = f"limode_stage2_{experts[0]}"
     for n in experts:
         name, pol = f"limode_stage2_{n}", models[f"limode_stage2_{n}"][0]
