@@ -319,13 +319,15 @@ def pool_start_cost(workers: int = 2, rounds: int = 3) -> dict:
             barrier = pool_context().Barrier(workers)
             pool = spawn_pool(workers, _worker_ready, (barrier,))
         try:
-            # every worker is started by its own submit (none is idle yet) and held at the barrier
-            # until all have started, so the first result means all are ready
-            futs = [pool.submit(os.getpid) for _ in range(workers)]
-            pids = {f.result() for f in futs}
+            # each submit starts a worker (none is idle yet); every initializer waits at the barrier
+            # until all have run theirs, so a result means all are ready (which one runs the tasks
+            # does not matter)
+            for f in [pool.submit(os.getpid) for _ in range(workers)]:
+                f.result()
+            started = len(pool._processes)
         finally:
             pool.shutdown()
-        assert len(pids) == workers, f"{len(pids)} of {workers} workers ran a task"
+        assert started == workers, f"{started} of {workers} workers started"
         return time.perf_counter() - t0
 
     first = start("fork_server_s")
