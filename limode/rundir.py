@@ -384,7 +384,9 @@ LATER_FIELDS = {("policy", "frozen_vision"): False, ("data", "heldout_demos"): 0
                 ("learners", "limode_plus", "expert_init"): "zero",
                 ("learners", "limode_plus", "expert_lr_ratio"): 1.0,
                 ("learners", "limode_plus", "replay_new_weight"): 1.0,
-                ("learners", "limode_plus", "replay_anchor"): 0.0, ("device",): "cpu"}
+                ("learners", "limode_plus", "replay_anchor"): 0.0,
+                ("learners", "limode_plus", "replay_check_episodes"): 5,
+                ("learners", "limode_plus", "replay_check_every"): 4, ("device",): "cpu"}
 
 
 def without_later_defaults(config: dict) -> dict:

@@ -17,7 +17,8 @@ torch.set_num_threads(1)  # two pytest-xdist workers on two cores: a second thre
 # pytest-xdist (.ci/run: `-n 2 --dist loadgroup --no-loadscope-reorder`, which keeps the order below): each file is one unit of work, run by one worker
 # (its module fixtures built once), except the files of a group below, which share a session fixture
 # and so go to one worker together; the longest units are handed out first
-GROUPS = {"test_checkpoint_cli.py": "smoke_run", "test_ablations.py": "smoke_run", "test_analyze.py": "smoke_run"}
+GROUPS = {"test_checkpoint_cli.py": "smoke_run", "test_ablations.py": "smoke_run", "test_analyze.py": "smoke_run",
+          "test_rollout_check.py": "smoke_run"}
 LONGEST_FIRST = ("test_resume.py", "smoke_run", "test_sweep.py", "test_bench.py", "test_frozen_vision.py",
                  "test_run_process.py", "test_libero.py", "test_report.py", "test_distributed.py",
                  "test_float_fingerprint.py", "test_serve.py", "test_learners.py", "test_benchmarks.py")

@@ -36,6 +36,7 @@ def test_run_reuses_pretrained_checkpoints_of_the_same_settings(smoke_run, tmp_p
     assert main(common + ["--pretrained", str(tmp_path / "a"), "--set", "pretrain.lr=0.5",
                           "--out", str(tmp_path / "c")]) == 2
     assert "not reused" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()  # refused before laid out: the same --out works once fixed
     # a run and a backbone made before `policy.frozen_vision` existed (their files lack it) resume and are reused
     def strip(f, policy_of):
         d = json.loads(f.read_text())

@@ -799,3 +799,42 @@ def test_limode_plus_replay_anchor_adds_the_new_tasks_bc_loss_to_each_replay_ste
     assert after[100.0] < after[0.0]
     with pytest.raises(ValueError, match="replay_anchor"):
         RunConfig(learners={"limode_plus": {"replay_anchor": -1.0}})
+
+
+def test_limode_plus_rollout_keep_rule_keeps_only_states_that_keep_the_new_task():
+    """replay_keep=rollout: the replay's start (the routers as the task left them) and every
+    replay_check_every-th epoch that lowers the replay loss are rolled out on the check layouts;
+    a state whose check falls below the start's is never kept, so with every check below it the
+    routers end as the task left them, and with none below the replay moves them."""
+    ds, lang = [demos(0), demos(1)], np.eye(3, dtype=np.float32)
+    for verdict in ("below", "level"):
+        learner, c = make("limode_plus")
+        learner.config.replay_keep = "rollout"
+        learner.config.post_replay_epochs = 6
+        learner.config.replay_check_every = 2
+        learner.config.replay_check_episodes = 3
+        calls = []
+
+        def check(j, episodes, calls=calls, verdict=verdict):
+            calls.append((j, episodes))
+            return 0.6 if len(calls) == 1 or verdict == "level" else 0.4
+
+        learner.check = check
+        for k in range(2):
+            data = learner.training_data(k, ds, lang, 3, list(SHAPES))
+            _fit(learner, data, k, epochs=2, seed=k)
+            before = [p.detach().clone() for p in learner.post_replay_parameters()]
+            learner.end_task(k, data)
+        after = learner.post_replay_parameters()
+        moved = any(not torch.equal(a, b) for a, b in zip(after, before))
+        assert moved == (verdict == "level")
+        report = learner.router_drift()["replay_check"]
+        assert report["start"] == 0.6 and all(e["epoch"] in (2, 4, 6) for e in report["epochs"])
+        assert calls[0] == (1, 3) and len(calls) == 1 + len(report["epochs"]) >= 2  # task 1 only: one expert before
+        losses = learner.post_replay_losses[-1]
+        assert [e["loss"] for e in report["epochs"]] == [losses[e["epoch"] - 1] for e in report["epochs"]]
+    learner.check = None
+    with pytest.raises(ValueError, match="check"):
+        learner.end_task(1, data)
+    with pytest.raises(ValueError, match="replay_check_every"):
+        RunConfig(learners={"limode_plus": {"replay_check_every": 0}})

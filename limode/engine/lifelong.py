@@ -103,9 +103,9 @@ def learn_task(learner, k: int, data, tc, rng, evaluate, spent: dict, measure=No
     learner.restore(snap)
     if measure is not None:
         measure("selected")
-    t = time.time()
+    t, checked = time.time(), spent.get("check_s", 0.0)
     learner.end_task(k, data)  # memories; LiMoDE's after-task replay, PackNet's pruning and fine-tuning
-    spent["train_s"] += time.time() - t
+    spent["train_s"] += time.time() - t - (spent.get("check_s", 0.0) - checked)  # its rollouts are not training
     if measure is not None:
         measure("after")
     return curve, (at, best), learner.same_as(snap)

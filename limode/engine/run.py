@@ -102,6 +102,16 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         spent["eval_s"] += time.time() - t
         return sr
 
+    def check(j: int, episodes: int) -> float:
+        """The learner's own rollouts (layouts neither demonstrated nor evaluated), timed apart."""
+        t = time.time()
+        sr = evaluator.evaluate(learner.policy_for_task(j), tasks[j], lang[j], caps[j], layouts="check",
+                                episodes=episodes)
+        spent["check_s"] = spent.get("check_s", 0.0) + time.time() - t
+        return sr
+
+    learner.check = check
+
     bar = None
 
     def on_epoch(k: int, event: dict) -> None:
@@ -160,6 +170,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         "wall_s": round(spent["wall_s"] + time.time() - t0, 1),  # over every part of a resumed job
         "train_s": round(spent["train_s"], 1),  # optimisation steps
         "eval_s": round(spent["eval_s"], 1),  # rollouts (curves and rows)
+        **({"check_s": round(spent["check_s"], 1)} if "check_s" in spent else {}),  # the learner's own rollouts
     }
     if out_dir is not None:
         rundir.write_record(out_dir, method, seed, record, fp)
@@ -313,7 +324,10 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
         get_learner(m)  # fail fast on an unknown method name
     options = {"pretrained": str(Path(pretrained).resolve()) if pretrained is not None else None}
     if pretrained is not None:  # before anything is laid out or recorded
-        rundir.check_pretrained(pretrained, [(backbone_of(m, cfg), s) for s in cfg.seeds for m in cfg.methods])
+        needed = sorted({(backbone_of(m, cfg), s) for s in cfg.seeds for m in cfg.methods})
+        rundir.check_pretrained(pretrained, needed)
+        for b, s in needed:  # their settings too (the base tasks with demos are checked once known)
+            reusable_pretrain(cfg, bench, b, s, None, pretrained)
     if resume:
         rundir.check_resumed(out, "run", cfg.to_dict())
     else:

@@ -105,6 +105,9 @@ def cpu_policy(policy):
     return torch.load(buf, weights_only=False, map_location="cpu")
 
 
+CHECK_OFFSET = 50_000  # check layouts: demo seeds this far on (recording stops long before)
+
+
 class Evaluator:
     """evaluate(policy, task, lang) -> success rate over `episodes` held-out layouts."""
 
@@ -128,15 +131,25 @@ class Evaluator:
             self._pool = spawn_pool(self.workers, _init_worker)
         return self._pool
 
-    def plan(self, task: str, max_steps: int | None = None) -> tuple[list[int], int]:
-        """The held-out layouts (seeds) and the step cap of `task`'s episodes."""
-        seeds = [self.bench.eval_seed(task, i) for i in range(self.episodes)]
+    def plan(self, task: str, max_steps: int | None = None, layouts: str = "heldout",
+             episodes: int | None = None) -> tuple[list[int], int]:
+        """The layouts (seeds) and the step cap of `task`'s episodes. layouts="heldout": the
+        evaluation's; "check": layouts neither demonstrated nor evaluated (a learner's own check
+        of its behaviour, which must not look at the evaluation's layouts), `episodes` of them."""
+        n = self.episodes if episodes is None else episodes
+        if layouts == "heldout":
+            seeds = [self.bench.eval_seed(task, i) for i in range(n)]
+        elif layouts == "check":  # far past any demo attempt of the task's demo-seed range
+            seeds = [self.bench.demo_seed(task, CHECK_OFFSET + i) for i in range(n)]
+        else:
+            raise ValueError(f"layouts must be 'heldout' or 'check', got {layouts!r}")
         cap = self.max_steps or self.bench.max_steps(task)
         return seeds, min(max_steps or cap, cap)
 
-    def evaluate(self, policy, task: str, lang: np.ndarray, max_steps: int | None = None) -> float:
+    def evaluate(self, policy, task: str, lang: np.ndarray, max_steps: int | None = None, layouts: str = "heldout",
+                 episodes: int | None = None) -> float:
         policy = cpu_policy(policy)
-        seeds, max_steps = self.plan(task, max_steps)
+        seeds, max_steps = self.plan(task, max_steps, layouts, episodes)
         max_envs = self.bench.lockstep_envs
         was_training = policy.training
         policy.eval()

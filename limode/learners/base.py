@@ -23,7 +23,7 @@ run config holds one section per such learner, named after it (`--set er.memorie
 from __future__ import annotations
 
 import copy
-from typing import Protocol, runtime_checkable
+from typing import Callable, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -58,6 +58,10 @@ class Learner:
                             f"from a RunConfig use limode.learners.make_learner(name, policy, cfg)")
         self.opt: torch.optim.Optimizer | None = None
         self.task = -1
+        # check(j, episodes) -> task j's success on `episodes` layouts neither demonstrated nor
+        # evaluated, set by the lifelong job: for a learner that chooses among its own states by
+        # behaviour (LiMoDE+'s replay_keep="rollout"); None where nothing can roll out
+        self.check: Callable[[int, int], float] | None = None
 
     # ---------------------------------------------------------------- hooks
     def training_data(self, k: int, demos: list, lang: np.ndarray, history: int, keys: list[str]) -> WindowDataset:

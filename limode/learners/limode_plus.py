@@ -81,9 +81,16 @@ class LiMoDEPlusConfig(LiMoDEConfig):
         replay_loss: "ce" (cross-entropy to the stored coefficients on the dense softmax) or
             "mse" (the paper's L_RS).
         replay_keep: which state the after-task replay ends in: "loss" (LiMoDE's: the epoch with
-            the lowest replay loss) or "worst_task" (the routers as the task left them and after
+            the lowest replay loss), "worst_task" (the routers as the task left them and after
             each epoch compete; kept is the one whose worst task, the new one included, has the
-            largest share of its stored inputs routed to their stored set of experts).
+            largest share of its stored inputs routed to their stored set of experts) or "rollout"
+            (the routers as the task left them and after every `replay_check_every`-th epoch
+            compete; kept is the lowest replay loss among the states whose rollouts of the task
+            just learned, on `replay_check_episodes` layouts neither demonstrated nor evaluated,
+            succeed at least as often as the routers as the task left them; the checks stop at
+            the first state that fails).
+        replay_check_episodes, replay_check_every: the rollout check's episodes per checked state
+            and its cadence in replay epochs (replay_keep="rollout").
         router_context: what the routers read besides their layer's input: "none" (LiMoDE's) or
             "instruction" (the sample's instruction embedding too).
         replay_params: what the after-task replay trains: "router" (LiMoDE's: the new query, its
@@ -108,9 +115,14 @@ class LiMoDEPlusConfig(LiMoDEConfig):
     expert_lr_ratio: float = 1.0
     replay_new_weight: float = 1.0
     replay_anchor: float = 0.0
+    replay_check_episodes: int = 5
+    replay_check_every: int = 4
 
     def validate(self):
         super().validate()
+        for name in ("replay_check_episodes", "replay_check_every"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ValueError(f"LiMoDEPlusConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
         check_choice("LiMoDEPlusConfig.expert_init", self.expert_init, ("zero", "transfer"))
         for name in ("expert_lr_ratio", "replay_new_weight"):
             if not getattr(self, name) > 0:
@@ -119,7 +131,7 @@ class LiMoDEPlusConfig(LiMoDEConfig):
             raise ValueError(f"LiMoDEPlusConfig.replay_anchor must be >= 0, got {self.replay_anchor}")
         check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
         check_choice("LiMoDEPlusConfig.replay_loss", self.replay_loss, ("ce", "mse"))
-        check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task"))
+        check_choice("LiMoDEPlusConfig.replay_keep", self.replay_keep, ("loss", "worst_task", "rollout"))
         check_choice("LiMoDEPlusConfig.router_context", self.router_context, ("none", "instruction"))
         check_choice("LiMoDEPlusConfig.replay_params", self.replay_params, ("router", "context"))
         if self.replay_params == "context" and self.router_context != "instruction":
@@ -138,6 +150,8 @@ class LiMoDEPlus(LiMoDE):
         # per bank: (router attribute, its frozen columns); by name: restoring a checkpoint replaces the parameters
         self._fixed: list[list[tuple[str, torch.Tensor]]] = []
         self._anchor = None  # replay_anchor: the task just learned's windows, while end_task replays
+        self._checks: dict | None = None  # replay_keep="rollout": the replay's states scored so far
+        self._last_check: dict | None = None  # the last replay's check (router_drift reports it)
 
     def adapter_options(self, policy) -> dict:
         extra = {"context_dim": policy.lang_dim} if self.config.router_context == "instruction" else {}
@@ -149,7 +163,7 @@ class LiMoDEPlus(LiMoDE):
 
     @property
     def keep_replay_start(self) -> bool:
-        return self.config.replay_keep == "worst_task"
+        return self.config.replay_keep in ("worst_task", "rollout")
 
     def post_replay_parameters(self) -> list[torch.Tensor]:
         if self.config.replay_params == "context":
@@ -160,9 +174,42 @@ class LiMoDEPlus(LiMoDE):
     def replay_epoch_score(self, loss: float) -> float:
         if self.config.replay_keep == "loss":
             return loss
+        if self.config.replay_keep == "rollout":
+            return self._rollout_score(loss)
         # the worst task's agreement (mean over layers), as a loss to minimise
         per_layer = [b.routing_agreement() for b in self.banks]
         return -min(float(np.mean([layer[j] for layer in per_layer])) for j in range(len(per_layer[0])))
+
+    def _rollout_score(self, loss: float) -> float:
+        """The replay loss of a state that keeps the new task's check success, inf otherwise. Not
+        rolled out (inf): a state off the cadence, one that cannot beat the best kept loss, and
+        every state after the first that failed (the replay moves the routers further from there)."""
+        c, e = self._checks, self.config
+        if c is None:
+            raise RuntimeError("LiMoDE+ replay_keep='rollout' scores replay states only inside end_task")
+        epoch = len(c["losses"])
+        c["losses"].append(loss)
+        if epoch == 0:  # the routers as the task left them: the bar
+            c["start"] = self.check(self.task, e.replay_check_episodes)
+            c["best"] = loss
+            return loss
+        if c["failed"] or epoch % e.replay_check_every or not loss < c["best"]:
+            return float("inf")
+        sr = self.check(self.task, e.replay_check_episodes)
+        c["epochs"].append({"epoch": epoch, "loss": loss, "success": sr})
+        if sr < c["start"]:
+            c["failed"] = True  # the replay moves on from here; its later states are not rolled out
+            return float("inf")
+        c["best"] = loss
+        return loss
+
+    def router_drift(self):
+        """LiMoDE's, and with replay_keep="rollout" the last replay's check: the new task's success on
+        the check layouts as the task left it ("start") and at each checked epoch."""
+        out = super().router_drift()
+        if out is not None and self._last_check is not None:
+            out["replay_check"] = self._last_check
+        return out
 
     def needs_task_inputs(self) -> bool:
         return super().needs_task_inputs() or self.config.expert_init == "transfer"
@@ -204,10 +251,17 @@ class LiMoDEPlus(LiMoDE):
 
     def end_task(self, k, data):
         self._anchor = data if self.config.replay_anchor > 0 else None  # post_replay's BC batches
+        rollout = self.config.replay_keep == "rollout"
+        if rollout and self.check is None:
+            raise ValueError("LiMoDE+ replay_keep='rollout' rolls out the task just learned: its learner needs "
+                             "`check` (set by the lifelong job, limode.engine.run)")
+        self._checks = {"losses": [], "epochs": [], "start": None, "failed": False} if rollout else None
         try:
             super().end_task(k, data)
+            self._last_check = {"start": self._checks["start"], "epochs": self._checks["epochs"]} \
+                if rollout and self._checks["start"] is not None else None
         finally:
-            self._anchor = None
+            self._anchor = self._checks = None
             self.policy.zero_grad(set_to_none=True)  # the anchor's gradients on what the replay does not train
 
     def post_replay_step_loss(self, picks, task_weights) -> torch.Tensor:
