@@ -63,19 +63,24 @@ def checkpoint_learner(spec: dict):
     return for_checkpoint(spec.get("adapters"))
 
 
+def check_spec(directory: Path, spec: dict, expect: dict) -> None:
+    """A checkpoint's spec against what a run expects of it (obs_shapes / action_dim / lang_dim):
+    the first key that differs is an error naming the file."""
+    for key, want in expect.items():
+        have = spec.get(key)
+        if key == "obs_shapes":
+            have = {k: tuple(v) for k, v in (have or {}).items()}
+            want = {k: tuple(v) for k, v in want.items()}
+        if have != want:
+            raise ValueError(f"{Path(directory) / 'config.json'}: {key} is {have}, but this run expects {want}")
+
+
 def load_checkpoint(directory: Path, expect: dict | None = None) -> tuple[Policy, dict]:
     """Rebuild and load a policy. `expect` (obs_shapes/action_dim/lang_dim) guards against
     loading a checkpoint made for another configuration."""
     directory = Path(directory)
     spec = read_spec(directory)
-    if expect:
-        for key, want in expect.items():
-            have = spec.get(key)
-            if key == "obs_shapes":
-                have = {k: tuple(v) for k, v in (have or {}).items()}
-                want = {k: tuple(v) for k, v in want.items()}
-            if have != want:
-                raise ValueError(f"{directory / 'config.json'}: {key} is {have}, but this run expects {want}")
+    check_spec(directory, spec, expect or {})
     policy = build_policy(spec, str(directory / "config.json"))
     weights = directory / "model.safetensors"
     if not weights.exists():

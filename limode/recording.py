@@ -115,36 +115,11 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
 
     bench = get_benchmark(benchmark_name)
     noise = resolve_noise(bench, action_noise)
-    paths = {t: demo_path(data_dir, bench, t, obs_mode, image_size, noise) for t in tasks}
-    user = bool(data_dir)  # a user's folder (else limode's cache)
-    for t, p in paths.items():
-        _check_noise(p, noise, user=user)
-    todo = [t for t, p in paths.items() if count_demos(p) < n]
-    if user and todo and not writable:
-        folder = Path(data_dir)
-        hint = (f"; a --data-dir is read, never written into: record demos with `limode demos --out DIR` and this "
-                f"run's --preset, --obs-mode and --set data.* settings, or drop --data-dir to use limode's cache")
-        if not folder.is_dir() or not any(folder.rglob("*.hdf5")):
-            raise ValueError(f"--data-dir {folder}: it holds no hdf5 demo files and is not a LeRobot dataset "
-                             f"(no meta/info.json){hint}")
-        absent = [t for t in todo if not paths[t].exists()]
-        if strict or len(absent) < len(todo):  # a file with too few demos is never just skipped
-            raise ValueError(f"--data-dir {folder}: it lacks {n} demos of {', '.join(todo)}{hint}")
-        for t in absent:  # pre-training leaves out, and names, the base tasks the folder has no demos of
-            paths.pop(t)
-            if progress is not None:
-                progress({"task": t, "kept": 0, "attempts": 0, "success_rate": 0.0, "steps": 0,
-                          "error": f"no demos of it in --data-dir {folder}"})
-        todo = []
-    if user:  # files limode did not write are never replaced
-        for t in todo:
-            p = paths[t]
-            if p.exists() and not recorded_by_limode(p):
-                c = count_demos(p)
-                fix = (f"ask for {c} (data.demos_per_task, or `limode demos --demos-per-task`) to use it, or "
-                       if c else "")
-                raise ValueError(f"{p} holds {c} demos, fewer than the {n} asked for, and limode did not record it, "
-                                 f"so it is not replaced: {fix}give a --data-dir without it to record new demos")
+    paths, todo, absent = plan_demos(bench, tasks, n, data_dir, obs_mode, image_size, noise, strict, writable)
+    for t in absent:  # pre-training leaves out, and names, the base tasks the folder has no demos of
+        if progress is not None:
+            progress({"task": t, "kept": 0, "attempts": 0, "success_rate": 0.0, "steps": 0,
+                      "error": f"no demos of it in --data-dir {Path(data_dir)}"})
     if todo:
         workers = bench.max_workers(max(1, min(workers, len(todo))))
         with worker_pool(workers) as pool:
@@ -168,6 +143,43 @@ def ensure_demos(benchmark_name: str, tasks, n: int, data_dir=None, obs_mode: st
                 if progress is not None:
                     progress(info)
     return paths
+
+
+def plan_demos(bench, tasks, n: int, data_dir, obs_mode: str, image_size: int, noise: float, strict: bool = True,
+               writable: bool = False) -> tuple[dict[str, Path], list[str], list[str]]:
+    """What `ensure_demos` will do, read only: (task -> file, the tasks to record, the tasks a
+    user's folder lacks and pre-training leaves out); raises on what it would refuse (a folder
+    without the demos asked for, a file of another action noise, one limode did not record and
+    would have to replace). A run calls it before laying out its directory."""
+    paths = {t: demo_path(data_dir, bench, t, obs_mode, image_size, noise) for t in tasks}
+    user = bool(data_dir)  # a user's folder (else limode's cache)
+    for t, p in paths.items():
+        _check_noise(p, noise, user=user)
+    todo = [t for t, p in paths.items() if count_demos(p) < n]
+    absent: list[str] = []
+    if user and todo and not writable:
+        folder = Path(data_dir)
+        hint = (f"; a --data-dir is read, never written into: record demos with `limode demos --out DIR` and this "
+                f"run's --preset, --obs-mode and --set data.* settings, or drop --data-dir to use limode's cache")
+        if not folder.is_dir() or not any(folder.rglob("*.hdf5")):
+            raise ValueError(f"--data-dir {folder}: it holds no hdf5 demo files and is not a LeRobot dataset "
+                             f"(no meta/info.json){hint}")
+        absent = [t for t in todo if not paths[t].exists()]
+        if strict or len(absent) < len(todo):  # a file with too few demos is never just skipped
+            raise ValueError(f"--data-dir {folder}: it lacks {n} demos of {', '.join(todo)}{hint}")
+        for t in absent:
+            paths.pop(t)
+        todo = []
+    if user:  # files limode did not write are never replaced
+        for t in todo:
+            p = paths[t]
+            if p.exists() and not recorded_by_limode(p):
+                c = count_demos(p)
+                fix = (f"ask for {c} (data.demos_per_task, or `limode demos --demos-per-task`) to use it, or "
+                       if c else "")
+                raise ValueError(f"{p} holds {c} demos, fewer than the {n} asked for, and limode did not record it, "
+                                 f"so it is not replaced: {fix}give a --data-dir without it to record new demos")
+    return paths, todo, absent
 
 
 def _check_noise(path: Path, noise: float, user: bool) -> None:

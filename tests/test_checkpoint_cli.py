@@ -294,3 +294,42 @@ def test_checkpoint_files_get_the_mode_of_a_plainly_created_file(tmp_path):
     os.umask(mask)
     for name in ("model.safetensors", "config.json"):
         assert os.stat(tmp_path / "ck" / name).st_mode & 0o777 == 0o666 & ~mask, name
+
+
+def test_bad_input_is_refused_before_a_run_directory_is_laid_out(smoke_run, tmp_path, capsys):
+    """A task name, a --data-dir, a benchmark or a checkpoint that cannot serve the run is refused
+    before anything is written, so the same --out works once the command is fixed."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    ckpt = smoke_run[0] / "pretrain" / "dymoes-seed0"  # made with the smoke preset's one-hot instructions
+    cases = [(["run", "--preset", "smoke", "--set", 'lifelong_tasks=["reach-v9"]'], "did you mean reach-v3"),
+             (["run", "--preset", "smoke", "--data-dir", str(empty)], "holds no hdf5 demo files"),
+             (["lifelong", "--checkpoint", str(ckpt), "--method", "limode"], "lang_dim is"),  # --preset forgotten
+             (["lifelong", "--preset", "smoke", "--checkpoint", str(ckpt), "--method", "limode",
+               "--set", "benchmark=metaword"], "unknown benchmark"),
+             (["lifelong", "--preset", "smoke", "--checkpoint", str(ckpt), "--method", "limode",
+               "--set", 'lifelong_tasks=["push-v9"]'], "unknown Meta-World task")]
+    for i, (args, words) in enumerate(cases):
+        out = tmp_path / f"out{i}"
+        assert main(args + ["--out", str(out)]) == 2, args
+        assert words in capsys.readouterr().err, args
+        assert not out.exists(), args
+
+
+def test_pretrain_never_replaces_a_backbone(smoke_run, tmp_path, capsys):
+    """`limode pretrain` into a run's directory is refused (its backbones are the run's); into a
+    folder that holds the backbone already, the same settings reuse it as it is and other settings
+    are refused, the file untouched."""
+    import shutil
+
+    assert main(["pretrain", "--preset", "smoke", "--out", str(smoke_run[0])]) == 2
+    assert "holds a `limode run` run" in capsys.readouterr().err
+    shutil.copytree(smoke_run[0] / "pretrain", tmp_path / "p" / "pretrain")
+    weights = tmp_path / "p" / "pretrain" / "dymoes-seed0" / "model.safetensors"
+    before = weights.read_bytes()
+    assert main(["pretrain", "--preset", "smoke", "--out", str(tmp_path / "p")]) == 0
+    assert "reused, not trained again" in capsys.readouterr().out
+    assert main(["pretrain", "--preset", "smoke", "--set", "pretrain.lr=0.5", "--out", str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err
+    assert "pretrain is" in err and "not replaced" in err
+    assert weights.read_bytes() == before and not (tmp_path / "p" / ".lock").exists()

@@ -7,7 +7,7 @@ from tqdm.auto import tqdm
 
 from limode.config import RunConfig
 from limode.engine.progress import BARS, log
-from limode.recording import demo_path, ensure_demos, load_task_demos, resolve_noise
+from limode.recording import demo_path, ensure_demos, load_task_demos, plan_demos, resolve_noise
 
 
 def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True, lifelong: bool = False) -> dict:
@@ -37,6 +37,25 @@ def prepare_demos(cfg: RunConfig, bench, tasks, strict: bool = True, lifelong: b
     bar.update(len(tasks) - bar.n)
     bar.close()
     return load_task_demos(bench, paths, p.obs_mode, p.image_size, cfg.data.demos_per_task)
+
+
+def check_demo_inputs(cfg: RunConfig, bench, base_tasks=(), lifelong_tasks=()) -> None:
+    """What `prepare_demos` would refuse, checked read only (task names, a user's --data-dir, held-out
+    demos from a LeRobot dataset), so that a run refuses bad input before laying out its directory."""
+    from limode.data.lerobot import is_lerobot
+
+    for t in (*base_tasks, *lifelong_tasks):
+        bench.check_task(t)
+    lerobot = is_lerobot(cfg.data.data_dir)
+    if lerobot and cfg.data.heldout_demos and lifelong_tasks:
+        raise ValueError("data.heldout_demos: held-out demos are recorded ones; a LeRobot --data-dir has none")
+    if lerobot or not cfg.data.data_dir:
+        return  # a LeRobot dataset is read by its own reader; limode's cache records what it lacks
+    p, noise = cfg.policy, resolve_noise(bench, cfg.data.action_noise)
+    for tasks, n, strict in ((base_tasks, cfg.data.demos_per_task, False),
+                             (lifelong_tasks, cfg.data.demos_per_task + cfg.data.heldout_demos, True)):
+        if tasks:
+            plan_demos(bench, list(tasks), n, cfg.data.data_dir, p.obs_mode, p.image_size, noise, strict)
 
 
 def heldout_demos(cfg: RunConfig, bench, tasks) -> dict:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -144,19 +145,40 @@ def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: li
 
 def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=print) -> Path:
     """`limode pretrain`: the backbone pre-trained on cfg.base_tasks into out/pretrain/; returns
-    the checkpoint. Under torchrun every rank joins (limode.distributed): rank 0 records missing
-    demos first, the others then read them; rank 0 alone reports."""
+    the checkpoint. A checkpoint of the same settings already there is returned as it is, one of
+    other settings is refused, and so is a run's directory (its backbones are its own). Under
+    torchrun every rank joins (limode.distributed): rank 0 records missing demos first, the others
+    then read them; rank 0 alone reports and holds the directory's lock."""
     torch.set_num_threads(cfg.threads)
     resolve_device(cfg.device)  # no GPU for device=cuda: the error before any work
     bench = get_benchmark(cfg.benchmark)
-    dist.init()
+    out = Path(out)
+    if (out / rundir.RUN_FILE).exists():  # a run's directory: its backbones are its own
+        raise ValueError(f"--out {out} holds a `limode {json.loads((out / rundir.RUN_FILE).read_text()).get('command')}` "
+                         f"run ({out / rundir.RUN_FILE}), whose pre-trained backbones are that run's; pre-train "
+                         f"into another --out")
+    # an existing checkpoint of other settings is refused (the first setting that differs), one of these reused
     try:
+        found = reusable_pretrain(cfg, bench, backbone, seed, None, out)
+    except ValueError as e:
+        raise ValueError(f"{str(e).split('; not reused')[0]}: a checkpoint of other settings is not replaced; "
+                         f"pre-train into another --out, or delete it") from None
+    if found is not None:
+        progress(f"pre-trained {backbone} backbone of these settings already in {found}: reused, not trained again")
+        return found
+    dist.init()
+    locked = created = False
+    try:
+        if dist.rank() == 0:  # one writer of the directory (the ranks of one job share it)
+            created, locked = rundir.lock(out), True
         with dist.rank_zero_first():
             demos = prepare_demos(cfg, bench, cfg.base_tasks)
-        ckpt = pretrain(cfg, bench, backbone, seed, demos, Path(out))
+        ckpt = pretrain(cfg, bench, backbone, seed, demos, out)
         if dist.rank() == 0:
             ranks = f" on {dist.world()} ranks" if dist.active() else ""
             progress(f"pre-trained {backbone} backbone on {len(demos)} tasks{ranks}: {ckpt}")
         return ckpt
     finally:
+        if locked:
+            rundir.unlock(out, remove=created)
         dist.shutdown()

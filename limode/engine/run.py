@@ -21,7 +21,7 @@ from limode import rundir
 from limode.benchmarks import get_benchmark
 from limode.checkpoint import load_checkpoint, save_checkpoint
 from limode.config import RunConfig
-from limode.engine.demos import episode_caps, heldout_demos, prepare_demos
+from limode.engine.demos import check_demo_inputs, episode_caps, heldout_demos, prepare_demos
 from limode.engine.lifelong import learn_sequence, new_rows
 from limode.engine.pretrain import pretrain, reusable_pretrain
 from limode.engine.progress import BARS, log
@@ -59,9 +59,7 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
     device = resolve_device(cfg.device)
 
     def new_learner():
-        policy, _ = load_checkpoint(pretrained, expect={  # refuse a checkpoint made for other observations
-            "obs_shapes": bench.obs_shapes(p.obs_mode, p.image_size), "action_dim": bench.action_dim,
-            "lang_dim": lang_dim(p.language, bench)})
+        policy, _ = load_checkpoint(pretrained, expect=checkpoint_expect(cfg, bench))
         # a stage-2 setting: this run's, whatever the backbone's checkpoint recorded (the lifelong
         # checkpoint then carries it, so a rebuild places adapters as this run did)
         policy.cfg = dataclasses.replace(policy.cfg, frozen_vision=p.frozen_vision)
@@ -177,6 +175,14 @@ def lifelong(cfg: RunConfig, bench, method: str, seed: int, pretrained: Path, de
         rundir.log_event(out_dir, "job_done", method=method, seed=seed, metrics=record["metrics"],
                          wall_s=record["wall_s"])
     return record
+
+
+def checkpoint_expect(cfg: RunConfig, bench) -> dict:
+    """What a pre-trained checkpoint must have been made for to start this run's stage 2 (a
+    checkpoint made for other observations, actions or instruction embeddings is refused)."""
+    p = cfg.policy
+    return {"obs_shapes": bench.obs_shapes(p.obs_mode, p.image_size), "action_dim": bench.action_dim,
+            "lang_dim": lang_dim(p.language, bench)}
 
 
 def backbone_of(method: str, cfg: RunConfig) -> str:
@@ -323,6 +329,7 @@ def run(cfg: RunConfig, out: Path, pretrained: Path | None = None, resume: bool 
     for m in cfg.methods:
         get_learner(m)  # fail fast on an unknown method name
     options = {"pretrained": str(Path(pretrained).resolve()) if pretrained is not None else None}
+    check_demo_inputs(cfg, bench, cfg.base_tasks, cfg.lifelong_tasks)  # before anything is laid out
     if pretrained is not None:  # before anything is laid out or recorded
         needed = sorted({(backbone_of(m, cfg), s) for s in cfg.seeds for m in cfg.methods})
         rundir.check_pretrained(pretrained, needed)
@@ -421,9 +428,13 @@ def run_lifelong(cfg: RunConfig, out: Path, method: str | None = None, seed: int
         if checkpoint is None:
             raise ValueError("--checkpoint is required (a pre-trained checkpoint directory from `limode pretrain`)")
         get_learner(method)  # an unknown method fails before the directory is laid out
-        from limode.checkpoint import read_spec
+        from limode.checkpoint import check_spec, read_spec
 
-        read_spec(Path(checkpoint))  # a wrong path fails before the directory is laid out
+        # a wrong path, benchmark, task or a checkpoint made for other observations fail before
+        # the directory is laid out
+        bench = get_benchmark(cfg.benchmark)
+        check_spec(Path(checkpoint), read_spec(Path(checkpoint)), checkpoint_expect(cfg, bench))
+        check_demo_inputs(cfg, bench, lifelong_tasks=cfg.lifelong_tasks)
         opts = {"method": method, "seed": seed, "checkpoint": str(Path(checkpoint).resolve())}
         rundir.start_run(out, "lifelong", cfg.to_dict(), opts)
     method, seed = opts["method"], opts["seed"]
