@@ -51,6 +51,10 @@ def test_report_of_one_run_loads_every_figure_in_a_browser(two_runs, capsys):
 
 def test_report_runs_and_embeds_the_routing_analysis(two_runs, tmp_path, capsys):
     a, _ = two_runs
+    # a wrong run directory fails before any checkpoint is analysed
+    assert main(["report", str(a), str(tmp_path / "typo"), "--analyze", "1", "--out", str(tmp_path / "rep")]) == 2
+    assert "results.json not found" in capsys.readouterr().err
+    assert not (a / "limode" / "seed0" / "analysis").exists() and not (tmp_path / "rep").exists()
     assert main(["report", str(a), "--analyze", "1", "--out", str(tmp_path / "rep")]) == 0
     assert (a / "limode" / "seed0" / "analysis" / "routing.json").exists()  # LiMoDE's checkpoint analysed
     assert not (a / "er" / "seed0" / "analysis").exists()  # a dense policy has no routing

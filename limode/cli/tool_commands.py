@@ -47,7 +47,7 @@ def cmd_report(args) -> None:
     from limode.eval.html import report_dir, write_report
 
     dirs = [Path(d) for d in args.run_dirs]
-    out = report_dir(dirs, Path(args.out) if args.out else None)  # before any analysis runs
+    out = report_dir(dirs, Path(args.out) if args.out else None)  # every run read before any analysis runs
     if args.analyze > 0:
         from limode.tools.analyze import analyze_missing
 

@@ -56,9 +56,12 @@ def _labels(run_dirs: list[Path], results: list[dict]) -> list[str]:
 
 
 def report_dir(run_dirs: list[Path], out: Path | None = None) -> Path:
-    """Where the report of `run_dirs` goes: `out`, or the one run's RUN_DIR/report."""
+    """Where the report of `run_dirs` goes: `out`, or the one run's RUN_DIR/report. Every run's
+    results.json is read here too, so that a wrong directory fails before anything is written."""
     if out is None and len(run_dirs) != 1:
         raise ValueError("several run directories: say where the report goes with --out DIR")
+    for d in run_dirs:
+        _load(d)
     return Path(out) if out is not None else Path(run_dirs[0]) / "report"
 
 
