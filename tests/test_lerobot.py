@@ -166,3 +166,22 @@ def test_pretrain_reads_a_lerobot_dataset_through_data_dir(recorded, tmp_path):
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before  # the user's dataset is left as it was
     assert main(["pretrain", "--preset", "smoke", "--data-dir", str(out), "--tasks", "push-v3",
                  "--out", str(tmp_path / "run2")]) == 2  # a task the dataset lacks: a clear error
+
+
+def test_a_failed_write_leaves_no_partial_dataset(tmp_path):
+    """The video encoder refusing the frames (4 channels) after the parquet files are written: the
+    folder is left as it was (absent), no temporary folder stays, and the same folder then works."""
+    rng = np.random.default_rng(0)
+
+    def ep(channels):
+        return Episode(obs={"proprio": rng.normal(size=(5, 4)).astype(np.float32),
+                            "corner_rgb": rng.integers(0, 256, (5, 16, 16, channels), dtype=np.uint8)},
+                       actions=rng.uniform(-1, 1, (5, 4)).astype(np.float32))
+
+    bad = {"reach-v3": Demos("reach-v3", BENCH.instruction("reach-v3"), [ep(4)])}
+    with pytest.raises(Exception):
+        write_lerobot(tmp_path / "d", bad, BENCH)
+    assert list(tmp_path.iterdir()) == []
+    good = {"reach-v3": Demos("reach-v3", BENCH.instruction("reach-v3"), [ep(3)])}
+    write_lerobot(tmp_path / "d", good, BENCH)
+    assert [p.name for p in tmp_path.iterdir()] == ["d"] and (tmp_path / "d" / "meta" / "info.json").exists()

@@ -21,6 +21,8 @@ as a v3.0 dataset (video features losslessly, libx264rgb at qp 0, so a round tri
 """
 from __future__ import annotations
 
+import os
+
 import json
 from pathlib import Path
 
@@ -242,13 +244,30 @@ def _episode(root: Path, where: str, obs: dict, actions: np.ndarray, wanted: dic
 # ---------------------------------------------------------------------------------- writing
 def write_lerobot(root, demos: dict[str, Demos], bench, fps: int = 20, robot_type: str | None = None) -> Path:
     """limode's demos as a v3.0 LeRobotDataset (one data file, one video file per camera). The
-    folder must be new or empty; files are written under a temporary name and renamed."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
+    folder must be new or empty; the dataset is written into a temporary sibling folder renamed to
+    `root` once complete, so a failure (a missing video encoder, a full disk) leaves nothing."""
+    import shutil
 
     root = Path(root)
     if root.exists() and any(root.iterdir()):
         raise ValueError(f"{root} is not empty; write a LeRobot dataset into a new folder (nothing is overwritten)")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = root.parent / f".{root.name}.writing-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        _write_lerobot(tmp, demos, bench, fps, robot_type)
+        if root.exists():
+            root.rmdir()  # empty (checked above)
+        os.replace(tmp, root)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return root
+
+
+def _write_lerobot(root: Path, demos: dict[str, Demos], bench, fps: int, robot_type: str | None) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     items = [(t, ep) for t, d in demos.items() for ep in d.episodes]
     if not items:
         raise ValueError("no episodes to write")
@@ -318,7 +337,6 @@ def write_lerobot(root, demos: dict[str, Demos], bench, fps: int = 20, robot_typ
         _encode_video(root / "videos" / f"observation.{k}" / "chunk-000" / "file-000.mp4",
                       np.concatenate(frames[k]), fps)
     write_json_atomic(root / "meta" / "info.json", info)  # last: a folder with info.json is complete
-    return root
 
 
 def _encode_video(path: Path, frames: np.ndarray, fps: int) -> None:
