@@ -314,6 +314,9 @@ def test_bad_input_is_refused_before_a_run_directory_is_laid_out(smoke_run, tmp_
         assert main(args + ["--out", str(out)]) == 2, args
         assert words in capsys.readouterr().err, args
         assert not out.exists(), args
+    # a --json that names a directory: refused before any rollout
+    assert main(["eval", "--checkpoint", str(ckpt), "--preset", "smoke", "--json", str(empty)]) == 2
+    assert "is a directory" in capsys.readouterr().err
 
 
 def test_pretrain_never_replaces_a_backbone(smoke_run, tmp_path, capsys):

@@ -79,6 +79,10 @@ def cmd_eval(args) -> None:
     from limode.eval.checkpoint_eval import check_benchmark, evaluate
     from limode.sections import api_key_from_env
 
+    if args.json:
+        from limode.utils import check_output_file
+
+        check_output_file(Path(args.json), "--json")  # before any rollout
     # a benchmark asked for (a preset, --set benchmark=...) must be the checkpoint's; by default its own is used
     if args.preset and args.checkpoint and not args.server:  # before the preset is built (LIBERO's reads LIBERO)
         from limode.checkpoint import read_spec

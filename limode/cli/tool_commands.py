@@ -61,6 +61,10 @@ def cmd_bench(args) -> None:
 
     from limode.tools import bench
 
+    if args.json:
+        from limode.utils import check_output_file
+
+        check_output_file(Path(args.json), "--json")  # before minutes of measuring
     torch.set_num_threads(args.threads or 2)
     progress = lambda name: print(f"measuring {name} ...", file=sys.stderr, flush=True)  # noqa: E731
     if args.serve:

@@ -131,9 +131,10 @@ def analyze(checkpoint: Path, tasks: list[str] | None, episodes: int, out: Path,
     summary = summarize(runs)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    figures(runs, summary, out)
+    # last: `limode report --analyze` takes a folder with routing.json for a finished analysis
     write_json_atomic(out / "routing.json", {"checkpoint": str(checkpoint), "tasks": tasks, "episodes": episodes,
                                              "summary": summary, "episodes_per_task": runs})
-    figures(runs, summary, out)
     return summary
 
 
