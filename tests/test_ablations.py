@@ -10,15 +10,22 @@ def test_ablate_reruns_limode_with_one_switch_per_row(smoke_run, tmp_path, capsy
     assert main(["ablate", str(run), "--rows", "default,dense,top1", "--tasks", "1", "--jobs", "2"]) == 0
     table = capsys.readouterr().out
     assert "dense" in table and "top1" in table
-    out = json.loads((run / "ablations.json").read_text())
+    out = json.loads((run / "ablations-tasks1.json").read_text())  # the first task of two: apart
+    assert not (run / "ablations.json").exists()
     assert out["tasks"] == ["handle-press-v3"] and list(out["rows"]) == ["default", "dense", "top1"]
     assert out["pending"] == []
     assert out["rows"]["top1"]["sets"] == ["limode.top_k=1"] and out["rows"]["dense"]["backbone"] == "dense"
     # each row's final checkpoint: the dense row's LiMoEAM sits on the dense FFNs, top1 keeps its k
-    dense = json.loads((run / "ablations" / "dense" / "limode" / "seed0" / "config.json").read_text())
-    top1 = json.loads((run / "ablations" / "top1" / "limode" / "seed0" / "config.json").read_text())
+    dense = json.loads((run / "ablations" / "dense-tasks1" / "limode" / "seed0" / "config.json").read_text())
+    top1 = json.loads((run / "ablations" / "top1-tasks1" / "limode" / "seed0" / "config.json").read_text())
     assert dense["policy"]["moe"] is None and top1["policy"]["moe"] is not None
     assert top1["adapters"]["top_k"] == 1
+    # a later call on the same tasks adds its row and keeps the earlier ones (its jobs' records reused)
+    assert main(["ablate", str(run), "--rows", "top1,top3", "--tasks", "1", "--jobs", "2"]) == 0
+    capsys.readouterr()
+    again = json.loads((run / "ablations-tasks1.json").read_text())
+    assert list(again["rows"]) == ["default", "dense", "top1", "top3"]
+    assert again["rows"]["top1"]["metrics"] == out["rows"]["top1"]["metrics"]
     assert main(["ablate", str(run), "--rows", "nope"]) == 2
     assert "unknown ablation row" in capsys.readouterr().err
 

@@ -15,7 +15,7 @@ def cmd_ablate(args) -> None:
 
     out = ablate(Path(args.run_dir), csv(args.rows) if args.rows else None, args.tasks, args.jobs, preset=args.preset)
     print(format_ablations(out))
-    print(f"wall time {out['wall_s']:.0f} s; written {Path(args.run_dir) / 'ablations.json'}")
+    print(f"wall time {out['wall_s']:.0f} s; written {out['table']}")
 
 
 def cmd_sweep(args) -> None:

@@ -2,7 +2,8 @@
 
 `ablate(run_dir)` re-runs LiMoDE with one switch changed per row, from the run's own pre-trained
 checkpoints, seeds, data, budget and evaluation (read from its results.json), and writes
-`ablations.json` next to it. Rows reach as far as our switches do:
+`ablations.json` next to it (`ablations-tasksN.json` for the first N tasks). Rows reach as far
+as our switches do:
 
     default        the run's LiMoDE record (not recomputed when the task set is the run's)
     dense          LiMoEAM on the dense pre-trained backbone instead of DyMoES (Tab. 4a)
@@ -121,7 +122,13 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
             work.append((row, s, c.to_dict(), str(ckpt)))
     t0 = time.time()
     records: dict[str, list] = {r: [] for r in rows}
+    # a shorter --tasks is another experiment: its jobs and table apart from the full sequence's
+    tag = "" if tasks in (None, len(res["config"]["lifelong_tasks"])) else f"-tasks{tasks}"
+    table = run_dir / f"ablations{tag}.json"
     out = {"run": str(run_dir), "tasks": list(cfg.lifelong_tasks), "seeds": list(cfg.seeds), "rows": {}, "wall_s": 0.0}
+    earlier = read_json(table) if table.exists() else {}
+    kept = {r: v for r, v in (earlier.get("rows") or {}).items() if r not in rows} \
+        if (earlier.get("tasks"), earlier.get("seeds")) == (out["tasks"], out["seeds"]) else {}
 
     def summarise(row):
         rec = res["methods"]["limode"] if row == "default" and reuse else aggregate(records[row], cfg.seeds)
@@ -130,13 +137,16 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
                 "per_seed": [{"seed": p["seed"], "metrics": p["metrics"]} for p in rec["per_seed"]]}
 
     def save():  # after every finished row: an interrupted ablation keeps its finished rows
-        out["rows"] = {r: summarise(r) for r in rows if (r == "default" and reuse) or len(records[r]) == len(cfg.seeds)}
+        # (rows of an earlier call on the same tasks and seeds are kept beside this call's)
+        out["rows"] = {**kept, **{r: summarise(r) for r in rows
+                                  if (r == "default" and reuse) or len(records[r]) == len(cfg.seeds)}}
         out["pending"] = [r for r in rows if r not in out["rows"]]
         out["wall_s"] = round(time.time() - t0, 1)
-        write_json_atomic(run_dir / "ablations.json", out)
+        write_json_atomic(table, out)
 
+    out["table"] = str(table)
     with worker_pool(max(1, jobs), _job_init) as pool:
-        futs = [(row, s, pool.submit(_lifelong_job, d, "limode", s, ck, str(run_dir / "ablations" / row)))
+        futs = [(row, s, pool.submit(_lifelong_job, d, "limode", s, ck, str(run_dir / "ablations" / f"{row}{tag}")))
                 for row, s, d, ck in work]
         for row, s, f in futs:
             records[row].append(f.result())
