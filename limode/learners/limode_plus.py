@@ -53,6 +53,11 @@ default until their rows are measured:
   move off the old tasks' inputs only as far as the new task's behaviour allows. Aimed at what the
   fit table measured on `evidence` (docs/results.md): LiMoDE+'s replay raised the new task's
   training NLL by up to 8.6 nats after its selection, where LiMoDE's moved it by at most 0.4.
+* `replay_keep="rollout"`: the after-task replay's state is kept by behaviour, not by its loss:
+  the task just learned is rolled out (a few episodes on layouts neither demonstrated nor
+  evaluated, `Learner.check`) as the task left it and at every few replay epochs, and no state
+  whose check succeeds less often than the start's is kept. Aimed at the replay drop that NBT
+  against the post-replay entry cannot see; its rollouts are timed apart (`check_s`).
 
 Everything else (experts, memory, after-task replay, top-k mixture, query init) is LiMoDE's.
 With `limode_plus.routing=top_any` the dynamics threshold, shared by every expert of a layer,
