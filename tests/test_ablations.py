@@ -73,7 +73,7 @@ def test_run_reuses_pretrained_checkpoints_of_the_same_settings(smoke_run, tmp_p
     assert "lacks dense-seed0" in err and "dymoes-seed0" in err and not (tmp_path / "d").exists()
     # `ablate` on the run made with --pretrained finds the backbone where its run.json says
     assert main(["ablate", str(tmp_path / "b"), "--rows", "top1", "--tasks", "1"]) == 0
-    assert (tmp_path / "b" / "ablations.json").exists()
+    assert (tmp_path / "b" / "ablations-tasks1.json").exists()  # the first of its two tasks
 
 
 def test_every_row_names_real_fields_and_applies_to_every_preset():
