@@ -335,4 +335,4 @@ def test_pretrain_never_replaces_a_backbone(smoke_run, tmp_path, capsys):
     assert main(["pretrain", "--preset", "smoke", "--set", "pretrain.lr=0.5", "--out", str(tmp_path / "p")]) == 2
     err = capsys.readouterr().err
     assert "pretrain is" in err and "not replaced" in err
-    assert weights.read_bytes() == before and not (tmp_path / "p" / ".lock").exists()
+    assert weights.read_bytes() == before and not list((tmp_path / "p" / "pretrain").glob(".*lock*"))

@@ -838,3 +838,5 @@ def test_limode_plus_rollout_keep_rule_keeps_only_states_that_keep_the_new_task(
         learner.end_task(1, data)
     with pytest.raises(ValueError, match="replay_check_every"):
         RunConfig(learners={"limode_plus": {"replay_check_every": 0}})
+    with pytest.raises(ValueError, match="never be kept"):  # no epoch on the cadence: refused, not a silent no-op
+        RunConfig(learners={"limode_plus": {"replay_keep": "rollout", "post_replay_epochs": 3, "replay_check_every": 4}})

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from limode.benchmarks import get_benchmark
 from limode.checkpoint import save_checkpoint
 from limode.config import RunConfig
 from limode.data import WindowDataset
-from limode.engine.demos import prepare_demos
+from limode.engine.demos import check_demo_inputs, prepare_demos
 from limode.engine.progress import BARS, log
 from limode.policy.language import lang_dim, task_embeddings
 from limode.policy.model import Policy
@@ -166,11 +167,15 @@ def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=p
     if found is not None:
         progress(f"pre-trained {backbone} backbone of these settings already in {found}: reused, not trained again")
         return found
+    # one writer per checkpoint (other backbones and seeds may pre-train into the same --out at
+    # once); taken before torchrun's ranks meet, by rank 0 alone (its ranks share the checkpoint)
+    check_demo_inputs(cfg, bench, cfg.base_tasks)  # bad input refused before anything is created
+    guard = out / "pretrain" / f".{backbone}-seed{seed}.lock"
+    made = [d for d in (out, out / "pretrain") if not d.exists()]  # removed again if left empty
+    locked = os.environ.get("RANK", "0") == "0"
+    created = rundir.lock(guard) if locked else False
     dist.init()
-    locked = created = False
     try:
-        if dist.rank() == 0:  # one writer of the directory (the ranks of one job share it)
-            created, locked = rundir.lock(out), True
         with dist.rank_zero_first():
             demos = prepare_demos(cfg, bench, cfg.base_tasks)
         ckpt = pretrain(cfg, bench, backbone, seed, demos, out)
@@ -180,5 +185,8 @@ def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=p
         return ckpt
     finally:
         if locked:
-            rundir.unlock(out, remove=created)
+            rundir.unlock(guard, remove=created)
+            for d in ([guard] if created else []) + (made[::-1] if locked else []):
+                if d.is_dir() and not any(d.iterdir()):
+                    d.rmdir()
         dist.shutdown()

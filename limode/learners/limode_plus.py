@@ -128,6 +128,10 @@ class LiMoDEPlusConfig(LiMoDEConfig):
         for name in ("replay_check_episodes", "replay_check_every"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"LiMoDEPlusConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.replay_keep == "rollout" and 0 < self.post_replay_epochs < self.replay_check_every:
+            raise ValueError(f"LiMoDEPlusConfig.replay_keep='rollout' checks every replay_check_every="
+                             f"{self.replay_check_every} replay epochs, but post_replay_epochs is {self.post_replay_epochs}: "
+                             f"no epoch would be checked and the replay would never be kept")
         check_choice("LiMoDEPlusConfig.expert_init", self.expert_init, ("zero", "transfer"))
         for name in ("expert_lr_ratio", "replay_new_weight"):
             if not getattr(self, name) > 0:
@@ -256,6 +260,7 @@ class LiMoDEPlus(LiMoDE):
 
     def end_task(self, k, data):
         self._anchor = data if self.config.replay_anchor > 0 else None  # post_replay's BC batches
+        self._last_check = None
         rollout = self.config.replay_keep == "rollout"
         if rollout and self.check is None:
             raise ValueError("LiMoDE+ replay_keep='rollout' rolls out the task just learned: its learner needs "
