@@ -149,7 +149,7 @@ def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=p
     the checkpoint. A checkpoint of the same settings already there is returned as it is, one of
     other settings is refused, and so is a run's directory (its backbones are its own). Under
     torchrun every rank joins (limode.distributed): rank 0 records missing demos first, the others
-    then read them; rank 0 alone reports and holds the directory's lock."""
+    then read them; rank 0 alone reports and holds the checkpoint's lock."""
     torch.set_num_threads(cfg.threads)
     resolve_device(cfg.device)  # no GPU for device=cuda: the error before any work
     bench = get_benchmark(cfg.benchmark)
@@ -167,9 +167,9 @@ def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=p
     if found is not None:
         progress(f"pre-trained {backbone} backbone of these settings already in {found}: reused, not trained again")
         return found
+    check_demo_inputs(cfg, bench, cfg.base_tasks)  # bad input refused before anything is created
     # one writer per checkpoint (other backbones and seeds may pre-train into the same --out at
     # once); taken before torchrun's ranks meet, by rank 0 alone (its ranks share the checkpoint)
-    check_demo_inputs(cfg, bench, cfg.base_tasks)  # bad input refused before anything is created
     guard = out / "pretrain" / f".{backbone}-seed{seed}.lock"
     made = [d for d in (out, out / "pretrain") if not d.exists()]  # removed again if left empty
     locked = os.environ.get("RANK", "0") == "0"
@@ -186,7 +186,7 @@ def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=p
     finally:
         if locked:
             rundir.unlock(guard, remove=created)
-            for d in ([guard] if created else []) + (made[::-1] if locked else []):
+            for d in ([guard] if created else []) + made[::-1]:
                 if d.is_dir() and not any(d.iterdir()):
                     d.rmdir()
         dist.shutdown()
