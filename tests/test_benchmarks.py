@@ -8,6 +8,7 @@ import pytest
 
 from limode.benchmarks import BENCHMARKS, get_benchmark
 from limode.benchmarks.base import Benchmark, Env
+from limode.eval.evaluator import CHECK_OFFSET
 
 NEEDS = {"libero": "libero"}  # benchmark -> the module its extra installs
 
@@ -34,6 +35,16 @@ def test_benchmark_satisfies_the_contract(bench):
         demo = {bench.demo_seed(t, i) for i in range(50)}
         held_out = {bench.eval_seed(t, i) for i in range(50)}
         assert len(demo) == len(held_out) == 50 and not demo & held_out
+    # over the whole table, each task's demo range (recording's attempts, then the rollout check's
+    # layouts from CHECK_OFFSET on) lies apart from every evaluation layout and from the other tasks'
+    last = CHECK_OFFSET + 49_999
+    demo_ranges = sorted((bench.demo_seed(t, 0), bench.demo_seed(t, last)) for t in bench.tasks)
+    eval_ranges = [(bench.eval_seed(t, 0), bench.eval_seed(t, 999)) for t in bench.tasks]
+    assert all(hi - lo == last for lo, hi in demo_ranges)
+    assert all(a[1] < b[0] for a, b in zip(demo_ranges, demo_ranges[1:]))
+    assert all(hi < e_lo or lo > e_hi for lo, hi in demo_ranges for e_lo, e_hi in eval_ranges)
+    with pytest.raises(ValueError, match="seed index"):
+        bench.demo_seed(task, last + 1)
     assert bench.demo_action_noise >= 0 and bench.lockstep_envs >= 1 and bench.max_workers(2) >= 1
     assert bench.demo_filename(task).endswith(".hdf5")
 

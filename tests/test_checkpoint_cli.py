@@ -336,3 +336,9 @@ def test_pretrain_never_replaces_a_backbone(smoke_run, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "pretrain is" in err and "not replaced" in err
     assert weights.read_bytes() == before and not list((tmp_path / "p" / "pretrain").glob(".*lock*"))
+    # a backbone of fewer base tasks (`--tasks`) is no backbone of all of them
+    base = get_preset("smoke").base_tasks
+    assert main(["pretrain", "--preset", "smoke", "--tasks", base[0], "--out", str(tmp_path / "q")]) == 0
+    capsys.readouterr()
+    assert main(["pretrain", "--preset", "smoke", "--out", str(tmp_path / "q")]) == 2
+    assert "tasks is" in capsys.readouterr().err

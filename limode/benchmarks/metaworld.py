@@ -90,7 +90,7 @@ INSTRUCTIONS = {
 }
 
 IMAGE_KEY = "corner_rgb"
-_DEMO_SEED, _EVAL_SEED = 0, 10_000_000  # disjoint seed ranges: demos never share a layout with evaluation
+_DEMO_SEED, _EVAL_SEED, _PER_TASK = 0, 10_000_000, 100_000  # disjoint ranges: demos never share a layout with evaluation
 
 
 _MT1: dict = {}
@@ -251,10 +251,16 @@ class MetaWorldBenchmark:
         return lambda env: np.clip(pol.get_action(env.raw), -1.0, 1.0)
 
     def demo_seed(self, task: str, i: int) -> int:
-        return _DEMO_SEED + 100_000 * MT50.index(task) + i
+        return _DEMO_SEED + _PER_TASK * MT50.index(task) + _seed_index(task, i)
 
     def eval_seed(self, task: str, i: int) -> int:
-        return _EVAL_SEED + 100_000 * MT50.index(task) + i
+        return _EVAL_SEED + _PER_TASK * MT50.index(task) + _seed_index(task, i)
+
+
+def _seed_index(task: str, i: int) -> int:
+    if not 0 <= i < _PER_TASK:
+        raise ValueError(f"Meta-World seed index {i} of {task}: each task has {_PER_TASK:,} (0 to {_PER_TASK - 1:,})")
+    return i
 
 
 def check_task(task: str) -> None:

@@ -160,7 +160,7 @@ def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=p
                          f"into another --out")
     # an existing checkpoint of other settings is refused (the first setting that differs), one of these reused
     try:
-        found = reusable_pretrain(cfg, bench, backbone, seed, None, out)
+        found = reusable_pretrain(cfg, bench, backbone, seed, list(cfg.base_tasks), out)  # demos for all: strict
     except ValueError as e:
         raise ValueError(f"{str(e).split('; not reused')[0]}: a checkpoint of other settings is not replaced; "
                          f"pre-train into another --out, or delete it") from None

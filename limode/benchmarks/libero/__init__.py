@@ -46,7 +46,9 @@ PER_OBJECT = 10  # position, quaternion, position relative to the end effector
 OBJECT_DIM = PER_OBJECT * MAX_OBJECTS + MAX_FIXTURE_JOINTS
 IMAGE_KEYS = ("agentview_rgb", "eye_in_hand_rgb")
 _CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand"}
-_DEMO_SEED, _EVAL_SEED = 0, 10_000_000  # demo seeds sample layouts; eval "seeds" index the fixed init states
+# demo seeds sample layouts, 100,000 per task of the table; eval "seeds" index the fixed init states
+# and lie above every task's demo range (130 tasks), inside numpy's 32-bit seed range
+_DEMO_SEED, _EVAL_SEED, _PER_TASK = 0, 2_000_000_000, 100_000
 ENV_GB = 1.9  # measured resident memory of one LIBERO env (1.5-1.9 GB)
 
 
@@ -285,7 +287,9 @@ class LiberoBenchmark:
         return act
 
     def demo_seed(self, task: str, i: int) -> int:
-        return _DEMO_SEED + 100_000 * list(task_table()).index(task) + i
+        if not 0 <= i < _PER_TASK:
+            raise ValueError(f"LIBERO demo seed index {i} of {task}: each task has {_PER_TASK:,} (0 to {_PER_TASK - 1:,})")
+        return _DEMO_SEED + _PER_TASK * list(task_table()).index(task) + i
 
     def eval_seed(self, task: str, i: int) -> int:
         return _EVAL_SEED + i  # the i-th fixed init state
