@@ -26,6 +26,11 @@ def test_ablate_reruns_limode_with_one_switch_per_row(smoke_run, tmp_path, capsy
     again = json.loads((run / "ablations-tasks1.json").read_text())
     assert list(again["rows"]) == ["default", "dense", "top1", "top3"]
     assert again["rows"]["top1"]["metrics"] == out["rows"]["top1"]["metrics"]
+    # rows made from other settings are not mixed into the table (here: a table of another version)
+    (run / "ablations-tasks1.json").write_text(json.dumps({**again, "settings": "other"}))
+    assert main(["ablate", str(run), "--rows", "top3", "--tasks", "1", "--jobs", "2"]) == 0
+    assert "replaced by this call's" in capsys.readouterr().out
+    assert list(json.loads((run / "ablations-tasks1.json").read_text())["rows"]) == ["top3"]
     assert main(["ablate", str(run), "--rows", "nope"]) == 2
     assert "unknown ablation row" in capsys.readouterr().err
 

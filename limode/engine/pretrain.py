@@ -21,7 +21,7 @@ from limode.engine.demos import check_demo_inputs, prepare_demos
 from limode.engine.progress import BARS, log
 from limode.policy.language import lang_dim, task_embeddings
 from limode.policy.model import Policy
-from limode.utils import NonFiniteLoss, optimizer_step, resolve_device, seed_everything, to_device
+from limode.utils import NonFiniteLoss, optimizer_step, read_json, resolve_device, seed_everything, to_device
 
 
 def make_policy(cfg: RunConfig, bench, backbone: str) -> Policy:
@@ -118,8 +118,6 @@ def reusable_pretrain(cfg: RunConfig, bench, backbone: str, seed: int, tasks: li
     """root/pretrain/<backbone>-seed<seed> if it holds a checkpoint of these settings, None if absent;
     a checkpoint of other settings is refused, naming the first setting that differs. tasks: the
     base tasks with demonstrations (None: any subset of cfg.base_tasks)."""
-    import json
-
     from limode.checkpoint import read_spec
 
     ckpt = Path(root) / "pretrain" / f"{backbone}-seed{seed}"
@@ -155,7 +153,7 @@ def run_pretrain(cfg: RunConfig, backbone: str, seed: int, out: Path, progress=p
     bench = get_benchmark(cfg.benchmark)
     out = Path(out)
     if (out / rundir.RUN_FILE).exists():  # a run's directory: its backbones are its own
-        raise ValueError(f"--out {out} holds a `limode {json.loads((out / rundir.RUN_FILE).read_text()).get('command')}` "
+        raise ValueError(f"--out {out} holds a `limode {read_json(out / rundir.RUN_FILE).get('command')}` "
                          f"run ({out / rundir.RUN_FILE}), whose pre-trained backbones are that run's; pre-train "
                          f"into another --out")
     # an existing checkpoint of other settings is refused (the first setting that differs), one of these reused

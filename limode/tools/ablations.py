@@ -33,6 +33,7 @@ from limode.eval.report import aggregate, load_results
 from limode.learners.limode import LiMoDEConfig
 from limode.engine.pretrain import reusable_pretrain
 from limode.engine.run import _job_init, _lifelong_job
+from limode.rundir import job_fingerprint
 from limode.utils import read_json, worker_pool, write_json_atomic
 
 
@@ -125,10 +126,16 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
     # a shorter --tasks is another experiment: its jobs and table apart from the full sequence's
     tag = "" if tasks in (None, len(res["config"]["lifelong_tasks"])) else f"-tasks{tasks}"
     table = run_dir / f"ablations{tag}.json"
-    out = {"run": str(run_dir), "tasks": list(cfg.lifelong_tasks), "seeds": list(cfg.seeds), "rows": {}, "wall_s": 0.0}
+    # the settings every row starts from (a row adds its own --set's): an earlier call's rows are
+    # kept beside this call's only when they started from the same
+    settings = job_fingerprint(cfg.to_dict(), "limode", -1, cfg.lifelong_tasks, None)
+    out = {"run": str(run_dir), "tasks": list(cfg.lifelong_tasks), "seeds": list(cfg.seeds), "settings": settings,
+           "rows": {}, "wall_s": 0.0}
     earlier = read_json(table) if table.exists() else {}
-    kept = {r: v for r, v in (earlier.get("rows") or {}).items() if r not in rows} \
-        if (earlier.get("tasks"), earlier.get("seeds")) == (out["tasks"], out["seeds"]) else {}
+    same = [earlier.get(k) for k in ("tasks", "seeds", "settings")] == [out[k] for k in ("tasks", "seeds", "settings")]
+    kept = {r: v for r, v in (earlier.get("rows") or {}).items() if r not in rows} if same else {}
+    if earlier.get("rows") and not same:
+        progress(f"{table}: its rows were made from other tasks, seeds or settings; replaced by this call's")
 
     def summarise(row):
         rec = res["methods"]["limode"] if row == "default" and reuse else aggregate(records[row], cfg.seeds)
@@ -137,7 +144,7 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
                 "per_seed": [{"seed": p["seed"], "metrics": p["metrics"]} for p in rec["per_seed"]]}
 
     def save():  # after every finished row: an interrupted ablation keeps its finished rows
-        # (rows of an earlier call on the same tasks and seeds are kept beside this call's)
+        # (rows of an earlier call from the same tasks, seeds and settings are kept beside this call's)
         out["rows"] = {**kept, **{r: summarise(r) for r in rows
                                   if (r == "default" and reuse) or len(records[r]) == len(cfg.seeds)}}
         out["pending"] = [r for r in rows if r not in out["rows"]]
