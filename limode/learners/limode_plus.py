@@ -65,7 +65,7 @@ keeps training: "nothing of task j trains after task j" then holds for the queri
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -148,6 +148,17 @@ class LiMoDEPlusConfig(LiMoDEConfig):
                              "it needs router_context='instruction'")
 
 
+@dataclass
+class _ReplayChecks:
+    """One after-task replay's rollout checks (replay_keep="rollout")."""
+
+    losses: list[float] = field(default_factory=list)  # L_RS after each replay epoch (0: the start)
+    epochs: list[dict] = field(default_factory=list)  # the checked epochs: epoch, loss, success
+    start: float | None = None  # the check's success as the task left the routers: the bar
+    best: float = float("inf")  # the lowest loss kept so far
+    failed: bool = False  # a check fell below the bar: later states are not rolled out
+
+
 @register("limode_plus")
 class LiMoDEPlus(LiMoDE):
     name = "limode_plus"
@@ -159,7 +170,7 @@ class LiMoDEPlus(LiMoDE):
         # per bank: (router attribute, its frozen columns); by name: restoring a checkpoint replaces the parameters
         self._fixed: list[list[tuple[str, torch.Tensor]]] = []
         self._anchor = None  # replay_anchor: the task just learned's windows, while end_task replays
-        self._checks: dict | None = None  # replay_keep="rollout": the replay's states scored so far
+        self._checks: _ReplayChecks | None = None  # replay_keep="rollout": the replay's states scored so far
         self._last_check: dict | None = None  # the last replay's check (router_drift reports it)
 
     def adapter_options(self, policy) -> dict:
@@ -196,20 +207,19 @@ class LiMoDEPlus(LiMoDE):
         c, e = self._checks, self.config
         if c is None:
             raise RuntimeError("LiMoDE+ replay_keep='rollout' scores replay states only inside end_task")
-        epoch = len(c["losses"])
-        c["losses"].append(loss)
+        epoch = len(c.losses)
+        c.losses.append(loss)
         if epoch == 0:  # the routers as the task left them: the bar
-            c["start"] = self.check(self.task, e.replay_check_episodes)
-            c["best"] = loss
+            c.start, c.best = self.check(self.task, e.replay_check_episodes), loss
             return loss
-        if c["failed"] or epoch % e.replay_check_every or not loss < c["best"]:
+        if c.failed or epoch % e.replay_check_every or not loss < c.best:
             return float("inf")
         sr = self.check(self.task, e.replay_check_episodes)
-        c["epochs"].append({"epoch": epoch, "loss": loss, "success": sr})
-        if sr < c["start"]:
-            c["failed"] = True  # the replay moves on from here; its later states are not rolled out
+        c.epochs.append({"epoch": epoch, "loss": loss, "success": sr})
+        if sr < c.start:
+            c.failed = True  # the replay moves on from here; its later states are not rolled out
             return float("inf")
-        c["best"] = loss
+        c.best = loss
         return loss
 
     def router_drift(self):
@@ -265,11 +275,11 @@ class LiMoDEPlus(LiMoDE):
         if rollout and self.check is None:
             raise ValueError("LiMoDE+ replay_keep='rollout' rolls out the task just learned: its learner needs "
                              "`check` (set by the lifelong job, limode.engine.run)")
-        self._checks = {"losses": [], "epochs": [], "start": None, "failed": False} if rollout else None
+        self._checks = _ReplayChecks() if rollout else None
         try:
             super().end_task(k, data)
-            self._last_check = {"start": self._checks["start"], "epochs": self._checks["epochs"]} \
-                if rollout and self._checks["start"] is not None else None
+            c = self._checks
+            self._last_check = {"start": c.start, "epochs": c.epochs} if c is not None and c.start is not None else None
         finally:
             self._anchor = self._checks = None
             self.policy.zero_grad(set_to_none=True)  # the anchor's gradients on what the replay does not train
