@@ -562,8 +562,8 @@ def test_limode_plus_worst_task_keep_rule_never_ends_worse_than_the_task_left_it
         _fit(learner, data, k, epochs=2, seed=k)
         if k:
             # what the replay starts from: the memory stored, the routers as training left them
-            for b, (inputs, dyn, _) in zip(learner.banks, learner.router_inputs(data)):
-                b.remember(inputs, dyn)
+            for b, (inputs, dyn, ctx) in zip(learner.banks, learner.router_inputs(data)):
+                b.remember(inputs, dyn, ctx)
             start = -learner.replay_epoch_score(0.0)
             learner.post_replay()
             assert -learner.replay_epoch_score(0.0) >= start - 1e-9
@@ -584,7 +584,9 @@ def test_limode_plus_instruction_routing_separates_tasks_by_their_instruction(tm
 
     learner, c = make("limode_plus")
     pcfg = PolicyConfig(**{**c.policy.__dict__, "moe": DyMoESConfig()})
-    assert learner.config.router_context == "none" and learner.banks[0].context_router is None  # LiMoDE's routing
+    assert learner.config.router_context == "instruction"  # LiMoDE+'s default
+    c.learners["limode_plus"].router_context = "none"
+    assert make_learner("limode_plus", Policy(pcfg, SHAPES, 4, 3), c).banks[0].context_router is None  # LiMoDE's routing
     c.learners["limode_plus"].router_context = "instruction"
     torch.manual_seed(0)
     learner = make_learner("limode_plus", Policy(pcfg, SHAPES, 4, 3), c)
@@ -631,7 +633,7 @@ def test_limode_plus_context_replay_moves_only_the_new_instruction_column():
     from limode.learners.limode_plus import LiMoDEPlusConfig
 
     with pytest.raises(ValueError, match="needs router_context='instruction'"):
-        LiMoDEPlusConfig(replay_params="context")
+        LiMoDEPlusConfig(replay_params="context", router_context="none")
     learner, c = make("limode_plus")
     pcfg = PolicyConfig(**{**c.policy.__dict__, "moe": DyMoESConfig()})
     c.learners["limode_plus"].router_context = "instruction"

@@ -37,8 +37,9 @@ switch, so rows can be compared one at a time (`limode ablate` rows or `--set li
   learned. It keeps that task, but the later tasks learn less after it, so it is off by default
   (docs/results.md, LiMoDE+ mechanisms).
 
-Three switches aimed at how well a new task is learned and kept (issue: LiMoDE+ II), all off by
-default until their rows are measured:
+Switches aimed at how well a new task is learned and kept (issue: LiMoDE+ II); the defaults are
+the combination the validation sequence chose (docs/results.md: the instruction in the router
+with the anchor), the others stay off until a row chooses them:
 
 * `expert_init="transfer"`: in every layer the new expert starts as a copy of the old expert the
   router gives the new task's inputs the most weight (their mean coefficient under the model
@@ -96,8 +97,8 @@ class LiMoDEPlusConfig(LiMoDEConfig):
             the first state that fails).
         replay_check_episodes, replay_check_every: the rollout check's episodes per checked state
             and its cadence in replay epochs (replay_keep="rollout").
-        router_context: what the routers read besides their layer's input: "none" (LiMoDE's) or
-            "instruction" (the sample's instruction embedding too).
+        router_context: what the routers read besides their layer's input: "instruction" (the
+            sample's instruction embedding too; the default) or "none" (LiMoDE's).
         replay_params: what the after-task replay trains: "router" (LiMoDE's: the new query, its
             instruction column and a top-any threshold) or "context" (the new instruction column
             of V alone; needs router_context="instruction").
@@ -108,18 +109,19 @@ class LiMoDEPlusConfig(LiMoDEConfig):
         replay_new_weight: the weight of the task just learned in the after-task replay's L_RS,
             relative to one old task (1: LiMoDE's, every task the same).
         replay_anchor: the weight of the new task's BC loss (a batch of its training windows)
-            added to every after-task replay step (0: LiMoDE's, L_RS alone).
+            added to every after-task replay step (1, the default, weighs it as L_RS; 0: LiMoDE's,
+            L_RS alone).
     """
 
     old_queries: str = "frozen"
     replay_loss: str = "ce"
     replay_keep: str = "loss"
-    router_context: str = "none"
+    router_context: str = "instruction"
     replay_params: str = "router"
     expert_init: str = "zero"
     expert_lr_ratio: float = 1.0
     replay_new_weight: float = 1.0
-    replay_anchor: float = 0.0
+    replay_anchor: float = 1.0
     replay_check_episodes: int = 5
     replay_check_every: int = 4
 
