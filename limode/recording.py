@@ -155,6 +155,7 @@ def plan_demos(bench, tasks, n: int, data_dir, obs_mode: str, image_size: int, n
     user = bool(data_dir)  # a user's folder (else limode's cache)
     for t, p in paths.items():
         _check_noise(p, noise, user=user)
+        _check_stale(bench, t, p)
     todo = [t for t, p in paths.items() if count_demos(p) < n]
     absent: list[str] = []
     if user and todo and not writable:
@@ -180,6 +181,20 @@ def plan_demos(bench, tasks, n: int, data_dir, obs_mode: str, image_size: int, n
                 raise ValueError(f"{p} holds {c} demos, fewer than the {n} asked for, and limode did not record it, "
                                  f"so it is not replaced: {fix}give a --data-dir without it to record new demos")
     return paths, todo, absent
+
+
+def _check_stale(bench, task: str, path: Path) -> None:
+    """A file an earlier limode recorded that the benchmark no longer trusts (`stale_demos`) is an
+    error naming it, never silently reused or replaced."""
+    if not Path(path).exists() or not recorded_by_limode(path):
+        return
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        attrs = dict(f["data"].attrs)
+    why = bench.stale_demos(task, attrs)
+    if why:
+        raise ValueError(f"{path}: {why}; delete it to record it again")
 
 
 def _check_noise(path: Path, noise: float, user: bool) -> None:

@@ -39,10 +39,12 @@ def test_benchmark_satisfies_the_contract(bench):
     # layouts from CHECK_OFFSET on) lies apart from every evaluation layout and from the other tasks'
     last = CHECK_OFFSET + 49_999
     demo_ranges = sorted((bench.demo_seed(t, 0), bench.demo_seed(t, last)) for t in bench.tasks)
-    eval_ranges = [(bench.eval_seed(t, 0), bench.eval_seed(t, 999)) for t in bench.tasks]
+    eval_ranges = [(bench.eval_seed(t, 0), bench.eval_seed(t, 49)) for t in bench.tasks]  # LIBERO: 50 init states
     assert all(hi - lo == last for lo, hi in demo_ranges)
     assert all(a[1] < b[0] for a, b in zip(demo_ranges, demo_ranges[1:]))
     assert all(hi < e_lo or lo > e_hi for lo, hi in demo_ranges for e_lo, e_hi in eval_ranges)
+    assert demo_ranges[-1][1] < min(lo for lo, _ in eval_ranges)  # (LIBERO: every seed below its eval range resets
+    # to a sampled layout, from it on to a fixed init state)
     with pytest.raises(ValueError, match="seed index"):
         bench.demo_seed(task, last + 1)
     assert bench.demo_action_noise >= 0 and bench.lockstep_envs >= 1 and bench.max_workers(2) >= 1

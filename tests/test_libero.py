@@ -146,3 +146,28 @@ def test_recorded_demos_never_start_from_an_eval_init_state(bench, env, tmp_path
     assert g.min() > 2e-3, f"demo starts {g.min():.4f} m from init state {g.argmin()}"
     demos = bench.read_demos(path, "state", 128)
     assert demos.episodes[0].obs["proprio"].shape[1] == 12
+
+
+def test_demos_an_earlier_limode_recorded_from_eval_init_states_are_refused(bench, tmp_path):
+    """Before the evaluation seeds moved above every demo range, the demo seeds of the table's
+    tasks at index >= 100 were read as evaluation seeds: such a file in the cache is named as stale,
+    not trained on; the same task's file of today's scheme, and an early task's old file, pass."""
+    from limode.benchmarks.libero import task_table
+    from limode.recording import plan_demos
+
+    names = list(task_table())
+    late, early = names[100], names[0]
+    ep = Episode({"joint_states": np.zeros((3, 7))}, np.zeros((3, 7), np.float32))
+    folder = tmp_path / "demos"
+
+    def write(task, attrs):
+        write_demos(folder / bench.demo_filename(task), Demos(task, "x", [ep]), "libero",
+                    {"action_noise": 0.1, **attrs})
+
+    write(late, {})  # what an earlier limode wrote: no eval_seed_base
+    write(early, {})
+    with pytest.raises(ValueError, match="evaluation init states"):
+        plan_demos(bench, [late], 1, folder, "state", 128, 0.1)
+    assert plan_demos(bench, [early], 1, folder, "state", 128, 0.1)[1] == []
+    write(late, bench.file_attrs(late))
+    assert plan_demos(bench, [late], 1, folder, "state", 128, 0.1)[1] == []

@@ -1,6 +1,8 @@
 """A learner's own rollouts (`Learner.check`): LiMoDE+'s replay_keep="rollout" in a real run, on
-check layouts that are neither the demos' nor the evaluation's."""
+check layouts that are neither the demos' nor the evaluation's; the run's checkpoint analysed."""
 import json
+
+import numpy as np
 
 from limode.benchmarks import get_benchmark
 from limode.cli import main
@@ -36,3 +38,9 @@ def test_limode_plus_rollout_keep_rule_in_a_real_run(smoke_run, tmp_path):
     assert len(kept_ok) >= len(report["epochs"]) - 1  # no check after the first that fails
     assert job["check_s"] > 0
     assert len(rec["success_matrix"][0]) == 2
+    # the routing analysis reads LiMoDE+'s default routers, which also route on the instruction
+    assert main(["analyze", str(out / "limode_plus" / "seed0"), "--episodes", "1", "--max-steps", "8",
+                 "--out", str(tmp_path / "analysis")]) == 0
+    routing = json.loads((tmp_path / "analysis" / "routing.json").read_text())
+    coef = np.asarray(routing["episodes_per_task"]["handle-press-v3"][0]["coef"][0])  # top-2: rows sum to 1
+    assert coef.shape[1] == 2 and np.allclose(coef.sum(-1), 1, atol=1e-5)

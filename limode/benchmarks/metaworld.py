@@ -228,6 +228,9 @@ class MetaWorldBenchmark:
     def file_attrs(self, task: str) -> dict:
         return {}
 
+    def stale_demos(self, task: str, attrs: dict) -> str | None:
+        return None  # its seed ranges have not changed
+
     def demo_filename(self, task: str) -> str:
         return f"{task}.hdf5"
 

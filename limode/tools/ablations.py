@@ -128,7 +128,9 @@ def ablate(run_dir: Path, rows=None, tasks: int | None = None, jobs: int = 2, pr
     table = run_dir / f"ablations{tag}.json"
     # the settings every row starts from (a row adds its own --set's): an earlier call's rows are
     # kept beside this call's only when they started from the same
-    settings = job_fingerprint(cfg.to_dict(), "limode", -1, cfg.lifelong_tasks, None)
+    base = cfg.to_dict()
+    base["learners"] = {"limode": base["learners"]["limode"]}  # rows run LiMoDE alone: others' settings do not count
+    settings = job_fingerprint(base, "limode", -1, cfg.lifelong_tasks, None)
     out = {"run": str(run_dir), "tasks": list(cfg.lifelong_tasks), "seeds": list(cfg.seeds), "settings": settings,
            "rows": {}, "wall_s": 0.0}
     earlier = read_json(table) if table.exists() else {}

@@ -34,15 +34,20 @@ class _Recorder:
     def __init__(self, policy):
         self.n_tok = policy.n_tok
         self.coef: list[torch.Tensor] = []  # per call: (n_tok, n_experts)
-        self.hooks = [b.register_forward_hook(self._keep) for b in banks(policy.transformer, LiMoEAM)
+        self.hooks = [b.register_forward_hook(self._keep, with_kwargs=True) for b in banks(policy.transformer, LiMoEAM)
                       if b.n_experts > 0]
 
-    def _keep(self, mod, args, out):
+    def _keep(self, mod, args, kwargs, out):
         x = args[0]
         if x.dim() != 3:
             return
+        # what the router read besides x (top-any dynamics, LiMoDE+'s instruction), its rows as x's
+        routing = args[1] if len(args) > 1 else kwargs.get("routing")
+        dyn, ctx = mod._inputs(x.shape[0] * x.shape[1], routing)
         newest = x[0, -self.n_tok:].float()  # (n_tok, C_in): batch of one, newest timestep last
-        self.coef.append(mod.coefficients(newest))
+        pick = slice(x.shape[1] - self.n_tok, x.shape[1])
+        self.coef.append(mod.coefficients(newest, None if dyn is None else dyn[pick].float(),
+                                          None if ctx is None else ctx[pick].float()))
 
     def take(self) -> np.ndarray | None:
         if not self.coef:

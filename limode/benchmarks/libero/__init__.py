@@ -174,12 +174,13 @@ class LiberoEnv:
         return obs
 
     def reset(self, seed: int) -> dict[str, np.ndarray]:
-        """seed < 10M: a freshly sampled layout from that seed; seed >= 10M: fixed init state seed - 10M."""
+        """seed below _EVAL_SEED (2e9): a freshly sampled layout from that seed (demos, checks);
+        from it on: the fixed init state seed - _EVAL_SEED (evaluation)."""
         self.episode += 1
         if seed >= _EVAL_SEED:
             states = init_states(self.task)
             self.control.reset()
-            raw = self.control.set_init_state(states[(seed - _EVAL_SEED) % len(states)])
+            raw = self.control.set_init_state(states[seed - _EVAL_SEED])
         else:
             self.control.seed(int(seed))
             raw = self.control.reset()
@@ -292,6 +293,9 @@ class LiberoBenchmark:
         return _DEMO_SEED + _PER_TASK * list(task_table()).index(task) + i
 
     def eval_seed(self, task: str, i: int) -> int:
+        n = len(init_states(task))
+        if not 0 <= i < n:
+            raise ValueError(f"LIBERO evaluation index {i} of {task}: the task has {n} fixed init states (0 to {n - 1})")
         return _EVAL_SEED + i  # the i-th fixed init state
 
     def file_attrs(self, task: str) -> dict:
@@ -301,7 +305,17 @@ class LiberoBenchmark:
         info = task_table()[task]
         return {"bddl_file_name": info.bddl,
                 "problem_info": json.dumps({"problem_name": info.name, "domain_name": "robosuite",
-                                            "language_instruction": info.language, "suite": info.suite})}
+                                            "language_instruction": info.language, "suite": info.suite}),
+                "eval_seed_base": _EVAL_SEED}  # limode's: which seed scheme recorded the file
+
+    def stale_demos(self, task: str, attrs: dict) -> str | None:
+        """Before the evaluation seeds moved to 2e9, the demo seeds of the tasks at index >= 100 of
+        the table (LIBERO-90's last 30) were read as evaluation seeds: those demos started from the
+        fixed init states evaluation uses."""
+        if "eval_seed_base" in attrs or list(task_table()).index(task) * _PER_TASK < 10_000_000:
+            return None
+        return (f"recorded by an earlier limode whose demo layouts of {task} were LIBERO's evaluation init "
+                f"states (demo seeds at or above 10,000,000)")
 
     def demo_filename(self, task: str) -> str:
         return f"{task}_demo.hdf5"  # the official datasets' naming
