@@ -49,6 +49,7 @@ _CAMERAS = {"agentview_rgb": "agentview", "eye_in_hand_rgb": "robot0_eye_in_hand
 # demo seeds sample layouts, 100,000 per task of the table; eval "seeds" index the fixed init states
 # and lie above every task's demo range (130 tasks), inside numpy's 32-bit seed range
 _DEMO_SEED, _EVAL_SEED, _PER_TASK = 0, 2_000_000_000, 100_000
+_OLD_EVAL_SEED = 10_000_000  # the evaluation range before b5d68a5 (stale_demos)
 ENV_GB = 1.9  # measured resident memory of one LIBERO env (1.5-1.9 GB)
 
 
@@ -312,10 +313,10 @@ class LiberoBenchmark:
         """Before the evaluation seeds moved to 2e9, the demo seeds of the tasks at index >= 100 of
         the table (LIBERO-90's last 30) were read as evaluation seeds: those demos started from the
         fixed init states evaluation uses."""
-        if "eval_seed_base" in attrs or list(task_table()).index(task) * _PER_TASK < 10_000_000:
+        if "eval_seed_base" in attrs or self.demo_seed(task, _PER_TASK - 1) < _OLD_EVAL_SEED:
             return None
         return (f"recorded by an earlier limode whose demo layouts of {task} were LIBERO's evaluation init "
-                f"states (demo seeds at or above 10,000,000)")
+                f"states (demo seeds at or above {_OLD_EVAL_SEED:,})")
 
     def demo_filename(self, task: str) -> str:
         return f"{task}_demo.hdf5"  # the official datasets' naming
