@@ -3,8 +3,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-# a smoke run of three methods as two parallel jobs: a run with worker processes to kill
-ARGS = ["run", "--preset", "smoke", "--methods", "limode,er,tail", "--jobs", "2"]
+# a smoke run of three methods as two parallel jobs: a run with worker processes to kill (half the
+# preset's epochs: two evaluations per task, each task still a job's step to kill after)
+ARGS = ["run", "--preset", "smoke", "--methods", "limode,er,tail", "--jobs", "2", "--set", "lifelong.epochs=4"]
 
 
 def descendants(pid: int) -> set[int]:

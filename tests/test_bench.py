@@ -44,9 +44,9 @@ def test_bench_small_policy_writes_ratios(tmp_path):
 
 def test_bench_cli(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    # the smallest timing (one run per model, one round, batch 2, 4 evaluation episodes): the command's rows
+    # the smallest timing (one run per model, one round, batch 2, 2 evaluation episodes): the command's rows
     # and output are checked here, the timings' ratios by test_bench_small_policy_writes_ratios
-    assert main(["bench", "--repeats", "1", "--rounds", "1", "--train-batch", "2", "--eval-episodes", "4",
+    assert main(["bench", "--repeats", "1", "--rounds", "1", "--train-batch", "2", "--eval-episodes", "2",
                  "--experts", "2,12", "--eval-workers", "1,2", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "limode_stage2_10" in text and "episodes/s" in text and "samples/s" in text

@@ -294,7 +294,7 @@ class LiMoEAM(ExpertBank):
             raise RuntimeError("a LiMoEAM layer routes on the instruction, but none was given (ctx / RoutingInputs.lang)")
         return logits + ctx @ self.context_router
 
-    def _inputs(self, n_rows: int, routing: RoutingInputs | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    def routing_rows(self, n_rows: int, routing: RoutingInputs | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """(dyn (n_rows, C) or None, ctx (n_rows, D) or None): what this layer's router reads from `routing`."""
         dyn = routing.dynamics_rows(n_rows) if routing is not None and self.routing == "top_any" else None
         ctx = None
@@ -368,7 +368,7 @@ class LiMoEAM(ExpertBank):
         top_any = self.routing == "top_any" and not self.shared_expert
         if not top_any and (self.n_experts == 1 or self.shared_expert):
             return super().mix(xf, y)
-        dyn, ctx = self._inputs(xf.shape[0], routing)
+        dyn, ctx = self.routing_rows(xf.shape[0], routing)
         if self.grouped(xf.shape[0]):
             # the frozen experts grouped (their weights need no gradient), the trainable one as a LoRA
             A3, B3 = self._old_grouped()
@@ -421,7 +421,7 @@ class LiMoEAM(ExpertBank):
         shape = x.shape
         n, r, d_out = self.n_experts, self.rank, self.base.out_features
         h = torch.addmm(b, x.reshape(-1, shape[-1]), W)  # (N, C_out + n r + n)
-        dyn, ctx = self._inputs(h.shape[0], routing)
+        dyn, ctx = self.routing_rows(h.shape[0], routing)
         logits = h[:, d_out + n * r:]  # (N, n)
         if ctx is not None:
             logits = logits + ctx @ self.context_router
@@ -436,7 +436,7 @@ class LiMoEAM(ExpertBank):
         expert's rank slice for every token (the fused path's work grows with the experts)."""
         shape = x.shape
         xf = x.reshape(-1, shape[-1])  # (N, C_in)
-        ids, w = self._selected(xf, self._inputs(xf.shape[0], routing)[1])  # (N, k)
+        ids, w = self._selected(xf, self.routing_rows(xf.shape[0], routing)[1])  # (N, k)
         A3, B3 = self._all_grouped()  # (n, C_in, r), (n, r, C_out)
         z = torch.bmm(xf.unsqueeze(1).expand(-1, ids.shape[1], -1).reshape(-1, 1, xf.shape[1]),
                       A3.index_select(0, ids.reshape(-1))).reshape(ids.shape[0], -1) * w.repeat_interleave(self.rank, dim=1)  # (N, k r)

@@ -43,7 +43,7 @@ class _Recorder:
             return
         # what the router read besides x (top-any dynamics, LiMoDE+'s instruction), its rows as x's
         routing = args[1] if len(args) > 1 else kwargs.get("routing")
-        dyn, ctx = mod._inputs(x.shape[0] * x.shape[1], routing)
+        dyn, ctx = mod.routing_rows(x.shape[0] * x.shape[1], routing)
         newest = x[0, -self.n_tok:].float()  # (n_tok, C_in): batch of one, newest timestep last
         pick = slice(x.shape[1] - self.n_tok, x.shape[1])
         self.coef.append(mod.coefficients(newest, None if dyn is None else dyn[pick].float(),
