@@ -383,6 +383,7 @@ def checkpoint_identity(directory: Path) -> str:
 LATER_FIELDS = {("policy", "frozen_vision"): False, ("data", "heldout_demos"): 0,
                 ("learners", "limode_plus", "expert_init"): "zero",
                 ("learners", "limode_plus", "expert_lr_ratio"): 1.0,
+                ("learners", "limode_plus", "new_share"): 0.5,
                 ("learners", "limode_plus", "replay_new_weight"): 1.0,
                 ("learners", "limode_plus", "replay_anchor"): 0.0,
                 ("learners", "limode_plus", "replay_check_episodes"): 5,

@@ -690,6 +690,39 @@ def test_limode_plus_transfer_init_copies_the_old_expert_the_new_task_routes_to_
     assert all(b.B_new.abs().sum() == 0 for b in learner.banks)
 
 
+def test_limode_plus_new_share_starts_the_new_query_that_much_higher_in_every_layer():
+    """new_share s: a new task's query in every layer is LiMoDE's init from the same inputs and old
+    queries, raised by log(s / (1 - s)) on the token of median projection; the default 0.5 is
+    LiMoDE's init bit for bit; a share outside (0, 1) is refused."""
+    import math
+
+    from limode.learners.limode_plus import LiMoDEPlusConfig
+
+    for share in (0.9, 0.5):
+        learner, c = make("limode_plus")
+        if share != 0.5:
+            learner.config.new_share = share
+        data = _two_tasks_then_start_third(learner)
+        learner.task = 2  # the inputs start_task reads
+        inputs = learner.router_inputs(data)
+        learner.start_task(2, data)
+        m = math.log(share / (1 - share))
+        moved = 0
+        for b, (x, _, ctx) in zip(learner.banks, inputs):
+            got = b.router[:, -1].detach().clone()
+            with torch.no_grad():
+                b.init_query_from(x, ctx=ctx)  # LiMoDE's init of the same column, margin 0
+            plain = b.router[:, -1].detach()
+            u = plain / plain.norm()
+            proj = x.float() @ u
+            torch.testing.assert_close(got, plain + u * m / proj[proj > 1e-6].median(), rtol=1e-4, atol=1e-6)
+            moved += not torch.equal(got, plain)
+        assert moved == (len(learner.banks) if share != 0.5 else 0)
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="new_share"):
+            LiMoDEPlusConfig(new_share=bad)
+
+
 def test_limode_plus_expert_lr_ratio_puts_the_new_experts_b_in_its_own_group():
     """expert_lr_ratio (LoRA+): the new expert's B trains at ratio x lr, everything else at lr;
     ratio 1 is LiMoDE's single-group optimiser."""

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -371,6 +373,18 @@ def test_task_query_init_makes_the_new_expert_win_on_its_task():
     assert (top1 == 3).float().mean() >= 0.85
     C = b.coefficients(x)
     assert ((C[:, 3] > 0).float().mean()) >= 0.85  # the new expert is in the top-2 mixture
+    # a margin m (LiMoDE+'s new_share) raises the new logit by exactly m on the token of median
+    # projection onto the new query (by m * its projection / the median's on the others), the old
+    # logits unchanged: the new expert's share of a top-2 softmax there grows by that margin
+    proj = x @ (b.router[:, 3] / b.router[:, 3].norm())
+    mid = int((proj - proj[proj > 1e-6].median()).abs().argmin())
+    before = b.router_logits(x).detach()
+    m = math.log(0.9 / 0.1)
+    b.init_query_from(x, margin=m)
+    after = b.router_logits(x).detach()
+    torch.testing.assert_close(after[:, :3], before[:, :3])
+    assert after[mid, 3] - before[mid, 3] == pytest.approx(m, rel=1e-4)
+    assert (after[proj > 0, 3] > before[proj > 0, 3]).all()
 
 
 def test_fused_inference_path_matches_training_path_and_follows_weight_updates():

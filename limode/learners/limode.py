@@ -197,7 +197,11 @@ class LiMoDE(AdapterLearner):
         if self.config.query_init in ("task", "centred"):
             centred = self.config.query_init == "centred"
             for b, (x, _, c) in zip(self.banks, inputs):
-                b.init_query_from(x, centre=b.memory_mean() if centred else None, ctx=c)
+                b.init_query_from(x, centre=b.memory_mean() if centred else None, ctx=c, margin=self.query_margin())
+
+    def query_margin(self) -> float:
+        """How far above LiMoDE's init the new query's logit starts (LiMoEAM.init_query_from): 0."""
+        return 0.0
 
     def start_epoch(self, epoch):
         self.epoch = epoch

@@ -47,6 +47,11 @@ with the anchor), the others stay off until a row chooses them:
   top-k mixture then starts from what the nearest old task's expert does there.
 * `expert_lr_ratio`: the new expert's B matrix learns at `expert_lr_ratio` times the stage's
   learning rate (LoRA+: a zero-initialised B learns too slowly at A's rate); 1 is LiMoDE's.
+* `new_share`: the new query starts with a logit margin log(s / (1 - s)) over LiMoDE's init, so
+  the new expert starts with share s of its top-2 mixture instead of about half. Aimed at what
+  `limode analyze` reads off LiMoDE+'s checkpoints (docs/results.md): later tasks route a small
+  share to their own expert, and an expert's updates move the output in proportion to the square
+  of its coefficient, so a task learned at share 0.3 learns at a tenth of the stage's rate.
 * `replay_new_weight`: in the after-task replay the task just learned weighs that many times an
   old task in L_RS, so moving its routing off its own expert costs more than one old task's share.
 * `replay_anchor`: each after-task replay step also minimises this weight times the BC loss of a
@@ -66,6 +71,7 @@ keeps training: "nothing of task j trains after task j" then holds for the queri
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,6 +112,10 @@ class LiMoDEPlusConfig(LiMoDEConfig):
             copy of the old expert with the largest mean coefficient on the new task's inputs).
         expert_lr_ratio: the new expert's B learns at this multiple of the learning rate (LoRA+;
             1: LiMoDE's).
+        new_share: the new expert's share of its top-2 mixture with the best old expert at the
+            task's start, on a token of median projection onto the new query (0.5: LiMoDE's init;
+            larger: the new query's logit starts log(s / (1 - s)) higher, so the expert that
+            learns the task carries more of it and its updates count more).
         replay_new_weight: the weight of the task just learned in the after-task replay's L_RS,
             relative to one old task (1: LiMoDE's, every task the same).
         replay_anchor: the weight of the new task's BC loss (a batch of its training windows)
@@ -120,6 +130,7 @@ class LiMoDEPlusConfig(LiMoDEConfig):
     replay_params: str = "router"
     expert_init: str = "zero"
     expert_lr_ratio: float = 1.0
+    new_share: float = 0.5
     replay_new_weight: float = 1.0
     replay_anchor: float = 1.0
     replay_check_episodes: int = 5
@@ -138,6 +149,8 @@ class LiMoDEPlusConfig(LiMoDEConfig):
         for name in ("expert_lr_ratio", "replay_new_weight"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LiMoDEPlusConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.new_share < 1:
+            raise ValueError(f"LiMoDEPlusConfig.new_share must lie in (0, 1), got {self.new_share}")
         if not self.replay_anchor >= 0:
             raise ValueError(f"LiMoDEPlusConfig.replay_anchor must be >= 0, got {self.replay_anchor}")
         check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))
@@ -252,6 +265,10 @@ class LiMoDEPlus(LiMoDE):
                 b.A_new.copy_(A)
                 b.B_new.copy_(B)
         super().init_new_experts(inputs)  # the new query (LiMoDE's query_init)
+
+    def query_margin(self) -> float:
+        s = self.config.new_share
+        return math.log(s / (1 - s))
 
     def make_optimizer(self):
         ratio = self.config.expert_lr_ratio

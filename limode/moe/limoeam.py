@@ -247,7 +247,7 @@ class LiMoEAM(ExpertBank):
 
     @torch.no_grad()
     def init_query_from(self, x: torch.Tensor, quantile: float = 0.9, centre: torch.Tensor | None = None,
-                        ctx: torch.Tensor | None = None) -> None:
+                        ctx: torch.Tensor | None = None, margin: float = 0.0) -> None:
         """Point the newest query at the new task's router inputs x (m, C_in), recorded from the
         model learned so far (before this task's expert and query existed), with a norm such that
         on a token of median projection its logit tops the `quantile` of the old experts' best
@@ -258,7 +258,10 @@ class LiMoEAM(ExpertBank):
         mean direction and then gives q_n a norm that saturates every softmax it enters.)
         With `centre` (C_in,), the earlier tasks' mean stored input, the direction is where the
         new task's mean differs from it. With `context_dim`, ctx (m, D) are the inputs' instructions
-        (the old experts' logits include their instruction part; the new one's starts at 0)."""
+        (the old experts' logits include their instruction part; the new one's starts at 0).
+        `margin` raises the new logit on a token of median projection by that much more, so the
+        new expert starts with a larger share of the mixture (a logit margin m over the best old
+        expert gives it sigmoid(m) of a top-2 softmax)."""
         n = self.n_experts
         if n < 2 or self.shared_expert:
             return
@@ -281,8 +284,8 @@ class LiMoEAM(ExpertBank):
         if pos.numel() == 0:
             return
         target = torch.quantile(best_old, quantile).clamp(min=0.0)
-        scale = (target / pos.median()).clamp(min=1e-3)
-        self.router[:, n - 1] = mu * scale * 1.05
+        scale = (target / pos.median()).clamp(min=1e-3) * 1.05 + margin / pos.median()
+        self.router[:, n - 1] = mu * scale
 
     def router_logits(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
         """(N, n) logits for router inputs x (N, C_in) and, with `context_dim`, their instructions
