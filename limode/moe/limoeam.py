@@ -284,8 +284,9 @@ class LiMoEAM(ExpertBank):
         if pos.numel() == 0:
             return
         target = torch.quantile(best_old, quantile).clamp(min=0.0)
-        scale = (target / pos.median()).clamp(min=1e-3) * 1.05 + margin / pos.median()
-        self.router[:, n - 1] = mu * scale
+        scale = (target / pos.median()).clamp(min=1e-3)
+        # the margin as a separate term: at 0 the query is LiMoDE's bit for bit
+        self.router[:, n - 1] = mu * scale * 1.05 + mu * (margin / pos.median())
 
     def router_logits(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
         """(N, n) logits for router inputs x (N, C_in) and, with `context_dim`, their instructions
