@@ -4,7 +4,8 @@ from __future__ import annotations
 from pathlib import Path
 
 # a smoke run of three methods as two parallel jobs: a run with worker processes to kill (half the
-# preset's epochs: two evaluations per task, each task still a job's step to kill after)
+# preset's epochs: two evaluations per task, each task still a job's step to kill after; success
+# may be zero at this budget, and the tests compare records and weights, not success)
 ARGS = ["run", "--preset", "smoke", "--methods", "limode,er,tail", "--jobs", "2", "--set", "lifelong.epochs=4"]
 
 

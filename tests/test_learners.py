@@ -692,8 +692,10 @@ def test_limode_plus_transfer_init_copies_the_old_expert_the_new_task_routes_to_
 
 def test_limode_plus_new_share_starts_the_new_query_that_much_higher_in_every_layer():
     """new_share s: a new task's query in every layer is LiMoDE's init from the same inputs and old
-    queries, raised by log(s / (1 - s)) on the token of median projection; the default 0.5 is
-    LiMoDE's init bit for bit; a share outside (0, 1) is refused."""
+    queries (computed here by its formula: the task's mean direction, scaled so that the token of
+    median projection tops the 90 % quantile of the old experts' best logits, x 1.05) plus
+    log(s / (1 - s)) / that median projection along it; the default 0.5 is LiMoDE's init bit for
+    bit; a share outside (0, 1), or one no query init would apply, is refused."""
     import math
 
     from limode.learners.limode_plus import LiMoDEPlusConfig
@@ -707,20 +709,28 @@ def test_limode_plus_new_share_starts_the_new_query_that_much_higher_in_every_la
         inputs = learner.router_inputs(data)
         learner.start_task(2, data)
         m = math.log(share / (1 - share))
-        moved = 0
         for b, (x, _, ctx) in zip(learner.banks, inputs):
-            got = b.router[:, -1].detach().clone()
-            with torch.no_grad():
-                b.init_query_from(x, ctx=ctx)  # LiMoDE's init of the same column, margin 0
-            plain = b.router[:, -1].detach()
-            u = plain / plain.norm()
-            proj = x.float() @ u
-            torch.testing.assert_close(got, plain + u * m / proj[proj > 1e-6].median(), rtol=1e-4, atol=1e-6)
-            moved += not torch.equal(got, plain)
-        assert moved == (len(learner.banks) if share != 0.5 else 0)
+            n, x = b.n_experts, x.float()
+            mu = x.mean(0)
+            mu = mu / mu.norm().clamp(min=1e-8)
+            proj = x @ mu
+            old = x @ b.router[:, : n - 1].detach()
+            if ctx is not None:
+                old = old + ctx.float() @ b.context_router[:, : n - 1].detach()
+            med = proj[proj > 1e-6].median()
+            scale = (torch.quantile(old.max(-1).values, 0.9).clamp(min=0.0) / med).clamp(min=1e-3)
+            plain = mu * scale * 1.05  # LiMoDE's query, as computed before new_share existed
+            got = b.router[:, -1].detach()
+            if share == 0.5:
+                assert torch.equal(got, plain)
+            else:
+                torch.testing.assert_close(got, plain + mu * (m / med), rtol=1e-5, atol=1e-7)
+                assert (x @ got - x @ plain)[(proj - med).abs().argmin()] == pytest.approx(m, rel=1e-4)
     for bad in (0.0, 1.0):
         with pytest.raises(ValueError, match="new_share"):
             LiMoDEPlusConfig(new_share=bad)
+    with pytest.raises(ValueError, match="query_init"):
+        LiMoDEPlusConfig(new_share=0.9, query_init="random")
 
 
 def test_limode_plus_expert_lr_ratio_puts_the_new_experts_b_in_its_own_group():

@@ -47,11 +47,11 @@ with the anchor), the others stay off until a row chooses them:
   top-k mixture then starts from what the nearest old task's expert does there.
 * `expert_lr_ratio`: the new expert's B matrix learns at `expert_lr_ratio` times the stage's
   learning rate (LoRA+: a zero-initialised B learns too slowly at A's rate); 1 is LiMoDE's.
-* `new_share`: the new query starts with a logit margin log(s / (1 - s)) over LiMoDE's init, so
-  the new expert starts with share s of its top-2 mixture instead of about half. Aimed at what
-  `limode analyze` reads off LiMoDE+'s checkpoints (docs/results.md): later tasks route a small
-  share to their own expert, and an expert's updates move the output in proportion to the square
-  of its coefficient, so a task learned at share 0.3 learns at a tenth of the stage's rate.
+* `new_share`: the new query starts log(s / (1 - s)) above LiMoDE's init on the new task's token
+  of median projection, which multiplies the new expert's odds against the best old expert there
+  by s / (1 - s) (0.5: LiMoDE's init). Aimed at what `limode analyze` reads off LiMoDE+'s
+  checkpoints (docs/results.md): later tasks route a small share to their own expert, and under
+  Adam an expert's steps move the output in proportion to its coefficient.
 * `replay_new_weight`: in the after-task replay the task just learned weighs that many times an
   old task in L_RS, so moving its routing off its own expert costs more than one old task's share.
 * `replay_anchor`: each after-task replay step also minimises this weight times the BC loss of a
@@ -112,10 +112,11 @@ class LiMoDEPlusConfig(LiMoDEConfig):
             copy of the old expert with the largest mean coefficient on the new task's inputs).
         expert_lr_ratio: the new expert's B learns at this multiple of the learning rate (LoRA+;
             1: LiMoDE's).
-        new_share: the new expert's share of its top-2 mixture with the best old expert at the
-            task's start, on a token of median projection onto the new query (0.5: LiMoDE's init;
-            larger: the new query's logit starts log(s / (1 - s)) higher, so the expert that
-            learns the task carries more of it and its updates count more).
+        new_share: s in (0, 1): the new query's logit starts log(s / (1 - s)) above LiMoDE's
+            init on the new task's token of median projection onto it, multiplying the new
+            expert's odds against the best old expert there by s / (1 - s) (0.5: LiMoDE's init;
+            with top-k routing a top-2 share; needs query_init "task" or "centred", the inits
+            that place the query).
         replay_new_weight: the weight of the task just learned in the after-task replay's L_RS,
             relative to one old task (1: LiMoDE's, every task the same).
         replay_anchor: the weight of the new task's BC loss (a batch of its training windows)
@@ -151,6 +152,9 @@ class LiMoDEPlusConfig(LiMoDEConfig):
                 raise ValueError(f"LiMoDEPlusConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.new_share < 1:
             raise ValueError(f"LiMoDEPlusConfig.new_share must lie in (0, 1), got {self.new_share}")
+        if self.new_share != 0.5 and self.query_init not in ("task", "centred"):
+            raise ValueError(f"LiMoDEPlusConfig.new_share={self.new_share} raises the new query that "
+                             f"query_init places; query_init={self.query_init!r} places none")
         if not self.replay_anchor >= 0:
             raise ValueError(f"LiMoDEPlusConfig.replay_anchor must be >= 0, got {self.replay_anchor}")
         check_choice("LiMoDEPlusConfig.old_queries", self.old_queries, ("frozen", "train"))

@@ -259,9 +259,9 @@ class LiMoEAM(ExpertBank):
         With `centre` (C_in,), the earlier tasks' mean stored input, the direction is where the
         new task's mean differs from it. With `context_dim`, ctx (m, D) are the inputs' instructions
         (the old experts' logits include their instruction part; the new one's starts at 0).
-        `margin` raises the new logit on a token of median projection by that much more, so the
-        new expert starts with a larger share of the mixture (a logit margin m over the best old
-        expert gives it sigmoid(m) of a top-2 softmax)."""
+        `margin` raises the new logit on the token of median projection by that much more (on
+        another token by margin x its projection / the median's), which multiplies the new
+        expert's odds against the best old one there by exp(margin)."""
         n = self.n_experts
         if n < 2 or self.shared_expert:
             return
