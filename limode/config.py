@@ -160,9 +160,9 @@ def field_path(cls, name: str) -> str:
 
 def _migrate(d: dict) -> dict:
     """A config written before learners owned their settings (`experts`, `er_memories_per_task`),
-    or before LiMoDE's after-task replay, ER's memory choice or LiMoDE+'s instruction routing and
-    replay anchor existed: those get the values of the run it describes (no after-task replay,
-    ER's random memory, LiMoDE+ without either). Its `limode.replay_tokens`
+    or before LiMoDE's after-task replay, ER's memory choice or LiMoDE+'s instruction routing,
+    replay anchor and expert learning-rate ratio were defaults: those get the values of the run it describes (no after-task replay,
+    ER's random memory, LiMoDE+ without either and with its new expert at the stage's rate). Its `limode.replay_tokens`
     then caps the new memory (one input per window from the tokens that reach the loss) instead
     of sampling 256 of all tokens of a few windows: such a run is reproduced at its own commit."""
     if not isinstance(d, dict):
@@ -180,7 +180,8 @@ def _migrate(d: dict) -> dict:
     if isinstance(learners.get("er"), dict) and "memory" not in learners["er"]:
         learners["er"] = {**learners["er"], "memory": "random"}
     if isinstance(learners.get("limode_plus"), dict):  # written before these LiMoDE+ defaults changed
-        learners["limode_plus"] = {"router_context": "none", "replay_anchor": 0.0, **learners["limode_plus"]}
+        learners["limode_plus"] = {"router_context": "none", "replay_anchor": 0.0, "expert_lr_ratio": 1.0,
+                                   **learners["limode_plus"]}
     if learners or "learners" in d:
         d["learners"] = learners
     return d

@@ -133,6 +133,22 @@ def test_a_results_file_from_before_learner_sections_still_loads():
     assert cfg.learners["ewc"] == LEARNERS["ewc"].Config()
 
 
+def test_a_limode_plus_section_from_before_its_defaults_changed_reads_as_it_ran():
+    """A results file of LiMoDE+ written before router_context, replay_anchor and expert_lr_ratio
+    existed (d7e84e8) reads with the values that run had, not today's defaults; a section that
+    names them keeps its own."""
+    from pathlib import Path
+
+    d = json.loads((Path(__file__).parent.parent / "results" / "evidence-limode_plus-d7e84e8.json").read_text())["config"]
+    assert not {"router_context", "replay_anchor", "expert_lr_ratio"} & set(d["learners"]["limode_plus"])
+    plus = RunConfig.from_dict(d).learners["limode_plus"]
+    assert (plus.router_context, plus.replay_anchor, plus.expert_lr_ratio) == ("none", 0.0, 1.0)
+    today = RunConfig().learners["limode_plus"]
+    assert (today.router_context, today.replay_anchor, today.expert_lr_ratio) == ("instruction", 1.0, 4.0)
+    d["learners"]["limode_plus"]["expert_lr_ratio"] = 4.0
+    assert RunConfig.from_dict(d).learners["limode_plus"].expert_lr_ratio == 4.0
+
+
 def test_lifelong_refuses_pre_training_settings_it_would_ignore(tmp_path, capsys):
     code = main(["lifelong", "--preset", "smoke", "--checkpoint", str(tmp_path / "ck"), "--set", "dymoes.top_k=3",
                  "--out", str(tmp_path / "out")])

@@ -749,7 +749,11 @@ def test_limode_plus_expert_lr_ratio_puts_the_new_experts_b_in_its_own_group():
     before = [b.B_new.detach().clone() for b in learner.banks]
     learner.observe(next(iter(data.epoch(8, np.random.default_rng(0)))))
     assert any(not torch.equal(b.B_new, o) for b, o in zip(learner.banks, before))
+    default, _ = make("limode_plus")  # LiMoDE+'s default ratio, 4
+    default.start_task(0, default.training_data(0, ds, lang, 3, list(SHAPES)))
+    assert [g["lr"] for g in default.opt.param_groups] == [lr, 4.0 * lr]
     plain, _ = make("limode_plus")
+    plain.config.expert_lr_ratio = 1.0  # LiMoDE's: one group
     plain.start_task(0, plain.training_data(0, ds, lang, 3, list(SHAPES)))
     assert len(plain.opt.param_groups) == 1
 

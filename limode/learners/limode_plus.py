@@ -39,14 +39,17 @@ switch, so rows can be compared one at a time (`limode ablate` rows or `--set li
 
 Switches aimed at how well a new task is learned and kept (issue: LiMoDE+ II); the defaults are
 the combination the validation sequence chose (docs/results.md: the instruction in the router
-with the anchor), the others stay off until a row chooses them:
+with the anchor, then the new expert's B at 4x the rate), the others stay off until a row
+chooses them:
 
 * `expert_init="transfer"`: in every layer the new expert starts as a copy of the old expert the
   router gives the new task's inputs the most weight (their mean coefficient under the model
   learned so far), instead of the zero map: with the new query pointed at the new task, the
   top-k mixture then starts from what the nearest old task's expert does there.
-* `expert_lr_ratio`: the new expert's B matrix learns at `expert_lr_ratio` times the stage's
-  learning rate (LoRA+: a zero-initialised B learns too slowly at A's rate); 1 is LiMoDE's.
+* `expert_lr_ratio` (default 4): the new expert's B matrix learns at `expert_lr_ratio` times the
+  stage's learning rate (LoRA+: a zero-initialised B learns too slowly at A's rate, and a new
+  expert that shares its mixture with old ones moves the output by its share of each step); 1 is
+  LiMoDE's; LoRA+'s 16 breaks the mixture on the validation sequence (docs/results.md).
 * `new_share`: the new query starts log(s / (1 - s)) above LiMoDE's init on the new task's token
   of median projection, which multiplies the new expert's odds against the best old expert there
   by s / (1 - s) (0.5: LiMoDE's init). Aimed at what `limode analyze` reads off LiMoDE+'s
@@ -111,7 +114,7 @@ class LiMoDEPlusConfig(LiMoDEConfig):
         expert_init: how a new expert starts: "zero" (LiMoDE's: the zero map) or "transfer" (a
             copy of the old expert with the largest mean coefficient on the new task's inputs).
         expert_lr_ratio: the new expert's B learns at this multiple of the learning rate (LoRA+;
-            1: LiMoDE's).
+            4, the default, chosen on the validation sequence; 1: LiMoDE's).
         new_share: s in (0, 1): the new query's logit starts log(s / (1 - s)) above LiMoDE's
             init on the new task's token of median projection onto it, multiplying the new
             expert's odds against the best old expert there by s / (1 - s) (0.5: LiMoDE's init;
@@ -130,7 +133,7 @@ class LiMoDEPlusConfig(LiMoDEConfig):
     router_context: str = "instruction"
     replay_params: str = "router"
     expert_init: str = "zero"
-    expert_lr_ratio: float = 1.0
+    expert_lr_ratio: float = 4.0
     new_share: float = 0.5
     replay_new_weight: float = 1.0
     replay_anchor: float = 1.0
