@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from limode.data.hdf5 import Demos, Episode, count_demos, recorded_by_limode, write_demos
+from limode.data.hdf5 import Demos, Episode, attrs_by_limode, count_demos, recorded_by_limode, write_demos
 from limode.utils import cache_dir, disk_full, worker_pool
 
 
@@ -154,8 +154,7 @@ def plan_demos(bench, tasks, n: int, data_dir, obs_mode: str, image_size: int, n
     paths = {t: demo_path(data_dir, bench, t, obs_mode, image_size, noise) for t in tasks}
     user = bool(data_dir)  # a user's folder (else limode's cache)
     for t, p in paths.items():
-        _check_noise(p, noise, user=user)
-        _check_stale(bench, t, p)
+        _check_file(bench, t, p, noise, user=user)
     todo = [t for t, p in paths.items() if count_demos(p) < n]
     absent: list[str] = []
     if user and todo and not writable:
@@ -183,24 +182,12 @@ def plan_demos(bench, tasks, n: int, data_dir, obs_mode: str, image_size: int, n
     return paths, todo, absent
 
 
-def _check_stale(bench, task: str, path: Path) -> None:
-    """A file an earlier limode recorded that the benchmark no longer trusts (`stale_demos`) is an
-    error naming it, never silently reused or replaced."""
-    if not Path(path).exists() or not recorded_by_limode(path):
-        return
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        attrs = dict(f["data"].attrs)
-    why = bench.stale_demos(task, attrs)
-    if why:
-        raise ValueError(f"{path}: {why}; delete it to record it again")
-
-
-def _check_noise(path: Path, noise: float, user: bool) -> None:
-    """A cached or given file recorded with another action noise is a different dataset: say so
-    rather than train on it (files without the attribute, e.g. the official ones, pass). An
-    unreadable file in a user's folder is an error; in the cache it is recorded again."""
+def _check_file(bench, task: str, path: Path, noise: float, user: bool) -> None:
+    """An existing demo file, its attributes read once. One recorded with another action noise is a
+    different dataset: say so rather than train on it (files without the attribute, e.g. the
+    official ones, pass). One an earlier limode recorded that the benchmark no longer trusts
+    (`stale_demos`) is an error naming it, never silently reused or replaced. An unreadable file in
+    a user's folder is an error; in the cache it is recorded again."""
     if not Path(path).exists():
         return
     import h5py
@@ -213,10 +200,14 @@ def _check_noise(path: Path, noise: float, user: bool) -> None:
                              f"give another --data-dir") from None
         return
     with f:
-        have = f["data"].attrs.get("action_noise") if "data" in f else None
+        attrs = dict(f["data"].attrs) if "data" in f else {}
+    have = attrs.get("action_noise")
     if have is not None and abs(float(have) - noise) > 1e-9:
         raise ValueError(f"{path}: data.attrs['action_noise'] is {float(have):g}, this run expects {noise:g} "
                          f"(set data.action_noise={float(have):g} to use the file, or another --data-dir)")
+    why = bench.stale_demos(task, attrs) if attrs_by_limode(attrs) else None
+    if why:
+        raise ValueError(f"{path}: {why}; delete it to record it again")
 
 
 def load_task_demos(bench, paths: dict[str, Path], obs_mode: str, image_size: int,

@@ -132,9 +132,11 @@ def recorded_by_limode(path: Path) -> bool:
     limode always wrote (LIBERO's and robomimic's own files have neither)."""
     try:
         with h5py.File(path, "r") as f:
-            if "data" not in f:
-                return False
-            a = f["data"].attrs
-            return a.get("recorded_by") == RECORDED_BY or ("benchmark" in a and "action_noise" in a)
+            return "data" in f and attrs_by_limode(f["data"].attrs)
     except OSError:
         return False
+
+
+def attrs_by_limode(a) -> bool:
+    """`recorded_by_limode` from a file's `data` attributes, already read."""
+    return a.get("recorded_by") == RECORDED_BY or ("benchmark" in a and "action_noise" in a)
